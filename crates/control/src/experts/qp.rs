@@ -1,0 +1,182 @@
+//! Dense convex quadratic programs with equality constraints and box bounds:
+//!
+//!   min ½ xᵀHx + gᵀx   s.t.   E x = e,   lo ≤ x ≤ hi,
+//!
+//! solved by the primal-dual active-set method (Hintermüller, Ito & Kunisch 2002, "The
+//! primal-dual active set strategy as a semismooth Newton method"): guess the active bounds
+//! from x + z/c, solve the equality-constrained KKT system on the free variables, repeat
+//! until the active set no longer changes. The SQP's subproblems have at most 30 variables.
+
+use nalgebra::{DMatrix, DVector};
+use thiserror::Error;
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum QpError {
+    #[error(
+        "the QP's KKT system is singular (constraints dependent or infeasible with these bounds)"
+    )]
+    Singular,
+    #[error("the active-set iteration did not settle in {0} iterations")]
+    NoConvergence(usize),
+}
+
+/// The solution with its multipliers: λ for E x = e, z for the bounds (z > 0 at an upper bound,
+/// z < 0 at a lower one), so that H x + g + Eᵀλ + z = 0.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QpSolution {
+    pub x: DVector<f64>,
+    pub lambda: DVector<f64>,
+    pub z: DVector<f64>,
+    pub iterations: usize,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Bound {
+    Free,
+    Lower,
+    Upper,
+}
+
+/// Solves the QP; `h` must be positive definite on the null space of the active constraints.
+pub fn solve_qp(
+    h: &DMatrix<f64>,
+    g: &DVector<f64>,
+    e_mat: &DMatrix<f64>,
+    e_rhs: &DVector<f64>,
+    lo: &[f64],
+    hi: &[f64],
+) -> Result<QpSolution, QpError> {
+    let n = g.len();
+    let p = e_rhs.len();
+    let mut state = vec![Bound::Free; n];
+    let mut x = DVector::zeros(n);
+    let mut z = DVector::zeros(n);
+    let mut lambda = DVector::zeros(p);
+    let max_iter = 8 * n + 20;
+    for iter in 0..max_iter {
+        let free: Vec<usize> = (0..n).filter(|&i| state[i] == Bound::Free).collect();
+        for i in 0..n {
+            match state[i] {
+                Bound::Lower => x[i] = lo[i],
+                Bound::Upper => x[i] = hi[i],
+                Bound::Free => {}
+            }
+        }
+        // KKT on the free variables: [H_FF E_Fᵀ; E_F 0] [x_F; λ] = [−g_F − H_FA x_A; e − E_A x_A].
+        let nf = free.len();
+        let mut kkt = DMatrix::zeros(nf + p, nf + p);
+        let mut rhs = DVector::zeros(nf + p);
+        for (a, &i) in free.iter().enumerate() {
+            let mut r = -g[i];
+            for j in 0..n {
+                if state[j] != Bound::Free {
+                    r -= h[(i, j)] * x[j];
+                }
+            }
+            rhs[a] = r;
+            for (b, &j) in free.iter().enumerate() {
+                kkt[(a, b)] = h[(i, j)];
+            }
+            for c in 0..p {
+                kkt[(a, nf + c)] = e_mat[(c, i)];
+                kkt[(nf + c, a)] = e_mat[(c, i)];
+            }
+        }
+        for c in 0..p {
+            let mut r = e_rhs[c];
+            for j in 0..n {
+                if state[j] != Bound::Free {
+                    r -= e_mat[(c, j)] * x[j];
+                }
+            }
+            rhs[nf + c] = r;
+        }
+        let sol = kkt.lu().solve(&rhs).ok_or(QpError::Singular)?;
+        if sol.iter().any(|v| !v.is_finite()) {
+            return Err(QpError::Singular);
+        }
+        for (a, &i) in free.iter().enumerate() {
+            x[i] = sol[a];
+        }
+        for c in 0..p {
+            lambda[c] = sol[nf + c];
+        }
+        // Bound multipliers from stationarity: z = −(Hx + g + Eᵀλ) on the active set.
+        let grad = h * &x + g + e_mat.transpose() * &lambda;
+        for i in 0..n {
+            z[i] = if state[i] == Bound::Free {
+                0.0
+            } else {
+                -grad[i]
+            };
+        }
+        let scale = 1.0 + x.amax().max(z.amax());
+        let eps = 1e-12 * scale;
+        let mut changed = false;
+        for i in 0..n {
+            let probe = x[i] + z[i];
+            let next = if probe > hi[i] + eps {
+                Bound::Upper
+            } else if probe < lo[i] - eps {
+                Bound::Lower
+            } else {
+                Bound::Free
+            };
+            if next != state[i] {
+                changed = true;
+                state[i] = next;
+            }
+        }
+        if !changed {
+            return Ok(QpSolution {
+                x,
+                lambda,
+                z,
+                iterations: iter + 1,
+            });
+        }
+    }
+    Err(QpError::NoConvergence(max_iter))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn kkt_residual(h: &DMatrix<f64>, g: &DVector<f64>, e: &DMatrix<f64>, s: &QpSolution) -> f64 {
+        (h * &s.x + g + e.transpose() * &s.lambda + &s.z).amax()
+    }
+
+    #[test]
+    fn box_qp_matches_the_projection_for_a_diagonal_hessian() {
+        // With H = I the solution is the projection of −g onto the box.
+        let h = DMatrix::identity(3, 3);
+        let g = DVector::from_vec(vec![-5.0, 0.5, 2.0]);
+        let e = DMatrix::zeros(0, 3);
+        let s = solve_qp(&h, &g, &e, &DVector::zeros(0), &[-1.0; 3], &[1.0; 3]).unwrap();
+        assert_eq!(s.x.as_slice(), &[1.0, -0.5, -1.0]);
+        assert!(kkt_residual(&h, &g, &e, &s) < 1e-12);
+        assert!(s.z[0] > 0.0 && s.z[2] < 0.0 && s.z[1] == 0.0);
+    }
+
+    #[test]
+    fn equality_and_bounds_together_satisfy_kkt() {
+        // min ½‖x‖² − x₀ s.t. x₀ + x₁ + x₂ = 2, 0 ≤ x ≤ 0.8.
+        let h = DMatrix::from_row_slice(3, 3, &[2.0, 0.5, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        let g = DVector::from_vec(vec![-1.0, 0.0, 0.0]);
+        let e = DMatrix::from_row_slice(1, 3, &[1.0, 1.0, 1.0]);
+        let rhs = DVector::from_vec(vec![2.0]);
+        let s = solve_qp(&h, &g, &e, &rhs, &[0.0; 3], &[0.8; 3]).unwrap();
+        assert!((s.x.sum() - 2.0).abs() < 1e-12);
+        assert!(s.x.iter().all(|&v| (-1e-12..=0.8 + 1e-12).contains(&v)));
+        assert!(kkt_residual(&h, &g, &e, &s) < 1e-10);
+        for i in 0..3 {
+            if s.z[i] > 1e-12 {
+                assert!((s.x[i] - 0.8).abs() < 1e-12);
+            }
+            if s.z[i] < -1e-12 {
+                assert!(s.x[i].abs() < 1e-12);
+            }
+        }
+    }
+}

@@ -1,0 +1,12 @@
+//! llmctrl-control: the dynamical systems, integrators, costs and optimal-control experts.
+//!
+//! Everything later in the pipeline — the demonstrations, the rewards, the evaluation — uses
+//! these dynamics and this integrator, so that "the expert's J" and "the model's J" are the
+//! same number computed the same way.
+
+pub mod cost;
+pub mod experts;
+pub mod integrators;
+pub mod rollout;
+pub mod system;
+pub mod systems;

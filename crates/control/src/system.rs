@@ -1,0 +1,194 @@
+//! The `System` trait: what a controlled dynamical system tells the rest of llmctrl.
+
+use serde::{Deserialize, Serialize};
+
+/// A closed interval [lo, hi] of allowed values.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl Interval {
+    pub const fn new(lo: f64, hi: f64) -> Self {
+        Self { lo, hi }
+    }
+
+    pub fn contains(&self, x: f64) -> bool {
+        x >= self.lo && x <= self.hi
+    }
+
+    pub fn clamp(&self, x: f64) -> f64 {
+        x.clamp(self.lo, self.hi)
+    }
+
+    /// How far `x` lies outside the interval (0 inside).
+    pub fn excess(&self, x: f64) -> f64 {
+        if x < self.lo {
+            self.lo - x
+        } else if x > self.hi {
+            x - self.hi
+        } else {
+            0.0
+        }
+    }
+
+    /// Maps `x` into [lo, hi) by periodic wrapping (for angles).
+    pub fn wrap(&self, x: f64) -> f64 {
+        let span = self.hi - self.lo;
+        let w = (x - self.lo).rem_euclid(span) + self.lo;
+        // rem_euclid can round up to exactly `span` for tiny negative inputs.
+        if w >= self.hi {
+            self.lo
+        } else {
+            w
+        }
+    }
+}
+
+/// One scalar channel (a state variable or a control input), described for humans and prompts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Channel {
+    /// Short symbol used in formulas and prompts, e.g. `omega_1`.
+    pub symbol: String,
+    /// Descriptive name, e.g. `angular velocity about body axis 1`.
+    pub name: String,
+    /// Physical unit, e.g. `rad/s`.
+    pub unit: String,
+    pub bounds: Interval,
+    /// Whether the channel is an angle: values wrap around the bounds instead of clipping.
+    pub periodic: bool,
+}
+
+impl Channel {
+    pub fn new(symbol: &str, name: &str, unit: &str, bounds: Interval) -> Self {
+        Self {
+            symbol: symbol.into(),
+            name: name.into(),
+            unit: unit.into(),
+            bounds,
+            periodic: false,
+        }
+    }
+
+    pub fn angle(symbol: &str, name: &str, bounds: Interval) -> Self {
+        Self {
+            periodic: true,
+            ..Self::new(symbol, name, "rad", bounds)
+        }
+    }
+
+    /// Brings a value into the admissible set: wraps angles, clips everything else.
+    pub fn admit(&self, x: f64) -> f64 {
+        if self.periodic {
+            self.bounds.wrap(x)
+        } else {
+            self.bounds.clamp(x)
+        }
+    }
+}
+
+/// A controlled dynamical system ṡ = f(t, s, a) with a zero-order-hold horizon.
+pub trait System: Send + Sync + 'static {
+    /// The concrete system, for solvers that need its structure (the PMP costate equations).
+    fn as_any(&self) -> &dyn std::any::Any;
+    /// Registry name, e.g. `double_integrator`.
+    fn name(&self) -> &'static str;
+    /// One line for humans, e.g. `double integrator ẍ = u`.
+    fn description(&self) -> &'static str;
+    fn states(&self) -> &[Channel];
+    fn controls(&self) -> &[Channel];
+    /// Physical parameters as (name, value) for tables and prompts.
+    fn parameters(&self) -> Vec<(&'static str, f64)>;
+    /// Total horizon T, s.
+    fn horizon_s(&self) -> f64;
+    /// Number of zero-order-hold control steps N.
+    fn steps(&self) -> usize;
+    /// ṡ = f(t, s, a), written into `ds`.
+    fn dynamics(&self, t: f64, s: &[f64], a: &[f64], ds: &mut [f64]);
+    /// ∂f/∂s (row-major n×n) and ∂f/∂a (row-major n×m) at (t, s, a).
+    ///
+    /// The default uses central differences; the built-in systems override it with the
+    /// analytic Jacobian (tests compare the two).
+    fn jacobians(&self, t: f64, s: &[f64], a: &[f64], dfds: &mut [f64], dfda: &mut [f64]) {
+        jacobians_by_differences(self, t, s, a, dfds, dfda);
+    }
+    /// The state the controller must reach from `s0` (the origin unless the system says otherwise).
+    fn target(&self, s0: &[f64]) -> Vec<f64> {
+        vec![0.0; s0.len()]
+    }
+
+    fn state_dim(&self) -> usize {
+        self.states().len()
+    }
+    fn control_dim(&self) -> usize {
+        self.controls().len()
+    }
+    /// Duration of one control step, s.
+    fn step_s(&self) -> f64 {
+        self.horizon_s() / self.steps() as f64
+    }
+}
+
+/// Central-difference Jacobians of `sys.dynamics` (step ∝ ∛ε, the optimum for central differences).
+pub fn jacobians_by_differences<S: System + ?Sized>(
+    sys: &S,
+    t: f64,
+    s: &[f64],
+    a: &[f64],
+    dfds: &mut [f64],
+    dfda: &mut [f64],
+) {
+    let (n, m) = (s.len(), a.len());
+    let mut sp = s.to_vec();
+    let mut ap = a.to_vec();
+    let mut fp = vec![0.0; n];
+    let mut fm = vec![0.0; n];
+    for j in 0..n {
+        let h = 6e-6 * (1.0 + s[j].abs());
+        sp[j] = s[j] + h;
+        sys.dynamics(t, &sp, a, &mut fp);
+        sp[j] = s[j] - h;
+        sys.dynamics(t, &sp, a, &mut fm);
+        sp[j] = s[j];
+        for i in 0..n {
+            dfds[i * n + j] = (fp[i] - fm[i]) / (2.0 * h);
+        }
+    }
+    for j in 0..m {
+        let h = 6e-6 * (1.0 + a[j].abs());
+        ap[j] = a[j] + h;
+        sys.dynamics(t, s, &ap, &mut fp);
+        ap[j] = a[j] - h;
+        sys.dynamics(t, s, &ap, &mut fm);
+        ap[j] = a[j];
+        for i in 0..n {
+            dfda[i * m + j] = (fp[i] - fm[i]) / (2.0 * h);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn wrap_lands_in_the_interval(x in -1e4f64..1e4) {
+            let i = Interval::new(0.0, std::f64::consts::TAU);
+            let w = i.wrap(x);
+            prop_assert!(w >= 0.0 && w < std::f64::consts::TAU);
+            let turns = (x - w) / std::f64::consts::TAU;
+            prop_assert!((turns - turns.round()).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn excess_measures_distance_outside() {
+        let i = Interval::new(-1.0, 1.0);
+        assert_eq!(i.excess(0.5), 0.0);
+        assert_eq!(i.excess(1.5), 0.5);
+        assert_eq!(i.excess(-3.0), 2.0);
+    }
+}

@@ -1,0 +1,181 @@
+//! Orbit raising with constant thrust and a steerable thrust angle (Bryson & Ho, §2.5).
+//!
+//! State (r, u_r, v): radius, radial and tangential velocity in canonical units (μ = 1).
+//! Control φ: thrust angle from the local horizontal, rad, periodic on [0, 2π).
+//! ṙ = u_r, u̇_r = v²/r − μ/r² + T sin φ / m(t), v̇ = −u_r v / r + T cos φ / m(t),
+//! m(t) = m0 − ṁ t.
+
+use serde::{Deserialize, Serialize};
+
+use crate::system::{Channel, Interval, System};
+
+/// Parameters of the orbit-raising problem; `Default` holds the classic values (DESIGN.md §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OrbitRaisingParams {
+    /// Gravitational parameter μ (canonical units).
+    pub mu: f64,
+    /// Thrust T (canonical units).
+    pub thrust: f64,
+    /// Initial mass m0.
+    pub mass0: f64,
+    /// Mass flow ṁ: m(t) = m0 − ṁ t.
+    pub mass_rate: f64,
+    pub horizon_s: f64,
+    pub steps: usize,
+    pub radius_bounds: [f64; 2],
+    pub radial_velocity_bounds: [f64; 2],
+    pub tangential_velocity_bounds: [f64; 2],
+}
+
+impl Default for OrbitRaisingParams {
+    fn default() -> Self {
+        Self {
+            mu: 1.0,
+            thrust: 0.1405,
+            mass0: 1.0,
+            mass_rate: 0.075,
+            horizon_s: 4.0,
+            steps: 10,
+            radius_bounds: [0.5, 2.0],
+            radial_velocity_bounds: [-0.5, 0.5],
+            tangential_velocity_bounds: [0.5, 1.5],
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct OrbitRaising {
+    pub params: OrbitRaisingParams,
+    states: Vec<Channel>,
+    controls: Vec<Channel>,
+}
+
+impl OrbitRaising {
+    pub fn new(params: OrbitRaisingParams) -> Self {
+        let b = |x: [f64; 2]| Interval::new(x[0], x[1]);
+        Self {
+            states: vec![
+                Channel::new("r", "orbital radius", "DU", b(params.radius_bounds)),
+                Channel::new(
+                    "u",
+                    "radial velocity",
+                    "DU/TU",
+                    b(params.radial_velocity_bounds),
+                ),
+                Channel::new(
+                    "v",
+                    "tangential velocity",
+                    "DU/TU",
+                    b(params.tangential_velocity_bounds),
+                ),
+            ],
+            controls: vec![Channel::angle(
+                "phi",
+                "thrust angle from the local horizontal",
+                Interval::new(0.0, std::f64::consts::TAU),
+            )],
+            params,
+        }
+    }
+
+    /// Spacecraft mass at time t.
+    pub fn mass(&self, t: f64) -> f64 {
+        self.params.mass0 - self.params.mass_rate * t
+    }
+
+    /// Thrust acceleration T / m(t).
+    pub fn thrust_accel(&self, t: f64) -> f64 {
+        self.params.thrust / self.mass(t)
+    }
+
+    /// Circular-orbit state (r, 0, √(μ/r)).
+    pub fn circular(&self, r: f64) -> [f64; 3] {
+        [r, 0.0, (self.params.mu / r).sqrt()]
+    }
+
+    /// Specific orbital energy (u² + v²)/2 − μ/r.
+    pub fn specific_energy(&self, s: &[f64]) -> f64 {
+        0.5 * (s[1] * s[1] + s[2] * s[2]) - self.params.mu / s[0]
+    }
+
+    /// The dynamics with the thrust direction given as (cos φ, sin φ), so that optimisers can
+    /// steer a unit vector instead of a free angle.
+    pub fn dynamics_dir(&self, t: f64, s: &[f64], cos_phi: f64, sin_phi: f64, ds: &mut [f64]) {
+        let (r, u, v) = (s[0], s[1], s[2]);
+        let mu = self.params.mu;
+        let acc = self.thrust_accel(t);
+        ds[0] = u;
+        ds[1] = v * v / r - mu / (r * r) + acc * sin_phi;
+        ds[2] = -u * v / r + acc * cos_phi;
+    }
+}
+
+impl Default for OrbitRaising {
+    fn default() -> Self {
+        Self::new(OrbitRaisingParams::default())
+    }
+}
+
+impl System for OrbitRaising {
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+    fn name(&self) -> &'static str {
+        "orbit_raising"
+    }
+    fn description(&self) -> &'static str {
+        "orbit raising: constant thrust, steered thrust angle, maximum final radius"
+    }
+    fn states(&self) -> &[Channel] {
+        &self.states
+    }
+    fn controls(&self) -> &[Channel] {
+        &self.controls
+    }
+    fn parameters(&self) -> Vec<(&'static str, f64)> {
+        let p = &self.params;
+        vec![
+            ("mu", p.mu),
+            ("T", p.thrust),
+            ("m0", p.mass0),
+            ("mdot", p.mass_rate),
+        ]
+    }
+    fn horizon_s(&self) -> f64 {
+        self.params.horizon_s
+    }
+    fn steps(&self) -> usize {
+        self.params.steps
+    }
+    fn dynamics(&self, t: f64, s: &[f64], a: &[f64], ds: &mut [f64]) {
+        let (sin_phi, cos_phi) = a[0].sin_cos();
+        self.dynamics_dir(t, s, cos_phi, sin_phi, ds);
+    }
+    fn jacobians(&self, t: f64, s: &[f64], a: &[f64], dfds: &mut [f64], dfda: &mut [f64]) {
+        let (r, u, v) = (s[0], s[1], s[2]);
+        let mu = self.params.mu;
+        let acc = self.thrust_accel(t);
+        let (sin_phi, cos_phi) = a[0].sin_cos();
+        dfds.copy_from_slice(&[
+            0.0,
+            1.0,
+            0.0,
+            -v * v / (r * r) + 2.0 * mu / (r * r * r),
+            0.0,
+            2.0 * v / r,
+            u * v / (r * r),
+            -v / r,
+            -u / r,
+        ]);
+        dfda.copy_from_slice(&[0.0, acc * cos_phi, -acc * sin_phi]);
+    }
+    /// The circular orbit the maximum-radius expert reaches from `s0` (DESIGN.md §3).
+    fn target(&self, s0: &[f64]) -> Vec<f64> {
+        match crate::experts::orbit_max_radius(self, s0) {
+            Ok(sol) => self.circular(sol.final_state()[0]).to_vec(),
+            // No transfer found: the start's own circular orbit is the honest fallback target.
+            Err(_) => self.circular(s0[0]).to_vec(),
+        }
+    }
+}
