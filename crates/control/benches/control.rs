@@ -1,1 +1,66 @@
-fn main() {}
+//! Rollout and expert throughput per system (issue 2's figures).
+//!
+//! `cargo bench -p llmctrl-control --bench control`; criterion runs on one thread, so the
+//! figures are per core. Anchor: scipy's solve_ivp RK45 does a 10-step detumbling rollout at
+//! rtol 1e-8 in 1.6 ms (../shared/peer-bench).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use llmctrl_control::cost::CostWeights;
+use llmctrl_control::experts;
+use llmctrl_control::integrators::Workspace;
+use llmctrl_control::rollout::Simulator;
+use llmctrl_control::systems::{by_name, NAMES};
+use std::hint::black_box;
+
+fn start(name: &str) -> Vec<f64> {
+    match name {
+        "orbit_raising" => vec![1.0, 0.0, 1.0],
+        "detumbling" => vec![0.35, -0.52, 0.18],
+        _ => vec![0.5, -0.3],
+    }
+}
+
+fn rollouts(c: &mut Criterion) {
+    let mut group = c.benchmark_group("zoh_rollout");
+    for name in NAMES {
+        let sys = by_name(name).unwrap();
+        let s0 = start(name);
+        let w = CostWeights::for_system(sys.as_ref());
+        // Roll out the expert's own controls: the reference-controls case of the peer script.
+        let controls = experts::solve(sys.as_ref(), &s0, None, &w)
+            .unwrap()
+            .controls;
+        let sim = Simulator::default();
+        let mut ws = Workspace::new(sys.state_dim());
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                sim.rollout_observed(
+                    sys.as_ref(),
+                    black_box(&s0),
+                    black_box(&controls),
+                    &mut ws,
+                    |_, _, _| {},
+                )
+                .unwrap()
+            })
+        });
+    }
+    group.finish();
+}
+
+fn expert_solves(c: &mut Criterion) {
+    let mut group = c.benchmark_group("expert_solve");
+    group.sample_size(20);
+    for name in NAMES {
+        let sys = by_name(name).unwrap();
+        let s0 = start(name);
+        let w = CostWeights::for_system(sys.as_ref());
+        group.bench_function(name, |b| {
+            b.iter(|| experts::solve(sys.as_ref(), black_box(&s0), None, &w).unwrap())
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, rollouts, expert_solves);
+criterion_main!(benches);

@@ -355,6 +355,7 @@ where
 }
 
 /// Integrates from `t0` to `t1` with `substeps` classic RK4 steps.
+#[allow(clippy::too_many_arguments)]
 pub fn rk4<F, O>(
     mut f: F,
     t0: f64,
@@ -407,6 +408,7 @@ where
 }
 
 /// Integrates from `t0` to `t1` with `substeps` explicit Euler steps.
+#[allow(clippy::too_many_arguments)]
 pub fn euler<F, O>(
     mut f: F,
     t0: f64,
@@ -542,7 +544,7 @@ mod tests {
             dopri5_step(&mut f, t, h, &y.clone(), &mut ws, &tol);
             y.copy_from_slice(&ws.y_new);
         }
-        (y[0] - 2f64.cos()).abs()
+        (y[0] - 2f64.cos()).hypot(y[1] + 2f64.sin())
     }
 
     fn observed_order(err: impl Fn(usize) -> f64) -> f64 {

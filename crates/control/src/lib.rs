@@ -4,6 +4,9 @@
 //! these dynamics and this integrator, so that "the expert's J" and "the model's J" are the
 //! same number computed the same way.
 
+// Index loops read like the textbook formulas they implement (a_ij k_j, Φ̇ = f_s Φ).
+#![allow(clippy::needless_range_loop)]
+
 pub mod cost;
 pub mod experts;
 pub mod integrators;

@@ -178,7 +178,7 @@ mod tests {
         fn wrap_lands_in_the_interval(x in -1e4f64..1e4) {
             let i = Interval::new(0.0, std::f64::consts::TAU);
             let w = i.wrap(x);
-            prop_assert!(w >= 0.0 && w < std::f64::consts::TAU);
+            prop_assert!((0.0..std::f64::consts::TAU).contains(&w));
             let turns = (x - w) / std::f64::consts::TAU;
             prop_assert!((turns - turns.round()).abs() < 1e-9);
         }

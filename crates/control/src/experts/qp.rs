@@ -91,7 +91,13 @@ pub fn solve_qp(
             }
             rhs[nf + c] = r;
         }
-        let sol = kkt.lu().solve(&rhs).ok_or(QpError::Singular)?;
+        // Every variable at a bound and no equality: nothing left to solve (nalgebra's LU
+        // does not accept an empty system).
+        let sol = if nf + p == 0 {
+            DVector::zeros(0)
+        } else {
+            kkt.lu().solve(&rhs).ok_or(QpError::Singular)?
+        };
         if sol.iter().any(|v| !v.is_finite()) {
             return Err(QpError::Singular);
         }
@@ -136,6 +142,112 @@ pub fn solve_qp(
             });
         }
     }
+    if p == 0 {
+        // PDAS can cycle when H is not an M-matrix; the primal active-set method cannot.
+        return solve_box_qp_primal(h, g, lo, hi);
+    }
+    Err(QpError::NoConvergence(max_iter))
+}
+
+/// The primal active-set method for a box-constrained strictly convex QP (Nocedal & Wright,
+/// Algorithm 16.3), from the feasible point nearest the origin. Slower than PDAS but finite.
+fn solve_box_qp_primal(
+    h: &DMatrix<f64>,
+    g: &DVector<f64>,
+    lo: &[f64],
+    hi: &[f64],
+) -> Result<QpSolution, QpError> {
+    let n = g.len();
+    let mut x = DVector::from_iterator(n, (0..n).map(|i| 0.0f64.clamp(lo[i], hi[i])));
+    let mut state: Vec<Bound> = (0..n)
+        .map(|i| {
+            if x[i] <= lo[i] {
+                Bound::Lower
+            } else if x[i] >= hi[i] {
+                Bound::Upper
+            } else {
+                Bound::Free
+            }
+        })
+        .collect();
+    let max_iter = 50 * n + 50;
+    for iter in 0..max_iter {
+        let grad = h * &x + g;
+        let free: Vec<usize> = (0..n).filter(|&i| state[i] == Bound::Free).collect();
+        let mut step = DVector::zeros(n);
+        if !free.is_empty() {
+            let hff = DMatrix::from_fn(free.len(), free.len(), |a, b| h[(free[a], free[b])]);
+            let rhs = DVector::from_iterator(free.len(), free.iter().map(|&i| -grad[i]));
+            let pf = hff.cholesky().ok_or(QpError::Singular)?.solve(&rhs);
+            for (a, &i) in free.iter().enumerate() {
+                step[i] = pf[a];
+            }
+        }
+        if step.amax() <= 1e-14 * (1.0 + x.amax()) {
+            // At the minimiser on the working set: release the bound whose multiplier has
+            // the wrong sign (a lower bound wants grad ≥ 0, an upper bound grad ≤ 0).
+            let mut worst: Option<(usize, f64)> = None;
+            for i in 0..n {
+                let wrong = match state[i] {
+                    Bound::Lower => -grad[i],
+                    Bound::Upper => grad[i],
+                    Bound::Free => 0.0,
+                };
+                if wrong > 1e-12 && worst.is_none_or(|(_, w)| wrong > w) {
+                    worst = Some((i, wrong));
+                }
+            }
+            match worst {
+                Some((i, _)) => state[i] = Bound::Free,
+                None => {
+                    let z = DVector::from_iterator(
+                        n,
+                        (0..n).map(|i| {
+                            if state[i] == Bound::Free {
+                                0.0
+                            } else {
+                                -grad[i]
+                            }
+                        }),
+                    );
+                    return Ok(QpSolution {
+                        x,
+                        lambda: DVector::zeros(0),
+                        z,
+                        iterations: iter + 1,
+                    });
+                }
+            }
+            continue;
+        }
+        let mut alpha = 1.0;
+        let mut blocking = None;
+        for &i in &free {
+            let limit = if step[i] < 0.0 {
+                (lo[i] - x[i]) / step[i]
+            } else if step[i] > 0.0 {
+                (hi[i] - x[i]) / step[i]
+            } else {
+                f64::INFINITY
+            };
+            if limit < alpha {
+                alpha = limit;
+                blocking = Some((
+                    i,
+                    if step[i] < 0.0 {
+                        Bound::Lower
+                    } else {
+                        Bound::Upper
+                    },
+                ));
+            }
+        }
+        x += &step * alpha;
+        if let Some((i, b)) = blocking {
+            x[i] = if b == Bound::Lower { lo[i] } else { hi[i] };
+            state[i] = b;
+        }
+    }
     Err(QpError::NoConvergence(max_iter))
 }
 
@@ -157,6 +269,34 @@ mod tests {
         assert_eq!(s.x.as_slice(), &[1.0, -0.5, -1.0]);
         assert!(kkt_residual(&h, &g, &e, &s) < 1e-12);
         assert!(s.z[0] > 0.0 && s.z[2] < 0.0 && s.z[1] == 0.0);
+    }
+
+    #[test]
+    fn primal_active_set_solves_a_dense_box_qp() {
+        // A dense, non-M-matrix Hessian with many active bounds.
+        let n = 8;
+        let h = DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                3.0
+            } else {
+                1.0 + 0.3 * ((i + 2 * j) % 3) as f64 - 0.3
+            }
+        });
+        let h = (&h + h.transpose()) * 0.5;
+        let g = DVector::from_fn(n, |i, _| 4.0 * (i as f64 - 3.5));
+        let s = solve_box_qp_primal(&h, &g, &[-0.3; 8], &[0.3; 8]).unwrap();
+        let grad = &h * &s.x + &g;
+        for i in 0..n {
+            let x = s.x[i];
+            assert!((-0.3..=0.3).contains(&x));
+            if x > -0.3 + 1e-12 && x < 0.3 - 1e-12 {
+                assert!(grad[i].abs() < 1e-10);
+            } else if x <= -0.3 + 1e-12 {
+                assert!(grad[i] >= -1e-10);
+            } else {
+                assert!(grad[i] <= 1e-10);
+            }
+        }
     }
 
     #[test]

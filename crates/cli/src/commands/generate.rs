@@ -1,0 +1,196 @@
+//! `llmctrl generate`: sample a completion from a model (built-in `tiny`, a HF directory or a
+//! GGUF file), optionally with a PEFT LoRA adapter.
+
+use crate::input::InputError;
+use anyhow::Context;
+use llmctrl_lm::candle_core::Device;
+use llmctrl_lm::generation::{generate, SamplingConfig};
+use llmctrl_lm::tiny::{tiny_model, TinySpec};
+use llmctrl_lm::tokenizer::{train_bpe, TAG_TOKENS};
+use llmctrl_lm::weights::load_path;
+use llmctrl_lm::{Model, Tokenizer};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("input").required(true).args(["prompt", "prompt_file"])))]
+pub struct Args {
+    /// The model: `tiny` (the built-in architecture, randomly initialised: its output is noise
+    /// until trained), the directory of a trained tiny model or any HF model directory
+    /// (config.json, *.safetensors, tokenizer.json), or a .gguf file (llama architecture).
+    #[arg(long)]
+    pub model: String,
+    /// A LoRA adapter directory in the PEFT layout (adapter_config.json,
+    /// adapter_model.safetensors) to apply on top of the model.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// The prompt text.
+    #[arg(long)]
+    pub prompt: Option<String>,
+    /// Read the prompt from this file.
+    #[arg(long)]
+    pub prompt_file: Option<PathBuf>,
+    /// Wrap the prompt as one user turn in the model's chat format (ChatML models only).
+    #[arg(long)]
+    pub chat: bool,
+    /// Always pick the most likely token (temperature and filters are ignored).
+    #[arg(long)]
+    pub greedy: bool,
+    /// Sampling temperature (> 0).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    /// Drop tokens less likely than min-p × the most likely one (0 = off, ≤ 1).
+    #[arg(long, default_value_t = 0.1)]
+    pub min_p: f64,
+    /// Keep only the k most likely tokens (0 = off).
+    #[arg(long, default_value_t = 0)]
+    pub top_k: usize,
+    /// Nucleus sampling: keep the most likely tokens up to this total probability (1 = off).
+    #[arg(long, default_value_t = 1.0)]
+    pub top_p: f64,
+    /// Most new tokens to generate.
+    #[arg(long, default_value_t = 256)]
+    pub max_tokens: usize,
+    /// Stop once the completion contains this text (repeatable).
+    #[arg(long, default_values_t = vec!["</CONTROLS>".to_string()])]
+    pub stop: Vec<String>,
+    /// Seed of the sampler (and of the random `tiny` weights).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON object (text, token ids, log-probabilities, timing).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A fixed corpus for the tokenizer of an untrained `tiny`: the protocol's shape (tags, digits,
+/// signs, units) so the random model at least speaks in the right alphabet.
+fn tiny_corpus() -> Vec<String> {
+    let mut c: Vec<String> = (0..64)
+        .map(|i| {
+            let x = (i as f64 * 0.37).sin();
+            let v = (i as f64 * 0.61).cos();
+            format!(
+                "{}\nThe state is x = {x:.3} m, v = {v:.3} m/s. The target is the origin.\n{}\n{}\n{:.3}, {:.3}, {:.3}\n{}",
+                TAG_TOKENS[0], TAG_TOKENS[1], TAG_TOKENS[2], -x, -v, x * v, TAG_TOKENS[3]
+            )
+        })
+        .collect();
+    c.push((32u8..127).map(char::from).collect());
+    c
+}
+
+/// Resolve `--model` (and `--adapter`) to a model and its tokenizer.
+pub fn load_model(spec: &str, adapter: Option<&Path>, seed: u64) -> anyhow::Result<(Model, Tokenizer)> {
+    let dev = Device::Cpu;
+    let (mut model, tok) = if spec == "tiny" {
+        eprintln!(
+            "note: `--model tiny` is the built-in architecture with random weights (seed {seed}); \
+             pass the directory of a trained tiny model for meaningful output"
+        );
+        let s = TinySpec::default();
+        let tok = train_bpe(&tiny_corpus(), s.vocab_size).context("training the tiny tokenizer")?;
+        let model = tiny_model(&s, &tok, seed, &dev)?;
+        (model, tok)
+    } else {
+        let p = Path::new(spec);
+        if !p.exists() {
+            return Err(anyhow::Error::new(InputError(format!(
+                "--model {spec}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
+            ))));
+        }
+        load_path(p, &dev).map_err(|e| match e {
+            llmctrl_lm::LmError::Config(_) | llmctrl_lm::LmError::Io { .. } => {
+                anyhow::Error::new(InputError(format!("--model {spec}: {e}")))
+            }
+            e => anyhow::Error::new(e).context(format!("loading --model {spec}")),
+        })?
+    };
+    if let Some(dir) = adapter {
+        if !dir.join("adapter_config.json").exists() {
+            return Err(anyhow::Error::new(InputError(format!(
+                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
+                dir.display()
+            ))));
+        }
+        model
+            .load_lora(dir)
+            .with_context(|| format!("loading --adapter {}", dir.display()))?;
+    }
+    Ok((model, tok))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if !args.greedy && !(args.temperature > 0.0 && args.temperature.is_finite()) {
+        return Err(anyhow::Error::new(InputError(format!(
+            "--temperature {}: expected a number > 0",
+            args.temperature
+        ))));
+    }
+    if !(0.0..=1.0).contains(&args.min_p) || !(args.top_p > 0.0 && args.top_p <= 1.0) {
+        return Err(anyhow::Error::new(InputError(format!(
+            "--min-p {} / --top-p {}: expected 0 ≤ min-p ≤ 1 and 0 < top-p ≤ 1",
+            args.min_p, args.top_p
+        ))));
+    }
+    let mut prompt = match (&args.prompt, &args.prompt_file) {
+        (Some(p), _) => p.clone(),
+        (None, Some(f)) => std::fs::read_to_string(f).map_err(|e| {
+            anyhow::Error::new(InputError(format!("--prompt-file {}: {e}", f.display())))
+        })?,
+        (None, None) => {
+            return Err(anyhow::Error::new(InputError(
+                "give --prompt TEXT or --prompt-file FILE".into(),
+            )))
+        }
+    };
+    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), args.seed)?;
+    if args.chat {
+        prompt = tok.chat_prompt(None, &prompt).ok_or_else(|| {
+            anyhow::Error::new(InputError(
+                "--chat: this model has no ChatML chat template".into(),
+            ))
+        })?;
+    }
+    let mut ids = tok.encode(&prompt)?;
+    if let Some(b) = tok.bos_id {
+        if ids.first() != Some(&b) && !args.chat {
+            ids.insert(0, b);
+        }
+    }
+    if ids.is_empty() {
+        return Err(anyhow::Error::new(InputError("the prompt is empty".into())));
+    }
+    let cfg = SamplingConfig {
+        greedy: args.greedy,
+        temperature: args.temperature,
+        top_k: args.top_k,
+        top_p: args.top_p,
+        min_p: args.min_p,
+        max_new_tokens: args.max_tokens,
+        stop_strings: args.stop.clone(),
+        eos_ids: Vec::new(),
+        seed: args.seed,
+    };
+    let t0 = Instant::now();
+    let out = generate(&model, &[ids.clone()], &cfg, Some(&tok))?;
+    let secs = t0.elapsed().as_secs_f64();
+    let c = &out[0];
+    let text = tok.decode(&c.tokens)?;
+    if args.json {
+        let v = serde_json::json!({
+            "model": args.model,
+            "prompt_tokens": ids.len(),
+            "text": text,
+            "tokens": c.tokens,
+            "logprobs": c.logprobs,
+            "finish_reason": c.finish,
+            "new_tokens": c.tokens.len(),
+            "seconds": secs,
+            "tokens_per_s": c.tokens.len() as f64 / secs.max(1e-9),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("{text}");
+    }
+    Ok(())
+}

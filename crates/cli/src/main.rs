@@ -1,0 +1,50 @@
+//! `llmctrl`: train language models to act as reasoning controllers for dynamical systems.
+
+mod commands;
+mod input;
+
+use clap::{Parser, Subcommand};
+
+/// llmctrl: language-model controllers for dynamical systems, trained by SFT and GRPO.
+#[derive(Parser)]
+#[command(name = "llmctrl", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the built-in systems with their parameters, bounds and horizons.
+    Systems(commands::systems::Args),
+    /// Simulate a control sequence from a state and print the trajectory, cost and violations.
+    Simulate(commands::simulate::Args),
+    /// Solve the optimal-control problem from a state with an expert solver.
+    Expert(commands::expert::Args),
+    /// Sample a completion from a model (tiny, a HF directory or a GGUF file).
+    Generate(commands::generate::Args),
+    /// Print the mean negative log-likelihood per token of a text under a model.
+    Score(commands::score::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Systems(args) => commands::systems::run(args),
+        Command::Simulate(args) => commands::simulate::run(args),
+        Command::Expert(args) => commands::expert::run(args),
+        Command::Generate(args) => commands::generate::run(args),
+        Command::Score(args) => commands::score::run(args),
+    };
+    if let Err(err) = result {
+        // Input faults (a bad flag value, a malformed file) exit 2, as clap does for bad usage;
+        // anything else is a failure of the job itself and exits 1.
+        let code = if err.downcast_ref::<input::InputError>().is_some() {
+            2
+        } else {
+            1
+        };
+        eprintln!("error: {err:#}");
+        std::process::exit(code);
+    }
+}
