@@ -58,3 +58,27 @@ impl SystemSpec {
 pub fn by_name(name: &str) -> Option<Box<dyn System>> {
     SystemSpec::default_for(name).map(|s| s.build())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_overrides_parameters_and_rejects_unknown_keys() {
+        let spec: SystemSpec = serde_json::from_str(
+            r#"{"name": "detumbling", "horizon_s": 8.0, "torque_limit_n_m": 2.0}"#,
+        )
+        .unwrap();
+        let sys = spec.build();
+        assert_eq!(sys.horizon_s(), 8.0);
+        assert_eq!(sys.steps(), 10);
+        assert_eq!(sys.controls()[2].bounds.hi, 2.0);
+        assert!((sys.step_s() - 0.8).abs() < 1e-15);
+        let bad = serde_json::from_str::<SystemSpec>(r#"{"name": "van_der_pol", "muu": 2.0}"#);
+        assert!(bad.unwrap_err().to_string().contains("muu"));
+        assert!(by_name("pendulum").is_none());
+        for name in NAMES {
+            assert_eq!(by_name(name).unwrap().name(), name);
+        }
+    }
+}
