@@ -21,10 +21,22 @@ enum Command {
     Simulate(commands::simulate::Args),
     /// Solve the optimal-control problem from a state with an expert solver.
     Expert(commands::expert::Args),
+    /// Print the system and user prompts the model sees for a state.
+    Prompt(commands::prompt::Args),
+    /// Decode a model response (stdin) into controls and list its defects.
+    Parse(commands::parse::Args),
+    /// Score a model response (stdin) from a state, component by component.
+    Reward(commands::reward::Args),
+    /// Generate a system's demonstration dataset (train.jsonl and eval.jsonl).
+    Data(commands::data::Args),
     /// Sample a completion from a model (tiny, a HF directory or a GGUF file).
     Generate(commands::generate::Args),
     /// Print the mean negative log-likelihood per token of a text under a model.
     Score(commands::score::Args),
+    /// Supervised fine-tuning on a system's demonstrations.
+    Sft(commands::sft::Args),
+    /// Improve an SFT policy by GRPO in simulation.
+    Grpo(commands::grpo::Args),
 }
 
 fn main() {
@@ -33,8 +45,14 @@ fn main() {
         Command::Systems(args) => commands::systems::run(args),
         Command::Simulate(args) => commands::simulate::run(args),
         Command::Expert(args) => commands::expert::run(args),
+        Command::Prompt(args) => commands::prompt::run(args),
+        Command::Parse(args) => commands::parse::run(args),
+        Command::Reward(args) => commands::reward::run(args),
+        Command::Data(args) => commands::data::run(args),
         Command::Generate(args) => commands::generate::run(args),
         Command::Score(args) => commands::score::run(args),
+        Command::Sft(args) => commands::sft::run(args),
+        Command::Grpo(args) => commands::grpo::run(args),
     };
     if let Err(err) = result {
         // Input faults (a bad flag value, a malformed file) exit 2, as clap does for bad usage;

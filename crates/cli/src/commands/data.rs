@@ -1,0 +1,70 @@
+//! `llmctrl data`: generate the demonstration dataset of a system (train.jsonl, eval.jsonl).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use llmctrl_tasks::{GenerateOptions, Task};
+
+use crate::input::{input_error, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// System name (see `llmctrl systems`).
+    #[arg(long)]
+    system: String,
+    /// Number of records; 90 % go to train.jsonl, 10 % to eval.jsonl.
+    #[arg(long, default_value_t = 2000)]
+    samples: usize,
+    /// Seed of every random draw: the same seed writes the same bytes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.samples < 2 {
+        return Err(input_error(format!(
+            "--samples: {} is too few (at least 2: one train, one eval record)",
+            args.samples
+        )));
+    }
+    let task = Task::from_system(parse_system(&args.system)?);
+    let opts = GenerateOptions {
+        samples: args.samples,
+        seed: args.seed,
+        progress: !args.json,
+        ..GenerateOptions::default()
+    };
+    let start = Instant::now();
+    let data = task.generate(&opts)?;
+    let secs = start.elapsed().as_secs_f64();
+    llmctrl_tasks::dataset::write_dataset(&args.out, &data)?;
+    let train = args.out.join("train.jsonl");
+    let eval = args.out.join("eval.jsonl");
+    if args.json {
+        let out = serde_json::json!({
+            "system": task.name(),
+            "train": train,
+            "eval": eval,
+            "train_records": data.train.len(),
+            "eval_records": data.eval.len(),
+            "seconds": secs,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "{}: wrote {} records to {} and {} to {} in {secs:.1} s",
+            task.name(),
+            data.train.len(),
+            train.display(),
+            data.eval.len(),
+            eval.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,96 @@
+//! `llmctrl grpo`: improve an SFT policy by GRPO in simulation.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use llmctrl_lm::candle_core::Device;
+use llmctrl_tasks::Task;
+use llmctrl_train::config::{self, GrpoConfig};
+use llmctrl_train::{run_grpo, GrpoPaths, Policy};
+
+use super::sft::{layered, parse_preset, read_data};
+use crate::input::{input_error, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long)]
+    pub system: String,
+    /// The base model of the SFT stage: `tiny`, a HF directory or a .gguf file.
+    #[arg(long, default_value = "tiny")]
+    pub model: String,
+    /// The SFT output directory (its adapter/ or model/).
+    #[arg(long)]
+    pub adapter: PathBuf,
+    /// Directory with train.jsonl and eval.jsonl: the states to train and evaluate on.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    #[arg(long)]
+    pub resume: bool,
+    /// Train even if the SFT policy did not reach the format gate.
+    #[arg(long)]
+    pub force: bool,
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let task = Task::from_system(parse_system(&args.system)?);
+    let (train, eval) = read_data(&args.data, task.name())?;
+    let full = args.model == "tiny";
+    let cfg: GrpoConfig = layered(GrpoConfig::preset(parse_preset(&args.preset)?, task.name(), full), args.config.as_deref())?;
+    config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
+    let sft = llmctrl_train::sft::read_report(&args.adapter)
+        .map_err(|e| input_error(format!("--adapter: {e} (is it the output directory of `llmctrl sft`?)")))?;
+    let compliance = sft.eval.as_ref().map_or(0.0, |e| e.format_compliance);
+    if compliance < cfg.format_gate && !args.force {
+        return Err(input_error(format!(
+            "--adapter: the SFT policy's format compliance is {:.1} %, below the gate of {:.0} %; train SFT longer or pass --force",
+            100.0 * compliance,
+            100.0 * cfg.format_gate
+        )));
+    }
+    let device = Device::Cpu;
+    let base = (!full).then_some(args.model.as_str());
+    let mut policy = Policy::load_trained(&args.adapter, base, &device).map_err(|e| input_error(format!("--adapter: {e}")))?;
+    // The frozen reference is the SFT policy as loaded.
+    let reference = policy.model.deep_clone()?;
+    if policy.lora {
+        // load_trained attached the adapter: train it, keep the base frozen.
+        policy.model.set_all_trainable(false);
+    } else {
+        policy.model.set_all_trainable(true);
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(&args.out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    let paths = GrpoPaths {
+        out: args.out.clone(),
+        log: args.log.clone().unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl")),
+    };
+    let report = run_grpo(&mut policy, &reference, &task, &train, &eval, &cfg, &paths, args.resume, !args.json)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "grpo {}: {} steps in {:.1} s; eval reward {:.4} -> {:.4}, final error {:.4} -> {:.4}, format {:.1} % -> {:.1} %",
+            task.name(),
+            report.steps,
+            report.wall_s,
+            report.eval_reward_before,
+            report.eval_reward_after,
+            report.eval_final_error_before,
+            report.eval_final_error_after,
+            100.0 * report.eval_format_before,
+            100.0 * report.eval_format_after
+        );
+        println!("policy saved to {}", report.policy_dir.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,37 @@
+//! `llmctrl prompt`: the system and user prompts the model sees for a state.
+
+use llmctrl_tasks::Task;
+
+use crate::input::{parse_state, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// System name (see `llmctrl systems`).
+    #[arg(long)]
+    system: String,
+    /// Initial state, comma-separated, e.g. `0.5,-0.3`.
+    #[arg(long, allow_hyphen_values = true)]
+    state: String,
+    /// Print one JSON object with `system`, `user` and `target`.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let task = Task::from_system(parse_system(&args.system)?);
+    let s0 = parse_state(task.system(), &args.state)?;
+    // Orbit raising's target is the circular orbit the expert reaches: it needs one solve.
+    let target = task.system().target(&s0);
+    let prompt = task.prompt_with_target(&s0, &target)?;
+    if args.json {
+        let out = serde_json::json!({
+            "system": prompt.system,
+            "user": prompt.user,
+            "target": target,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{}", prompt.text());
+    }
+    Ok(())
+}

@@ -1,0 +1,140 @@
+//! `llmctrl sft`: supervised fine-tuning on a system's demonstrations.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use llmctrl_lm::candle_core::Device;
+use llmctrl_tasks::{read_jsonl, Record, Task};
+use llmctrl_train::config::{self, Preset, SftConfig};
+use llmctrl_train::{run_sft, Policy, SftPaths};
+
+use crate::input::{input_error, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// System name (see `llmctrl systems`).
+    #[arg(long)]
+    pub system: String,
+    /// `tiny` (built in, trained from scratch on all parameters), a HF directory or a .gguf
+    /// file (LoRA).
+    #[arg(long, default_value = "tiny")]
+    pub model: String,
+    /// Directory with train.jsonl and eval.jsonl (from `llmctrl data`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output directory: the trained policy, checkpoint/, report.json, config.toml, logs/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file whose keys override the preset (unknown keys are errors).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// smoke (seconds), quick (minutes on a CPU) or paper (the paper's steps).
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// Continue from out/checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Where the JSONL log goes (default: OUT/logs/sft.jsonl).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Reads `DIR/train.jsonl` and `DIR/eval.jsonl`, checking they belong to `system`.
+pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<Record>)> {
+    let read = |name: &str| -> anyhow::Result<Vec<Record>> {
+        let p = dir.join(name);
+        if !p.exists() {
+            return Err(input_error(format!("--data: {} does not exist (run `llmctrl data` first)", p.display())));
+        }
+        let recs = read_jsonl(&p).map_err(|e| input_error(format!("{}: {e}", p.display())))?;
+        if let Some(r) = recs.iter().find(|r| r.system != system) {
+            return Err(input_error(format!("{}: record {} is for {}, not {system}", p.display(), r.id, r.system)));
+        }
+        Ok(recs)
+    };
+    Ok((read("train.jsonl")?, read("eval.jsonl")?))
+}
+
+/// The preset's config with the keys of `file` laid over it.
+pub fn layered<T>(preset: T, file: Option<&Path>) -> anyhow::Result<T>
+where
+    T: serde::Serialize + for<'de> serde::Deserialize<'de>,
+{
+    let Some(path) = file else { return Ok(preset) };
+    let text = std::fs::read_to_string(path).map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
+    let overlay: toml::Table = toml::from_str(&text).map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
+    let mut base = toml::Table::try_from(&preset).context("serialising the preset")?;
+    for (k, v) in overlay {
+        base.insert(k, v);
+    }
+    toml::Value::Table(base)
+        .try_into()
+        .map_err(|e: toml::de::Error| input_error(format!("--config {}: {e}", path.display())))
+}
+
+pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
+    Preset::parse(s).map_err(|e| input_error(format!("--preset: {e}")))
+}
+
+/// The policy to fine-tune: a fresh `tiny` (kept in OUT/base so a resume finds the same
+/// tokenizer and initial weights) or a pretrained model.
+pub fn base_policy(model: &str, train: &[Record], out: &Path, seed: u64, resume: bool, device: &Device) -> anyhow::Result<Policy> {
+    if model != "tiny" {
+        return Policy::load_base(model, device).map_err(|e| input_error(format!("--model: {e}")));
+    }
+    let base_dir = out.join("base");
+    if resume && base_dir.join("config.json").exists() {
+        let mut p = Policy::load_base(&base_dir.display().to_string(), device)?;
+        p.base = base_dir.display().to_string();
+        return Ok(p);
+    }
+    let corpus: Vec<String> = train.iter().flat_map(|r| [r.prompt.clone(), r.completion.clone()]).collect();
+    let p = Policy::tiny(&corpus, seed, device)?;
+    llmctrl_lm::save_pretrained(&p.model, &p.tok, &base_dir).context("saving the tiny base model")?;
+    Ok(Policy {
+        base: base_dir.display().to_string(),
+        ..p
+    })
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let sys = parse_system(&args.system)?;
+    let task = Task::from_system(sys);
+    let (train, eval) = read_data(&args.data, task.name())?;
+    let full = args.model == "tiny";
+    let cfg: SftConfig = layered(SftConfig::preset(parse_preset(&args.preset)?, full), args.config.as_deref())?;
+    config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
+    let device = Device::Cpu;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(&args.out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    let mut policy = base_policy(&args.model, &train, &args.out, cfg.seed, args.resume, &device)?;
+    policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
+    let paths = SftPaths {
+        out: args.out.clone(),
+        log: args.log.clone().unwrap_or_else(|| args.out.join("logs").join("sft.jsonl")),
+    };
+    let report = run_sft(&mut policy, &task, &train, &eval, &cfg, &paths, args.resume, !args.json)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        let e = report.eval.as_ref();
+        println!(
+            "sft {}: {} steps in {:.1} s, train loss {:.4}, eval loss {:.4}, format compliance {:.1} % (gate {:.0} %: {}), parse {:.1} %, final error {:.4}",
+            task.name(),
+            report.steps,
+            report.wall_s,
+            report.final_train_loss,
+            e.map_or(f64::NAN, |e| e.loss),
+            100.0 * e.map_or(f64::NAN, |e| e.format_compliance),
+            100.0 * report.format_gate,
+            if report.gate_passed { "passed" } else { "NOT passed" },
+            100.0 * e.map_or(f64::NAN, |e| e.parse_success),
+            e.map_or(f64::NAN, |e| e.final_error_mean),
+        );
+        println!("policy saved to {}", report.policy_dir.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,37 @@
+//! Print generation and training throughput of a model.
+//!
+//! cargo run --release -p llmctrl-lm --example throughput -- [MODEL] [--lora] [--train B T]
+//!
+//! MODEL is a HF directory, a .gguf file, or `tiny` (the default: the built-in architecture,
+//! randomly initialised, with the 1024-token vocabulary of its default spec).
+
+use candle_core::Device;
+use llmctrl_lm::throughput::{measure, ThroughputSpec};
+use llmctrl_lm::tiny::{tiny_config, TinySpec};
+use llmctrl_lm::weights::load_path;
+use llmctrl_lm::{LoraConfig, Model};
+use std::path::Path;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let name = args.iter().find(|a| !a.starts_with("--")).cloned();
+    let mut spec = ThroughputSpec::default();
+    if args.iter().any(|a| a == "--lora") {
+        spec.lora = Some(LoraConfig::default());
+    }
+    if let Some(i) = args.iter().position(|a| a == "--train") {
+        spec.train_batch = args.get(i + 1).ok_or("--train B T")?.parse()?;
+        spec.train_seq_len = args.get(i + 2).ok_or("--train B T")?.parse()?;
+    }
+    let dev = Device::Cpu;
+    let model = match name.as_deref() {
+        None | Some("tiny") => {
+            let s = TinySpec::default();
+            Model::random(tiny_config(&s, s.vocab_size, 0, Some(1)), 0, &dev)?
+        }
+        Some(p) => load_path(Path::new(p), &dev)?.0,
+    };
+    let r = measure(&model, &spec)?;
+    println!("{}", serde_json::to_string_pretty(&r)?);
+    Ok(())
+}

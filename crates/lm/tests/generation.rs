@@ -1,0 +1,172 @@
+//! KV-cache sampling against the full forward pass, seeding, and the tiny model's tokenizer.
+
+use candle_core::{Device, Tensor};
+use llmctrl_lm::generation::{generate, generate_group, FinishReason, SamplingConfig};
+use llmctrl_lm::tiny::{build_tiny, save_pretrained, TinySpec};
+use llmctrl_lm::weights::{load_hf, load_hf_model};
+use llmctrl_lm::{next_token_logprobs, Model};
+use std::path::PathBuf;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+/// log p of each completion token by one full forward over prompt + completion.
+fn full_forward_logprobs(model: &Model, prompt: &[u32], completion: &[u32]) -> Vec<f32> {
+    let seq: Vec<u32> = prompt.iter().chain(completion).copied().collect();
+    let ids = Tensor::from_slice(&seq, (1, seq.len()), &Device::Cpu).unwrap();
+    let logits = model.forward(&ids, None).unwrap();
+    let lp: Vec<f32> = next_token_logprobs(&logits, &ids)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    lp[prompt.len() - 1..].to_vec()
+}
+
+fn sampling(seed: u64) -> SamplingConfig {
+    SamplingConfig {
+        temperature: 1.0,
+        min_p: 0.0,
+        top_k: 0,
+        top_p: 1.0,
+        max_new_tokens: 20,
+        stop_strings: vec![],
+        eos_ids: vec![u32::MAX],
+        seed,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn cached_logprobs_equal_full_forward() {
+    for fam in ["qwen3", "llama", "qwen2"] {
+        let model = load_hf_model(&fixture(fam), &Device::Cpu).unwrap();
+        // Rows of different lengths decode together without padding.
+        let prompts = vec![vec![4u32, 19, 60, 33, 7], vec![8u32, 1], vec![50u32; 9]];
+        let out = generate(&model, &prompts, &sampling(5), None).unwrap();
+        for (p, c) in prompts.iter().zip(&out) {
+            assert_eq!(c.tokens.len(), 20);
+            let want = full_forward_logprobs(&model, p, &c.tokens);
+            for (a, b) in c.logprobs.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-4, "{fam}: cached {a} vs full {b}");
+            }
+        }
+        // A group shares one prefilled prompt; each completion matches the full pass too.
+        let group = generate_group(&model, &prompts[0], 4, &sampling(9), None).unwrap();
+        for c in &group {
+            let want = full_forward_logprobs(&model, &prompts[0], &c.tokens);
+            for (a, b) in c.logprobs.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-4, "{fam} group: cached {a} vs full {b}");
+            }
+        }
+        assert!(group.windows(2).any(|w| w[0].tokens != w[1].tokens));
+    }
+}
+
+#[test]
+fn sampling_is_seeded_and_filters_apply() {
+    let model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
+    let p = vec![3u32, 14, 15];
+    let a = generate_group(&model, &p, 3, &sampling(1), None).unwrap();
+    let b = generate_group(&model, &p, 3, &sampling(1), None).unwrap();
+    assert_eq!(a, b);
+    // top_k = 1 is greedy whatever the seed.
+    let greedy = SamplingConfig {
+        greedy: true,
+        ..sampling(0)
+    };
+    let g = generate(&model, std::slice::from_ref(&p), &greedy, None).unwrap();
+    let k1 = SamplingConfig {
+        top_k: 1,
+        ..sampling(123)
+    };
+    let s = generate(&model, std::slice::from_ref(&p), &k1, None).unwrap();
+    assert_eq!(g[0].tokens, s[0].tokens);
+    // EOS stops a row and is kept as its last token.
+    let first = g[0].tokens[3];
+    let eos = SamplingConfig {
+        greedy: true,
+        eos_ids: vec![first],
+        ..sampling(0)
+    };
+    let e = generate(&model, &[p], &eos, None).unwrap();
+    assert_eq!(e[0].finish, FinishReason::Eos);
+    assert_eq!(*e[0].tokens.last().unwrap(), first);
+    assert!(e[0].tokens.len() <= 4);
+}
+
+fn corpus() -> Vec<String> {
+    (0..200)
+        .map(|i| {
+            format!(
+                "State x = {:.3}, v = {:.3}. <REASONING>The position is {} and the velocity \
+                 points {}.</REASONING><CONTROLS>{:.3}, {:.3}</CONTROLS>",
+                (i as f64 * 0.37).sin(),
+                (i as f64 * 0.11).cos(),
+                if i % 2 == 0 { "positive" } else { "negative" },
+                if i % 3 == 0 { "inward" } else { "outward" },
+                (i as f64 * 0.7).sin() * 3.0,
+                (i as f64 * 0.3).cos() * 3.0
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn tiny_model_tokenizer_and_hf_layout() {
+    let spec = TinySpec {
+        vocab_size: 400,
+        hidden_size: 32,
+        intermediate_size: 64,
+        num_hidden_layers: 2,
+        num_attention_heads: 4,
+        num_key_value_heads: 2,
+        head_dim: 8,
+        max_position_embeddings: 256,
+    };
+    let (model, tok) = build_tiny(&corpus(), &spec, 0, &Device::Cpu).unwrap();
+    // Digits one per token, tags whole.
+    let ids = tok.encode("<CONTROLS>12.345</CONTROLS>").unwrap();
+    assert_eq!(ids.len(), 8, "{ids:?}");
+    assert_eq!(ids[0], tok.token_id("<CONTROLS>").unwrap());
+    assert_eq!(tok.decode(&ids).unwrap(), "<CONTROLS>12.345</CONTROLS>");
+    // Any byte string round-trips (byte-level BPE).
+    let s = "Ünïcode ω = −0.5 rad/s ✓";
+    assert_eq!(tok.decode(&tok.encode(s).unwrap()).unwrap(), s);
+    assert!(model.num_params() > 0);
+
+    let dir = std::env::temp_dir().join(format!("llmctrl-lm-tiny-{}", std::process::id()));
+    save_pretrained(&model, &tok, &dir).unwrap();
+    let (back, tok2) = load_hf(&dir, &Device::Cpu).unwrap();
+    assert_eq!(back.cfg, model.cfg);
+    assert_eq!(tok2.eos_ids, tok.eos_ids);
+    let x = Tensor::from_slice(&ids, (1, ids.len()), &Device::Cpu).unwrap();
+    let d = (model.forward(&x, None).unwrap() - back.forward(&x, None).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(d, 0.0);
+
+    // A stop string ends generation once the decoded completion contains it.
+    let stop = tok.encode("</CONTROLS>").unwrap();
+    let cfg = SamplingConfig {
+        greedy: true,
+        max_new_tokens: 5,
+        stop_strings: vec!["</CONTROLS>".into()],
+        eos_ids: stop.clone(),
+        ..Default::default()
+    };
+    let out = generate(&back, std::slice::from_ref(&ids), &cfg, Some(&tok2)).unwrap();
+    assert!(out[0].tokens.len() <= 5);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,35 @@
+//! What can go wrong in a task: an unknown system, a state of the wrong size, a failed expert.
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum TaskError {
+    #[error("unknown system {0:?}: expected one of double_integrator, van_der_pol, orbit_raising, detumbling")]
+    UnknownSystem(String),
+    #[error("{system} has {expected} state variables, got {got} values")]
+    StateDimension {
+        system: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("state component {index} is not finite")]
+    NonFiniteState { index: usize },
+    #[error("the expert found no solution from {state:?}: {why}")]
+    Expert { state: Vec<f64>, why: String },
+    #[error("simulation failed: {0}")]
+    Simulation(String),
+    #[error("no verified demonstration for record {index} after {attempts} attempts: {why}")]
+    NoDemonstration {
+        index: usize,
+        attempts: usize,
+        why: String,
+    },
+    #[error("{path}: {why}")]
+    Io { path: String, why: String },
+    #[error("{path}, line {line}: {why}")]
+    Record {
+        path: String,
+        line: usize,
+        why: String,
+    },
+}

@@ -1,0 +1,26 @@
+//! llmctrl-tasks: each control problem as text, one [`Task`] per system.
+//!
+//! - [`prompt`]: the state as the paper's system and user prompts.
+//! - [`reasoning`]: state-dependent reasoning for demonstrations.
+//! - [`strategy`]: the optimal / alternative / suboptimal / recovery mix and its controllers.
+//! - [`decoder`]: free text to admissible controls, with every defect typed.
+//! - [`reward`]: the reward components, the curriculum and the per-component breakdown.
+//! - [`dataset`]: verified JSONL demonstration datasets.
+
+pub mod answer;
+pub mod dataset;
+pub mod decoder;
+pub mod error;
+pub mod prompt;
+pub mod reasoning;
+pub mod reward;
+pub mod strategy;
+pub mod task;
+
+pub use dataset::{read_jsonl, Annotations, Dataset, GenerateOptions, Record};
+pub use decoder::{Decoded, Defect, Tag};
+pub use error::TaskError;
+pub use prompt::Prompt;
+pub use reward::{Curriculum, Reference, RewardBreakdown, RewardConfig, Weights};
+pub use strategy::{Strategy, Variant};
+pub use task::Task;

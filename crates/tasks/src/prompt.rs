@@ -1,0 +1,180 @@
+//! The prompt encoder: a state as the system and user prompts of the paper's "Prompt and
+//! Response Format" section (system type, state with units and descriptive names, target,
+//! horizon and steps, bounds, the answer format). One function per system.
+
+use llmctrl_control::system::{Channel, System};
+use llmctrl_control::systems::{Detumbling, DoubleIntegrator, OrbitRaising, VanDerPol};
+use serde::{Deserialize, Serialize};
+
+use crate::answer::{fmt3, fmt_bound, fmt_fixed};
+use crate::error::TaskError;
+
+/// The two prompts of one problem instance.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Prompt {
+    /// What the model is and how it must answer (the same for every state of a system).
+    pub system: String,
+    /// The problem instance: this state, this target.
+    pub user: String,
+}
+
+impl Prompt {
+    /// System and user prompt as one text, the `prompt` field of a dataset record.
+    pub fn text(&self) -> String {
+        format!("{}\n\n{}", self.system, self.user)
+    }
+}
+
+const ANSWER_TAGS: &str = "Explain your approach between <REASONING> and </REASONING>.";
+
+fn interval(ch: &Channel) -> String {
+    format!("[{}, {}]", fmt_bound(ch.bounds.lo), fmt_bound(ch.bounds.hi))
+}
+
+/// `|x| <= 1 m` for symmetric bounds, `0.5 <= r <= 2 DU` otherwise.
+fn constraint(ch: &Channel) -> String {
+    let (lo, hi) = (ch.bounds.lo, ch.bounds.hi);
+    if lo == -hi {
+        format!("|{}| <= {} {}", ch.symbol, fmt_bound(hi), ch.unit)
+    } else {
+        format!(
+            "{} <= {} <= {} {}",
+            fmt_bound(lo),
+            ch.symbol,
+            fmt_bound(hi),
+            ch.unit
+        )
+    }
+}
+
+fn scalar_answer_format(n: usize, what: &str) -> String {
+    format!(
+        "{ANSWER_TAGS}\nThen provide exactly {n} {what} as comma-separated values between <CONTROLS> and </CONTROLS>.\nFormat each value with 3 decimal places."
+    )
+}
+
+/// The prompt for the double integrator ẍ = u, driven to the origin.
+pub fn double_integrator(sys: &DoubleIntegrator, s0: &[f64]) -> Prompt {
+    let (n, t) = (sys.steps(), fmt_fixed(sys.horizon_s(), 2));
+    let [x, v] = [&sys.states()[0], &sys.states()[1]];
+    let u = &sys.controls()[0];
+    let system = format!(
+        "You are a control systems expert.\n\n\
+         Given a double integrator system (x'' = u) with initial {} and {} [x, v], generate a sequence of {n} control inputs ({}) to drive the system to the origin (x = 0, v = 0) in exactly {t} seconds.\n\n\
+         DYNAMICS: x_dot = v, v_dot = u\n\n\
+         CONSTRAINTS: {}, {},\n            {}\n\n{}",
+        x.name, v.name, u.name,
+        constraint(x), constraint(v), constraint(u),
+        scalar_answer_format(n, "control inputs"),
+    );
+    let user = format!(
+        "Control a double integrator with initial {} x={} {} and {} v={} {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
+         Keep {} within {} {}, {} within {} {} and the {} within {} {}.",
+        x.name, fmt3(s0[0]), x.unit, v.name, fmt3(s0[1]), v.unit,
+        x.name, interval(x), x.unit, v.name, interval(v), v.unit, u.name, interval(u), u.unit,
+    );
+    Prompt { system, user }
+}
+
+/// The prompt for the Van der Pol oscillator, whose limit cycle must be damped to the origin.
+pub fn van_der_pol(sys: &VanDerPol, s0: &[f64]) -> Prompt {
+    let (n, t) = (sys.steps(), fmt_fixed(sys.horizon_s(), 2));
+    let mu = fmt_fixed(sys.params.mu, 1);
+    let [x, v] = [&sys.states()[0], &sys.states()[1]];
+    let u = &sys.controls()[0];
+    let system = format!(
+        "You are a nonlinear control systems expert.\n\n\
+         Given a Van der Pol oscillator (x'' - mu*(1 - x^2)*x' + x = u, mu = {mu}) with initial {} and {} [x, v], generate a sequence of {n} control inputs ({}) to suppress the limit cycle and bring the oscillator to rest at the origin (x = 0, v = 0) in exactly {t} seconds.\n\n\
+         DYNAMICS: x_dot = v, v_dot = mu*(1 - x^2)*v - x + u     with mu = {mu}\n\n\
+         CONSTRAINTS: {}, {},\n            {}\n\n{}",
+        x.name, v.name, u.name,
+        constraint(x), constraint(v), constraint(u),
+        scalar_answer_format(n, "control inputs"),
+    );
+    let user = format!(
+        "Control a Van der Pol oscillator (mu = {mu}) with initial {} x={} {} and {} v={} {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
+         Keep {} within {} {}, {} within {} {} and the {} within {} {}.",
+        x.name, fmt3(s0[0]), x.unit, v.name, fmt3(s0[1]), v.unit,
+        x.name, interval(x), x.unit, v.name, interval(v), v.unit, u.name, interval(u), u.unit,
+    );
+    Prompt { system, user }
+}
+
+/// The prompt for the maximum-radius orbit transfer; `target` is the circular orbit to end on.
+pub fn orbit_raising(sys: &OrbitRaising, s0: &[f64], target: &[f64]) -> Prompt {
+    let (n, t) = (sys.steps(), fmt_fixed(sys.horizon_s(), 2));
+    let p = &sys.params;
+    let [r, u, v] = [&sys.states()[0], &sys.states()[1], &sys.states()[2]];
+    let system = format!(
+        "You are a spacecraft trajectory optimization expert.\n\n\
+         Given a spacecraft orbit raising maneuver with initial state [r, u, v] ({}, {}, {}) in canonical units (mu = {}), generate a sequence of {n} thrust angles phi to reach the largest possible orbital radius at t = {t} time units while ending on a circular orbit (u = 0, v = sqrt(mu/r)).\n\n\
+         DYNAMICS: r_dot = u, u_dot = v^2/r - mu/r^2 + (T/m)*sin(phi), v_dot = -u*v/r + (T/m)*cos(phi)     with T = {}, m = {} - {}*t\n\n\
+         CONSTRAINTS: {}, {}, {},\n            0 <= phi < 2*pi rad ({})\n\n{}",
+        r.name, u.name, v.name, fmt_bound(p.mu),
+        fmt_bound(p.thrust), fmt_bound(p.mass0), fmt_bound(p.mass_rate),
+        constraint(r), constraint(u), constraint(v), sys.controls()[0].name,
+        scalar_answer_format(n, "thrust angles in radians"),
+    );
+    let user = format!(
+        "Control a spacecraft orbit raising maneuver from initial {} r={} {}, {} u={} {} and {} v={} {} over {t} time units using {n} steps.\n\
+         Target: circular orbit of radius r={} {} (u = {}, v = {} {}).\n\
+         Keep the {} within {} {}, the {} within {} {} and the {} within {} {}; thrust angles are taken modulo 2*pi.",
+        r.name, fmt3(s0[0]), r.unit, u.name, fmt3(s0[1]), u.unit, v.name, fmt3(s0[2]), v.unit,
+        fmt3(target[0]), r.unit, fmt3(target[1]), fmt3(target[2]), v.unit,
+        r.name, interval(r), r.unit, u.name, interval(u), u.unit, v.name, interval(v), v.unit,
+    );
+    Prompt { system, user }
+}
+
+/// The prompt for spacecraft detumbling, in the paper's own words.
+pub fn detumbling(sys: &Detumbling, s0: &[f64]) -> Prompt {
+    let (n, t) = (sys.steps(), fmt_fixed(sys.horizon_s(), 2));
+    let j = sys.params.inertia_kg_m2.map(|x| fmt_fixed(x, 1)).join(", ");
+    let w = &sys.states()[0];
+    let u = &sys.controls()[0];
+    let system = format!(
+        "You are a spacecraft control systems expert.\n\n\
+         Given a spacecraft detumbling maneuver with initial angular velocities [omega_1, omega_2, omega_3], generate a sequence of {n} 3D torque vectors to bring the spacecraft to rest (omega = [0,0,0]) in exactly {t} seconds.\n\n\
+         DYNAMICS: omega_dot = -J^(-1)(omega x J*omega) + J^(-1)*u     with J = diag([{j}])\n\n\
+         CONSTRAINTS: |omega_i| <= {} {}, \n            |u_i| <= {} {}\n\n\
+         {ANSWER_TAGS}\nThen provide exactly {n} torque vectors as comma-separated values between <CONTROLS> and </CONTROLS>.\n\
+         Format each torque vector as [u1, u2, u3] with 3 decimal places.",
+        fmt_bound(w.bounds.hi), w.unit, fmt_bound(u.bounds.hi), u.unit,
+    );
+    let omegas = s0
+        .iter()
+        .enumerate()
+        .map(|(i, x)| format!("omega_{}={}", i + 1, fmt3(*x)))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let user = format!(
+        "Control a spacecraft detumbling maneuver with initial angular velocities [{omegas}] {} to bring the spacecraft to rest (omega = [0,0,0]) in {t} seconds using {n} steps. Inertia matrix: J = diag([{j}]) kg*m^2.\n\
+         Keep angular velocities within {} {} and torques within {} {}.",
+        w.unit, interval(w), w.unit, interval(u), u.unit,
+    );
+    Prompt { system, user }
+}
+
+/// The prompt of any built-in system. `target` is only read by systems whose target depends on
+/// the start (orbit raising).
+pub fn encode(sys: &dyn System, s0: &[f64], target: &[f64]) -> Result<Prompt, TaskError> {
+    if s0.len() != sys.state_dim() || target.len() != sys.state_dim() {
+        return Err(TaskError::StateDimension {
+            system: sys.name(),
+            expected: sys.state_dim(),
+            got: s0.len(),
+        });
+    }
+    let any = sys.as_any();
+    if let Some(s) = any.downcast_ref::<DoubleIntegrator>() {
+        Ok(double_integrator(s, s0))
+    } else if let Some(s) = any.downcast_ref::<VanDerPol>() {
+        Ok(van_der_pol(s, s0))
+    } else if let Some(s) = any.downcast_ref::<OrbitRaising>() {
+        Ok(orbit_raising(s, s0, target))
+    } else if let Some(s) = any.downcast_ref::<Detumbling>() {
+        Ok(detumbling(s, s0))
+    } else {
+        Err(TaskError::UnknownSystem(sys.name().to_string()))
+    }
+}

@@ -1,0 +1,714 @@
+//! Reasoning synthesis for demonstrations (DESIGN.md §4): a 150–250 word explanation written
+//! from the state and the simulated trajectory of the demonstrated controls. Every idea has
+//! several phrasings, chosen by the state (moving toward or away, fast or slow, which axis
+//! dominates) and by the seeded RNG; the order of the analysis points and the layout (sections
+//! with bullets, or prose) vary too. Every number in the text is a number of the problem: the
+//! state, the target, the trajectory, its metrics, the zero-control baseline, the parameters.
+
+use llmctrl_control::cost::Metrics;
+use llmctrl_control::rollout::Trajectory;
+use llmctrl_control::system::System;
+use llmctrl_control::systems::{Detumbling, OrbitRaising, VanDerPol};
+use rand::seq::SliceRandom;
+use rand::RngExt;
+
+use crate::answer::{fmt3, fmt_bound, fmt_fixed, word_count};
+use crate::strategy::{Strategy, Variant};
+
+/// Shortest and longest reasoning, in words.
+pub const MIN_WORDS: usize = 150;
+pub const MAX_WORDS: usize = 250;
+
+/// Everything the reasoning may speak about.
+pub struct Context<'a> {
+    pub sys: &'a dyn System,
+    pub s0: &'a [f64],
+    pub target: &'a [f64],
+    pub strategy: Strategy,
+    pub variant: Variant,
+    pub params: &'a [(String, f64)],
+    /// Simulation of the demonstrated (written) controls.
+    pub trajectory: &'a Trajectory,
+    pub metrics: &'a Metrics,
+    /// Metrics of zero control from the same start.
+    pub zero: &'a Metrics,
+    /// Metrics of the optimal expert from the same start.
+    pub expert: &'a Metrics,
+}
+
+fn f4(x: f64) -> String {
+    fmt_fixed(x, 4)
+}
+
+fn f2(x: f64) -> String {
+    fmt_fixed(x, 2)
+}
+
+fn param(params: &[(String, f64)], name: &str) -> f64 {
+    params.iter().find(|(n, _)| n == name).map_or(0.0, |p| p.1)
+}
+
+struct Writer<'r, R: rand::Rng + ?Sized> {
+    rng: &'r mut R,
+}
+
+impl<R: rand::Rng + ?Sized> Writer<'_, R> {
+    fn pick(&mut self, options: Vec<String>) -> String {
+        let i = self.rng.random_range(0..options.len());
+        options.into_iter().nth(i).unwrap_or_default()
+    }
+    fn coin(&mut self, p: f64) -> bool {
+        self.rng.random_bool(p)
+    }
+}
+
+/// A piece of the text: sentences that must stay, and sentences that may go to fit the length.
+struct Section {
+    header: Option<String>,
+    bullets: bool,
+    core: Vec<String>,
+    optional: Vec<String>,
+}
+
+impl Section {
+    fn new(header: Option<String>, bullets: bool) -> Self {
+        Self {
+            header,
+            bullets,
+            core: Vec::new(),
+            optional: Vec::new(),
+        }
+    }
+
+    fn render(&self, optional: usize) -> String {
+        let lines = self.core.iter().chain(self.optional.iter().take(optional));
+        let body = if self.bullets {
+            lines
+                .map(|l| format!("- {l}"))
+                .collect::<Vec<_>>()
+                .join("\n")
+        } else {
+            lines.cloned().collect::<Vec<_>>().join(" ")
+        };
+        match &self.header {
+            Some(h) => format!("{h}\n{body}"),
+            None => body,
+        }
+    }
+}
+
+fn render(sections: &[Section], keep: &[usize]) -> String {
+    sections
+        .iter()
+        .zip(keep)
+        .map(|(s, &k)| s.render(k))
+        .filter(|s| !s.trim().is_empty())
+        .collect::<Vec<_>>()
+        .join("\n\n")
+}
+
+/// Keeps optional sentences, dropping them from the last section backwards, until the text
+/// fits `MAX_WORDS`.
+fn fit(sections: &[Section]) -> String {
+    let mut keep: Vec<usize> = sections.iter().map(|s| s.optional.len()).collect();
+    let mut text = render(sections, &keep);
+    let mut i = sections.len();
+    while word_count(&text) > MAX_WORDS && i > 0 {
+        if keep[i - 1] == 0 {
+            i -= 1;
+            continue;
+        }
+        keep[i - 1] -= 1;
+        text = render(sections, &keep);
+    }
+    text
+}
+
+fn state_list(sys: &dyn System, s: &[f64]) -> String {
+    sys.states()
+        .iter()
+        .zip(s)
+        .map(|(c, x)| format!("{}={}", c.symbol, fmt3(*x)))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn method_name(sys: &dyn System) -> &'static str {
+    match sys.name() {
+        "double_integrator" => "finite-horizon LQR",
+        "van_der_pol" => "SQP on the ten held controls",
+        "orbit_raising" => "Pontryagin shooting polished by SQP",
+        _ => "BVP optimal control",
+    }
+}
+
+/// The peak control magnitude and the (1-based) step where it occurs.
+fn peak_control(ctx: &Context) -> (f64, usize) {
+    let m = ctx.sys.control_dim();
+    let mut best = (0.0, 1);
+    for k in 0..ctx.trajectory.steps() {
+        let a = ctx.trajectory.control(k);
+        let mag = if m == 1 {
+            a[0].abs()
+        } else {
+            a.iter().map(|x| x * x).sum::<f64>().sqrt()
+        };
+        if mag > best.0 {
+            best = (mag, k + 1);
+        }
+    }
+    best
+}
+
+fn opening<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> String {
+    let sys = ctx.sys;
+    let t = f2(sys.horizon_s());
+    let n = sys.steps();
+    let st = state_list(sys, ctx.s0);
+    let label = match sys.name() {
+        "double_integrator" => "double integrator",
+        "van_der_pol" => "Van der Pol oscillator",
+        "orbit_raising" => "orbit raising maneuver",
+        _ => "spacecraft detumbling maneuver",
+    };
+    let goal = match sys.name() {
+        "orbit_raising" => format!(
+            "end on the circular orbit of radius {} with the largest radius reachable",
+            fmt3(ctx.target[0])
+        ),
+        "detumbling" => "bring the spacecraft to rest".to_string(),
+        _ => "bring the state to the origin".to_string(),
+    };
+    w.pick(vec![
+        format!("For this {label} starting at [{st}], the goal is to {goal} in {t} seconds with {n} held control steps."),
+        format!("The {label} begins at [{st}]. I need to {goal} within {t} s, using {n} zero-order-hold steps."),
+        format!("Initial state: [{st}]. Task: {goal} over a {t} s horizon split into {n} equal steps."),
+        format!("We start the {label} from [{st}] and have {t} seconds, {n} piecewise-constant inputs, to {goal}."),
+    ])
+}
+
+fn analysis_double_integrator<R: rand::Rng + ?Sized>(
+    w: &mut Writer<R>,
+    ctx: &Context,
+) -> Vec<String> {
+    let (x, v) = (ctx.s0[0], ctx.s0[1]);
+    let u_max = ctx.sys.controls()[0].bounds.hi;
+    let toward = x * v < 0.0;
+    let dist = (x * x + v * v).sqrt();
+    let stop = v * v / (2.0 * u_max);
+    let mut out = Vec::new();
+    out.push(w.pick(vec![
+        format!(
+            "The distance to the origin in the phase plane is {}.",
+            fmt3(dist)
+        ),
+        format!(
+            "Distance from target: {} (position and velocity together).",
+            fmt3(dist)
+        ),
+        format!("The initial error norm is {}.", fmt3(dist)),
+    ]));
+    out.push(if toward {
+        w.pick(vec![
+            format!("The velocity {} m/s already points toward the origin, so part of the work is braking before x crosses zero.", fmt3(v)),
+            format!("Position and velocity have opposite signs: the mass is moving toward the target at {} m/s and must not overshoot.", fmt3(v.abs())),
+        ])
+    } else if v == 0.0 {
+        "The mass is at rest, so the first input must start the motion toward the origin.".to_string()
+    } else {
+        w.pick(vec![
+            format!("The velocity {} m/s points away from the origin, so the first inputs must reverse it.", fmt3(v)),
+            format!("Position and velocity share a sign: the mass drifts away at {} m/s and has to be turned around first.", fmt3(v.abs())),
+        ])
+    });
+    out.push(if v.abs() > 0.6 {
+        w.pick(vec![
+            format!("At this speed even full braking needs {} m to stop, so the braking has to start early.", fmt3(stop)),
+            format!("High speed: the stopping distance at {} m/s^2 is {} m, which calls for aggressive early braking.", fmt_bound(u_max), fmt3(stop)),
+        ])
+    } else if dist < 0.3 {
+        w.pick(vec![
+            "The state is already close to the target, so gentle inputs with minimal effort suffice.".to_string(),
+            "This is a low-energy start; a gentle, smooth convergence is enough.".to_string(),
+        ])
+    } else {
+        w.pick(vec![
+            format!("The minimum stopping distance at full acceleration is {} m, well inside the bounds.", fmt3(stop)),
+            format!("Kinetic energy per unit mass is {}, modest compared with what the actuator can remove.", fmt3(0.5 * v * v)),
+        ])
+    });
+    out.push(w.pick(vec![
+        "The dynamics are linear (x_dot = v, v_dot = u), so the zero-order-hold discretisation is exact for every step.".to_string(),
+        "Because x'' = u is linear, the problem is a finite-horizon quadratic regulator.".to_string(),
+    ]));
+    out
+}
+
+fn analysis_van_der_pol<R: rand::Rng + ?Sized>(
+    w: &mut Writer<R>,
+    ctx: &Context,
+    sys: &VanDerPol,
+) -> Vec<String> {
+    let (x, v) = (ctx.s0[0], ctx.s0[1]);
+    let mu = sys.params.mu;
+    let damping = mu * (1.0 - x * x);
+    let energy = 0.5 * (x * x + v * v);
+    let mut out = Vec::new();
+    out.push(w.pick(vec![
+        format!("The oscillator energy (x^2 + v^2)/2 is {}.", fmt3(energy)),
+        format!("Initial oscillator energy: {}.", fmt3(energy)),
+    ]));
+    out.push(if damping > 0.0 {
+        w.pick(vec![
+            format!("With mu = {} the local damping term mu*(1 - x^2) = {} is positive, so the system pumps energy in and drives toward its limit cycle.", fmt_fixed(mu, 1), fmt3(damping)),
+            format!("Inside |x| < 1 the damping is negative: mu*(1 - x^2) = {} adds energy, and the controller has to remove it.", fmt3(damping)),
+        ])
+    } else {
+        format!(
+            "Here |x| exceeds 1, where the natural damping mu*(1 - x^2) = {} removes energy by itself.",
+            fmt3(damping)
+        )
+    });
+    out.push(w.pick(vec![
+        "Left alone the trajectory would settle on the limit cycle of amplitude about 2, so active damping is required.".to_string(),
+        "The uncontrolled system never reaches the origin: it converges to the limit cycle instead.".to_string(),
+    ]));
+    out.push(if x * v < 0.0 {
+        w.pick(vec![
+            format!(
+                "The velocity {} points back toward the origin, which helps.",
+                fmt3(v)
+            ),
+            "The state is already heading toward the origin along x.".to_string(),
+        ])
+    } else {
+        w.pick(vec![
+            format!(
+                "The velocity {} carries x further from the origin at first.",
+                fmt3(v)
+            ),
+            "The state is moving away from the origin along x and must be turned.".to_string(),
+        ])
+    });
+    out
+}
+
+fn analysis_orbit<R: rand::Rng + ?Sized>(
+    w: &mut Writer<R>,
+    ctx: &Context,
+    sys: &OrbitRaising,
+) -> Vec<String> {
+    let s = ctx.s0;
+    let mu = sys.params.mu;
+    let eps0 = sys.specific_energy(s);
+    let ke = 0.5 * (s[1] * s[1] + s[2] * s[2]);
+    let pe = -mu / s[0];
+    let eps_t = -mu / (2.0 * ctx.target[0]);
+    let g = mu / (s[0] * s[0]);
+    let cent = s[2] * s[2] / s[0];
+    let gamma = s[1].atan2(s[2]);
+    let mut out = Vec::new();
+    out.push(w.pick(vec![
+        format!(
+            "Current orbital energy: epsilon_0 = {} (kinetic {}, potential {}).",
+            f4(eps0),
+            f4(ke),
+            f4(pe)
+        ),
+        format!(
+            "The specific energy is {}: kinetic part {} and potential part {}.",
+            f4(eps0),
+            f4(ke),
+            f4(pe)
+        ),
+    ]));
+    out.push(w.pick(vec![
+        format!("The target circular orbit has energy -mu/(2*r_target) = {}, so {} units of specific energy must be added by thrust work.", f4(eps_t), f4(eps_t - eps0)),
+        format!("Target energy {} requires an energy increase of {}.", f4(eps_t), f4(eps_t - eps0)),
+    ]));
+    out.push(if g > cent {
+        w.pick(vec![
+            format!("Gravity {} exceeds the centrifugal term v^2/r = {}, so without thrust the orbit would sink slightly.", f4(g), f4(cent)),
+            format!("At this radius g = mu/r^2 = {} against v^2/r = {}: the spacecraft is slightly slower than circular.", f4(g), f4(cent)),
+        ])
+    } else {
+        w.pick(vec![
+            format!("The centrifugal term v^2/r = {} exceeds gravity {}, so the orbit is already opening outward.", f4(cent), f4(g)),
+            format!("With v^2/r = {} above g = {}, the spacecraft is faster than circular here.", f4(cent), f4(g)),
+        ])
+    });
+    out.push(if s[1].abs() > 0.05 {
+        format!(
+            "The radial velocity {} gives a flight-path angle of {} rad that the steering must correct.",
+            fmt3(s[1]),
+            fmt3(gamma)
+        )
+    } else {
+        w.pick(vec![
+            format!("The flight-path angle is only {} rad, close to circular.", fmt3(gamma)),
+            format!("The start is nearly circular (flight-path angle {} rad).", fmt3(gamma)),
+        ])
+    });
+    out.push(w.pick(vec![
+        "Tangential thrust adds energy most efficiently; the radial component shapes the orbit so it ends circular.".to_string(),
+        "Thrust along the horizontal raises the energy, while the radial part of the thrust controls eccentricity.".to_string(),
+    ]));
+    out
+}
+
+fn analysis_detumbling<R: rand::Rng + ?Sized>(
+    w: &mut Writer<R>,
+    ctx: &Context,
+    sys: &Detumbling,
+) -> Vec<String> {
+    let s = ctx.s0;
+    let jd = sys.params.inertia_kg_m2;
+    let k = sys.coupling();
+    let norm = (s.iter().map(|x| x * x).sum::<f64>()).sqrt();
+    let h = (0..3).map(|i| (jd[i] * s[i]).powi(2)).sum::<f64>().sqrt();
+    let energy: f64 = (0..3).map(|i| 0.5 * jd[i] * s[i] * s[i]).sum();
+    let dom = (0..3)
+        .max_by(|&a, &b| s[a].abs().total_cmp(&s[b].abs()))
+        .unwrap_or(0);
+    let axis = ["X", "Y", "Z"][dom];
+    let mut out = Vec::new();
+    out.push(w.pick(vec![
+        format!("Initial angular velocity magnitude: {} rad/s.", fmt3(norm)),
+        format!("The body rate norm is {} rad/s.", fmt3(norm)),
+    ]));
+    out.push(w.pick(vec![
+        format!("Dominant tumbling axis: {axis} (omega_{}).", dom + 1),
+        format!(
+            "Most of the rotation is about axis {} ({axis}), at {} rad/s.",
+            dom + 1,
+            fmt3(s[dom])
+        ),
+    ]));
+    out.push(w.pick(vec![
+        format!("Coupling constants: K_1={}, K_2={}, K_3={}.", fmt3(k[0]), fmt3(k[1]), fmt3(k[2])),
+        format!("The gyroscopic coupling constants (J2-J3)/J1, (J3-J1)/J2, (J1-J2)/J3 are {}, {} and {}.", fmt3(k[0]), fmt3(k[1]), fmt3(k[2])),
+    ]));
+    out.push(w.pick(vec![
+        format!(
+            "Angular momentum |J*omega| is {} N*m*s and rotational energy {} J.",
+            fmt3(h),
+            fmt3(energy)
+        ),
+        format!(
+            "The rotational kinetic energy to remove is {} J (angular momentum {} N*m*s).",
+            fmt3(energy),
+            fmt3(h)
+        ),
+    ]));
+    out.push(w.pick(vec![
+        format!("Euler's equations with J = diag([{}, {}, {}]) couple the axes, so torques on one axis change the others.", fmt_fixed(jd[0], 1), fmt_fixed(jd[1], 1), fmt_fixed(jd[2], 1)),
+        "The omega x J*omega term transfers momentum between axes, which the torque plan can exploit.".to_string(),
+    ]));
+    out
+}
+
+fn strategy_section<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> Vec<String> {
+    let method = method_name(ctx.sys);
+    let p = ctx.params;
+    let expert_j = fmt3(ctx.expert.cost);
+    let mut out = Vec::new();
+    match ctx.variant {
+        Variant::Expert => {
+            out.push(w.pick(vec![
+                format!("Strategy: optimal. I use {method} on the cost with Q = I, R = 0.1*I and Qf = 10*I."),
+                format!("Strategy: optimal ({method}), minimising the quadratic state and control cost."),
+            ]));
+            out.push(w.pick(vec![
+                "The trade-off is balanced: the terminal weight dominates, while the control weight keeps torques or accelerations moderate.".to_string(),
+                "This balances accuracy against effort; the large terminal weight makes the final error small.".to_string(),
+            ]));
+        }
+        Variant::BoundaryStart => {
+            out.push(w.pick(vec![
+                format!("Strategy: recovery. The start lies near the state bounds, so I use {method} and keep the early inputs decisive to stay inside the constraints."),
+                format!("Strategy: recovery from a start close to the constraint boundary, solved with {method}."),
+            ]));
+            out.push(w.pick(vec![
+                "The priority is to move away from the boundary first; accuracy at the end comes second but is still high.".to_string(),
+                "Trade-off: a larger early effort buys margin from the state limits.".to_string(),
+            ]));
+        }
+        Variant::EnergyEfficient => {
+            out.push(w.pick(vec![
+                format!("Strategy: alternative (energy-efficient). The control weight R is scaled by {} to R = {}*I, so inputs stay small.", fmt_bound(param(p, "r_scale")), fmt_bound(param(p, "r"))),
+                format!("Strategy: alternative, energy-efficient: I penalise control {} times more (R = {}*I) than the nominal cost.", fmt_bound(param(p, "r_scale")), fmt_bound(param(p, "r"))),
+            ]));
+            out.push(format!(
+                "The trade-off is slower convergence for lower effort; the optimal cost would be {expert_j}."
+            ));
+        }
+        Variant::TimeOptimal => {
+            out.push(w.pick(vec![
+                format!("Strategy: alternative (time-optimal). State weights are scaled by {}: Q = {}*I and Qf = {}*I.", fmt_bound(param(p, "q_scale")), fmt_bound(param(p, "q")), fmt_bound(param(p, "qf"))),
+                format!("Strategy: alternative, time-optimal: the state error is weighted {} times more (Q = {}*I, Qf = {}*I) to converge fast.", fmt_bound(param(p, "q_scale")), fmt_bound(param(p, "q")), fmt_bound(param(p, "qf"))),
+            ]));
+            out.push(format!(
+                "The trade-off is more control effort for faster convergence; on the nominal cost the optimum is {expert_j}."
+            ));
+        }
+        Variant::SaturatedPd => {
+            let gains = if ctx.sys.name() == "detumbling" {
+                format!("u = -{}*J*omega", f2(param(p, "kd")))
+            } else {
+                format!("u = -{}*x - {}*v", f2(param(p, "kp")), f2(param(p, "kd")))
+            };
+            out.push(w.pick(vec![
+                format!("Strategy: suboptimal but practical. A saturated feedback law {gains}, clipped to the bounds, is evaluated at the start of each step."),
+                format!("Strategy: suboptimal, practical: a simple saturated PD law {gains} sampled every step."),
+            ]));
+            out.push(format!(
+                "It is robust and easy to verify but not optimal: the optimal cost is {expert_j}."
+            ));
+        }
+        Variant::BangOffBang => {
+            let desc = if ctx.sys.name() == "detumbling" {
+                format!(
+                    "{} of the maximum torque against each fast axis, half of it below, none inside a dead band of {} rad/s",
+                    f2(param(p, "torque_fraction")),
+                    f2(param(p, "dead_band"))
+                )
+            } else {
+                format!(
+                    "a fixed acceleration of {} against the sign of x + {}*v, and none inside a dead band of {}",
+                    f2(param(p, "level")),
+                    f2(param(p, "tau")),
+                    f2(param(p, "dead_band"))
+                )
+            };
+            out.push(w.pick(vec![
+                format!("Strategy: suboptimal but practical bang-off-bang control: {desc}."),
+                format!("Strategy: suboptimal, a bang-off-bang rule ({desc})."),
+            ]));
+            out.push(format!("Simple switching is easy to implement but costs more than the optimum of {expert_j}."));
+        }
+        Variant::RadialDamping => {
+            let k = f2(param(p, "k_radial"));
+            out.push(w.pick(vec![
+                format!("Strategy: suboptimal but practical: thrust nearly tangential, tilted against the radial velocity by phi = atan(-{k}*u) at each step."),
+                format!("Strategy: suboptimal, a simple feedback law phi = atan(-{k}*u) that keeps thrust horizontal while damping the radial velocity."),
+            ]));
+            out.push("It adds energy steadily and is easy to fly, but it does not shape the orbit optimally, so the final orbit stays somewhat eccentric.".to_string());
+        }
+        Variant::PitchProgram => {
+            let (a, b, c) = (
+                f2(param(p, "pitch_start_rad")),
+                f2(param(p, "pitch_end_rad")),
+                f2(param(p, "pitch_down_rad")),
+            );
+            out.push(w.pick(vec![
+                format!("Strategy: suboptimal but practical: a two-phase pitch programme, sweeping the thrust angle from {a} to {b} rad above the horizontal over the first half, then holding it {c} rad below to circularise."),
+                format!("Strategy: suboptimal, a fixed schedule: pitch outward from {a} rad to {b} rad, then hold {c} rad inward for the second half."),
+            ]));
+            out.push("An open-loop schedule is simple to fly but cannot adapt, so the final orbit misses the target somewhat.".to_string());
+        }
+    }
+    out
+}
+
+fn prediction<R: rand::Rng + ?Sized>(
+    w: &mut Writer<R>,
+    ctx: &Context,
+) -> (Vec<String>, Vec<String>) {
+    let sys = ctx.sys;
+    let traj = ctx.trajectory;
+    let n = traj.steps();
+    let mid = n / 2;
+    let (peak, peak_step) = peak_control(ctx);
+    let first = traj.control(0);
+    let first = if first.len() == 1 {
+        fmt3(first[0])
+    } else {
+        format!(
+            "[{}]",
+            first
+                .iter()
+                .map(|x| fmt3(*x))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    };
+    let mid_state = state_list(sys, traj.state(mid));
+    let final_state = state_list(sys, traj.final_state());
+    let t_mid = f2(mid as f64 * sys.step_s());
+    let m = ctx.metrics;
+    let mut core = Vec::new();
+    let mut optional = Vec::new();
+    core.push(w.pick(vec![
+        format!(
+            "The first input is {first} and the largest magnitude, {}, comes at step {peak_step}.",
+            fmt3(peak)
+        ),
+        format!(
+            "Control starts at {first}; the peak magnitude is {} at step {peak_step}.",
+            fmt3(peak)
+        ),
+        format!(
+            "Peak control magnitude {} (step {peak_step}), first command {first}.",
+            fmt3(peak)
+        ),
+    ]));
+    core.push(w.pick(vec![
+        format!("By t = {t_mid} s the state is [{mid_state}], and at the end [{final_state}]."),
+        format!("Halfway (step {mid}) the simulation gives [{mid_state}]; the final state is [{final_state}]."),
+        format!("Predicted trajectory: [{mid_state}] after {mid} steps, [{final_state}] at t = {} s.", f2(sys.horizon_s())),
+    ]));
+    core.push(w.pick(vec![
+        format!(
+            "Final error {} with cost J = {}.",
+            fmt3(m.final_error),
+            fmt3(m.cost)
+        ),
+        format!(
+            "This ends {} from the target at a cost of {}.",
+            fmt3(m.final_error),
+            fmt3(m.cost)
+        ),
+        format!(
+            "Expected final state error: {}; quadratic cost J = {}.",
+            fmt3(m.final_error),
+            fmt3(m.cost)
+        ),
+    ]));
+    optional.push(w.pick(vec![
+        format!(
+            "For comparison, zero control would cost {} and end {} away.",
+            fmt3(ctx.zero.cost),
+            fmt3(ctx.zero.final_error)
+        ),
+        format!(
+            "Doing nothing would leave an error of {} (cost {}).",
+            fmt3(ctx.zero.final_error),
+            fmt3(ctx.zero.cost)
+        ),
+    ]));
+    optional.push(w.pick(vec![
+        format!("Total control effort is {}.", fmt3(m.effort)),
+        format!("The effort sum of squared inputs is {}.", fmt3(m.effort)),
+    ]));
+    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+        let r_n = traj.final_state()[0];
+        optional.insert(
+            0,
+            w.pick(vec![
+                format!(
+                    "The radius grows by {} to {}, while the mass drops to {}.",
+                    fmt3(r_n - ctx.s0[0]),
+                    fmt3(r_n),
+                    fmt3(o.mass(sys.horizon_s()))
+                ),
+                format!(
+                    "The orbit is raised from {} to {} (a gain of {}).",
+                    fmt3(ctx.s0[0]),
+                    fmt3(r_n),
+                    fmt3(r_n - ctx.s0[0])
+                ),
+            ]),
+        );
+    }
+    if m.violations.is_empty() {
+        optional.push(w.pick(vec![
+            "All states and inputs stay within their bounds.".to_string(),
+            "No constraint is violated along the way.".to_string(),
+        ]));
+    }
+    (core, optional)
+}
+
+/// Writes the reasoning for one demonstration.
+pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
+    let mut w = Writer { rng };
+    let sectioned = w.coin(0.5);
+    let header = |w: &mut Writer<R>, options: &[&str]| -> Option<String> {
+        if sectioned {
+            Some(w.pick(options.iter().map(|s| s.to_string()).collect()))
+        } else {
+            None
+        }
+    };
+
+    let mut intro = Section::new(None, false);
+    intro.core.push(opening(&mut w, ctx));
+
+    let mut facts = match ctx.sys.as_any() {
+        a if a.is::<VanDerPol>() => {
+            analysis_van_der_pol(&mut w, ctx, a.downcast_ref().expect("checked"))
+        }
+        a if a.is::<OrbitRaising>() => {
+            analysis_orbit(&mut w, ctx, a.downcast_ref().expect("checked"))
+        }
+        a if a.is::<Detumbling>() => {
+            analysis_detumbling(&mut w, ctx, a.downcast_ref().expect("checked"))
+        }
+        _ => analysis_double_integrator(&mut w, ctx),
+    };
+    // The first point stays first (it names the key quantity); the rest come in any order.
+    if facts.len() > 2 {
+        facts[1..].shuffle(w.rng);
+    }
+    let h = header(
+        &mut w,
+        &["Analysis:", "State analysis:", "Key observations:"],
+    );
+    let bullets = sectioned && w.coin(0.7);
+    let mut analysis = Section::new(h, bullets);
+    let keep_core = facts.len().min(3);
+    analysis.optional = facts.split_off(keep_core);
+    analysis.core = facts;
+
+    let h = header(&mut w, &["Approach:", "Plan:", "Control design:"]);
+    let mut strategy = Section::new(h, false);
+    let mut s = strategy_section(&mut w, ctx);
+    strategy.optional = s.split_off(1);
+    strategy.core = s;
+
+    let h = header(
+        &mut w,
+        &["Predicted behaviour:", "Expected result:", "Prediction:"],
+    );
+    let mut predicted = Section::new(h, sectioned && w.coin(0.5));
+    let (core, optional) = prediction(&mut w, ctx);
+    predicted.core = core;
+    predicted.optional = optional;
+
+    let mut sections = vec![intro, analysis, strategy, predicted];
+    let closing = w.pick(vec![
+        "This plan respects the actuator limits while steering the state where it has to go.".to_string(),
+        "The sequence below implements this plan step by step.".to_string(),
+        "The controls below follow from this analysis and were checked in simulation.".to_string(),
+        "Each value is held for one step, and the whole sequence was verified by simulation against the bounds.".to_string(),
+    ]);
+    let mut outro = Section::new(None, false);
+    outro.optional.push(closing);
+    sections.push(outro);
+    let text = fit(&sections);
+    if word_count(&text) >= MIN_WORDS {
+        return text;
+    }
+    // Short texts (terse phrasings) gain general remarks until they reach the minimum.
+    let remarks = [
+        format!(
+            "The horizon of {} s is divided into {} steps of {} s, and each input is held constant over its step.",
+            f2(ctx.sys.horizon_s()),
+            ctx.sys.steps(),
+            f2(ctx.sys.step_s())
+        ),
+        "Zero-order hold means the commanded value stays fixed until the next decision point, so early choices shape the whole trajectory.".to_string(),
+        "Every value is kept within the actuator bounds, and the resulting states were checked against the state limits.".to_string(),
+        "The quadratic cost sums the squared state error at each step, the squared inputs weighted by R, and a heavily weighted terminal error.".to_string(),
+        "Smooth inputs make the plan robust to small modelling errors, since no single step carries the whole correction.".to_string(),
+    ];
+    let mut text = text;
+    for r in remarks {
+        if word_count(&text) >= MIN_WORDS {
+            break;
+        }
+        text.push(' ');
+        text.push_str(&r);
+    }
+    text
+}

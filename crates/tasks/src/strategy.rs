@@ -1,0 +1,421 @@
+//! The strategy mix of DESIGN.md §4 and the controllers that write each kind of demonstration:
+//! the expert (optimal), the expert on a re-weighted cost (alternative), a simple practical law
+//! (suboptimal), and the expert from a start near the state bounds (recovery).
+
+use llmctrl_control::cost::CostWeights;
+use llmctrl_control::experts::{self, Method, Solution};
+use llmctrl_control::integrators::{self, Workspace};
+use llmctrl_control::rollout::Simulator;
+use llmctrl_control::system::System;
+use llmctrl_control::systems::OrbitRaising;
+use rand::seq::SliceRandom;
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+
+use crate::error::TaskError;
+
+/// The four kinds of demonstration and their shares of a dataset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    Optimal,
+    Alternative,
+    Suboptimal,
+    Recovery,
+}
+
+impl Strategy {
+    pub const ALL: [Strategy; 4] = [
+        Strategy::Optimal,
+        Strategy::Alternative,
+        Strategy::Suboptimal,
+        Strategy::Recovery,
+    ];
+
+    /// DESIGN.md §4: optimal 40 %, alternative 30 %, suboptimal-but-practical 20 %, recovery 10 %.
+    pub fn share(self) -> f64 {
+        match self {
+            Strategy::Optimal => 0.4,
+            Strategy::Alternative => 0.3,
+            Strategy::Suboptimal => 0.2,
+            Strategy::Recovery => 0.1,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Optimal => "optimal",
+            Strategy::Alternative => "alternative",
+            Strategy::Suboptimal => "suboptimal",
+            Strategy::Recovery => "recovery",
+        }
+    }
+}
+
+/// The concrete controller behind a demonstration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// The system's expert on the paper's cost.
+    Expert,
+    /// The expert with R scaled up: less control effort, slower convergence.
+    EnergyEfficient,
+    /// The expert with Q and Qf scaled up: faster convergence, more effort.
+    TimeOptimal,
+    /// A sampled PD (rate-damping for detumbling) law, saturated at the bounds.
+    SaturatedPd,
+    /// Full, reduced or no actuation chosen by thresholds on a switching function.
+    BangOffBang,
+    /// Orbit raising: tangential thrust tilted against the radial velocity.
+    RadialDamping,
+    /// Orbit raising: an outward pitch sweep, then a fixed inward pitch to circularise.
+    PitchProgram,
+    /// The expert from a start near the state bounds.
+    BoundaryStart,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Expert => "expert",
+            Variant::EnergyEfficient => "energy_efficient",
+            Variant::TimeOptimal => "time_optimal",
+            Variant::SaturatedPd => "saturated_pd",
+            Variant::BangOffBang => "bang_off_bang",
+            Variant::RadialDamping => "radial_damping",
+            Variant::PitchProgram => "pitch_program",
+            Variant::BoundaryStart => "boundary_start",
+        }
+    }
+}
+
+/// R is multiplied by this for energy-efficient demonstrations.
+pub const ENERGY_R_SCALE: f64 = 10.0;
+/// Q and Qf are multiplied by this for time-optimal demonstrations.
+pub const TIME_Q_SCALE: f64 = 5.0;
+
+/// `samples` strategies in the exact proportions of [`Strategy::share`], shuffled.
+pub fn plan<R: rand::Rng + ?Sized>(samples: usize, rng: &mut R) -> Vec<Strategy> {
+    let mut plan = Vec::with_capacity(samples);
+    let mut assigned = 0usize;
+    for (i, s) in Strategy::ALL.iter().enumerate() {
+        let count = if i + 1 == Strategy::ALL.len() {
+            samples - assigned
+        } else {
+            ((s.share() * samples as f64).round() as usize).min(samples - assigned)
+        };
+        plan.extend(std::iter::repeat_n(*s, count));
+        assigned += count;
+    }
+    plan.shuffle(rng);
+    plan
+}
+
+/// A start drawn from the system's initial-state distribution (DESIGN.md §3).
+pub fn sample_initial_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
+    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+        let r = rng.random_range(0.95..1.05);
+        let u = rng.random_range(-0.03..0.03);
+        let v = o.circular(r)[2] * (1.0 + rng.random_range(-0.03..0.03));
+        return vec![r, u, v];
+    }
+    sys.states()
+        .iter()
+        .map(|c| rng.random_range(c.bounds.lo..c.bounds.hi))
+        .collect()
+}
+
+/// A start near the state bounds for recovery demonstrations: one channel at 85–97 % of its
+/// bound (orbit raising: a strongly eccentric start near radius 1).
+pub fn sample_boundary_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
+    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+        let r = rng.random_range(0.9..1.1);
+        let sign = |rng: &mut R| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        let u = sign(rng) * rng.random_range(0.05..0.1);
+        let dv = sign(rng) * rng.random_range(0.03..0.06);
+        return vec![r, u, o.circular(r)[2] * (1.0 + dv)];
+    }
+    let mut s = sample_initial_state(sys, rng);
+    let i = rng.random_range(0..s.len());
+    let b = sys.states()[i].bounds;
+    let frac = rng.random_range(0.85..0.97);
+    let mid = 0.5 * (b.lo + b.hi);
+    let half = 0.5 * (b.hi - b.lo);
+    s[i] = if rng.random_bool(0.5) {
+        mid + frac * half
+    } else {
+        mid - frac * half
+    };
+    s
+}
+
+/// One demonstration's controls and how they were made.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub strategy: Strategy,
+    pub variant: Variant,
+    /// Row-major N × m, before rounding to the written precision.
+    pub controls: Vec<f64>,
+    /// The controller's own numbers (gains, weight scales), named, for the record and reasoning.
+    pub params: Vec<(String, f64)>,
+}
+
+/// The expert solution on the paper's cost; for orbit raising its target is the circular
+/// orbit it reaches.
+pub fn expert(sys: &dyn System, s0: &[f64]) -> Result<Solution, TaskError> {
+    experts::solve(sys, s0, None, &CostWeights::for_system(sys)).map_err(|e| TaskError::Expert {
+        state: s0.to_vec(),
+        why: e.to_string(),
+    })
+}
+
+/// The expert re-solved on scaled weights, started from the optimal solution.
+fn reweighted(
+    sys: &dyn System,
+    s0: &[f64],
+    optimal: &Solution,
+    weights: &CostWeights,
+) -> Result<Vec<f64>, TaskError> {
+    let sol = if sys.as_any().is::<OrbitRaising>() {
+        // The orbit expert maximises the radius and reads no weights: the variant tracks the
+        // expert's circular target on the re-weighted quadratic cost instead.
+        experts::polish(
+            sys,
+            s0,
+            &optimal.target,
+            weights,
+            &optimal.controls,
+            Method::Sqp,
+            None,
+        )
+    } else {
+        experts::solve(sys, s0, None, weights)
+    };
+    sol.map(|s| s.controls).map_err(|e| TaskError::Expert {
+        state: s0.to_vec(),
+        why: e.to_string(),
+    })
+}
+
+/// Runs a state-feedback law `policy(step, state)` under zero-order hold on the true dynamics.
+pub fn closed_loop<P>(sys: &dyn System, s0: &[f64], mut policy: P) -> Result<Vec<f64>, TaskError>
+where
+    P: FnMut(usize, &[f64]) -> Vec<f64>,
+{
+    let sim = Simulator::default();
+    let mut ws = Workspace::new(sys.state_dim());
+    let mut s = s0.to_vec();
+    let dt = sys.step_s();
+    let mut controls = Vec::with_capacity(sys.steps() * sys.control_dim());
+    for k in 0..sys.steps() {
+        let a: Vec<f64> = policy(k, &s)
+            .into_iter()
+            .zip(sys.controls())
+            .map(|(a, c)| c.admit(a))
+            .collect();
+        integrators::integrate(
+            sim.method,
+            |t, y, dy| sys.dynamics(t, y, &a, dy),
+            k as f64 * dt,
+            (k + 1) as f64 * dt,
+            &mut s,
+            &mut ws,
+            &sim.tol,
+            |_, _, _| {},
+        )
+        .map_err(|e| TaskError::Simulation(format!("closed loop, step {k}: {e}")))?;
+        controls.extend(a);
+    }
+    Ok(controls)
+}
+
+fn sign(x: f64) -> f64 {
+    if x >= 0.0 {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// A controller's kind, its controls and its named numbers.
+type Controller = (Variant, Vec<f64>, Vec<(String, f64)>);
+
+/// The suboptimal-but-practical controller of the system, with gains drawn from `rng`.
+fn practical<R: rand::Rng + ?Sized>(
+    sys: &dyn System,
+    s0: &[f64],
+    rng: &mut R,
+) -> Result<Controller, TaskError> {
+    let bang = rng.random_bool(0.5);
+    let round2 = |x: f64| (x * 100.0).round() / 100.0;
+    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+        if bang {
+            // Raise, then circularise: pitch outward from θ0 to θ1 over the first half, then
+            // hold the thrust θ2 below the horizontal to null the radial velocity.
+            let theta0 = round2(rng.random_range(0.4..0.5));
+            let theta1 = round2(rng.random_range(1.2..1.4));
+            let theta2 = round2(rng.random_range(1.1..1.3));
+            let n = sys.steps();
+            let half = (n / 2).max(1);
+            let controls = (0..n)
+                .map(|k| {
+                    let phi = if k < half {
+                        let frac = if half > 1 {
+                            k as f64 / (half - 1) as f64
+                        } else {
+                            0.0
+                        };
+                        theta0 + (theta1 - theta0) * frac
+                    } else {
+                        -theta2
+                    };
+                    o.controls()[0].bounds.wrap(phi)
+                })
+                .collect();
+            return Ok((
+                Variant::PitchProgram,
+                controls,
+                vec![
+                    ("pitch_start_rad".into(), theta0),
+                    ("pitch_end_rad".into(), theta1),
+                    ("pitch_down_rad".into(), theta2),
+                ],
+            ));
+        }
+        // Tangential thrust tilted against the radial velocity: φ = atan(−k·u).
+        let k = round2(rng.random_range(5.0..7.0));
+        let controls = closed_loop(sys, s0, |_, s| vec![(-k * s[1]).atan()])?;
+        return Ok((
+            Variant::RadialDamping,
+            controls,
+            vec![("k_radial".into(), k)],
+        ));
+    }
+    let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
+    if sys.name() == "detumbling" {
+        let inertia: Vec<f64> = sys.parameters().iter().map(|p| p.1).collect();
+        let dt = sys.step_s();
+        if bang {
+            // Full torque while an axis spins fast, half below `fast`, none inside the dead band.
+            let level = round2(rng.random_range(0.4..0.8));
+            let band = round2(rng.random_range(0.02..0.06));
+            let controls = closed_loop(sys, s0, |_, w| {
+                (0..3)
+                    .map(|i| {
+                        let torque = level * u_max[i];
+                        let fast = torque * dt / inertia[i];
+                        let mag = if w[i].abs() > fast {
+                            torque
+                        } else if w[i].abs() > band {
+                            0.5 * torque
+                        } else {
+                            0.0
+                        };
+                        -sign(w[i]) * mag
+                    })
+                    .collect()
+            })?;
+            return Ok((
+                Variant::BangOffBang,
+                controls,
+                vec![
+                    ("torque_fraction".into(), level),
+                    ("dead_band".into(), band),
+                ],
+            ));
+        }
+        let k = round2(rng.random_range(0.6..1.2));
+        let controls = closed_loop(sys, s0, |_, w| {
+            (0..3).map(|i| -k * inertia[i] * w[i]).collect()
+        })?;
+        return Ok((Variant::SaturatedPd, controls, vec![("kd".into(), k)]));
+    }
+    // Double integrator and Van der Pol: x'' = u (+ the oscillator's own terms).
+    if bang {
+        let level = round2(rng.random_range(0.3..0.6));
+        let tau = round2(rng.random_range(1.2..2.0));
+        let band = round2(rng.random_range(0.05..0.15));
+        let controls = closed_loop(sys, s0, |_, s| {
+            let switching = s[0] + tau * s[1];
+            let mag = if switching.abs() > band {
+                level * u_max[0]
+            } else {
+                0.0
+            };
+            vec![-sign(switching) * mag]
+        })?;
+        return Ok((
+            Variant::BangOffBang,
+            controls,
+            vec![
+                ("level".into(), level * u_max[0]),
+                ("tau".into(), tau),
+                ("dead_band".into(), band),
+            ],
+        ));
+    }
+    let kp = round2(rng.random_range(0.6..1.2));
+    let kd = round2(rng.random_range(1.0..1.8));
+    let controls = closed_loop(sys, s0, |_, s| vec![-kp * s[0] - kd * s[1]])?;
+    Ok((
+        Variant::SaturatedPd,
+        controls,
+        vec![("kp".into(), kp), ("kd".into(), kd)],
+    ))
+}
+
+/// The controls of a demonstration of `strategy` from `s0`, given the optimal expert solution
+/// from the same start (recovery starts are drawn by the caller).
+pub fn demonstrate<R: rand::Rng + ?Sized>(
+    sys: &dyn System,
+    s0: &[f64],
+    strategy: Strategy,
+    optimal: &Solution,
+    rng: &mut R,
+) -> Result<Plan, TaskError> {
+    let (variant, controls, params) = match strategy {
+        Strategy::Optimal => (Variant::Expert, optimal.controls.clone(), Vec::new()),
+        Strategy::Recovery => (Variant::BoundaryStart, optimal.controls.clone(), Vec::new()),
+        Strategy::Alternative => {
+            // The variant drawn first; if its solver fails from this start, the other one.
+            let energy_first = rng.random_bool(0.5);
+            let mut last_err = None;
+            let mut found = None;
+            for energy in [energy_first, !energy_first] {
+                let base = CostWeights::for_system(sys);
+                let (variant, w, params) = if energy {
+                    let w = base.with_control_scale(ENERGY_R_SCALE);
+                    let p = vec![("r_scale".into(), ENERGY_R_SCALE), ("r".into(), w.r[0])];
+                    (Variant::EnergyEfficient, w, p)
+                } else {
+                    let w = base.with_state_scale(TIME_Q_SCALE);
+                    let p = vec![
+                        ("q_scale".into(), TIME_Q_SCALE),
+                        ("q".into(), w.q[0]),
+                        ("qf".into(), w.qf[0]),
+                    ];
+                    (Variant::TimeOptimal, w, p)
+                };
+                match reweighted(sys, s0, optimal, &w) {
+                    Ok(c) => {
+                        found = Some((variant, c, params));
+                        break;
+                    }
+                    Err(e) => last_err = Some(e),
+                }
+            }
+            match (found, last_err) {
+                (Some(f), _) => f,
+                (None, Some(e)) => return Err(e),
+                (None, None) => unreachable!("the loop runs at least once"),
+            }
+        }
+        Strategy::Suboptimal => practical(sys, s0, rng)?,
+    };
+    Ok(Plan {
+        strategy,
+        variant,
+        controls,
+        params,
+    })
+}

@@ -1,0 +1,133 @@
+//! `Task`: one system seen as a text problem — the calls the training and evaluation stages
+//! make (prompt, decode, reference, reward, datasets).
+
+use llmctrl_control::system::System;
+use llmctrl_control::systems::{by_name, SystemSpec};
+
+use crate::answer::format_response;
+use crate::dataset::{self, Dataset, GenerateOptions};
+use crate::decoder::{self, Decoded};
+use crate::error::TaskError;
+use crate::prompt::{self, Prompt};
+use crate::reward::{self, Reference, RewardBreakdown, RewardConfig};
+
+/// One control problem as text.
+pub struct Task {
+    sys: Box<dyn System>,
+    reward: RewardConfig,
+}
+
+impl Task {
+    /// The task of the built-in system `name` with default parameters.
+    pub fn new(name: &str) -> Result<Self, TaskError> {
+        by_name(name)
+            .map(Self::from_system)
+            .ok_or_else(|| TaskError::UnknownSystem(name.to_string()))
+    }
+
+    /// The task of a system described in a config file.
+    pub fn from_spec(spec: &SystemSpec) -> Self {
+        Self::from_system(spec.build())
+    }
+
+    pub fn from_system(sys: Box<dyn System>) -> Self {
+        let reward = RewardConfig::for_system(sys.as_ref());
+        Self { sys, reward }
+    }
+
+    /// This task with other reward settings.
+    pub fn with_reward_config(mut self, cfg: RewardConfig) -> Self {
+        self.reward = cfg;
+        self
+    }
+
+    pub fn system(&self) -> &dyn System {
+        self.sys.as_ref()
+    }
+
+    pub fn name(&self) -> &'static str {
+        self.sys.name()
+    }
+
+    pub fn reward_config(&self) -> &RewardConfig {
+        &self.reward
+    }
+
+    /// Checks that `s0` is a finite state of the right size.
+    pub fn check_state(&self, s0: &[f64]) -> Result<(), TaskError> {
+        if s0.len() != self.sys.state_dim() {
+            return Err(TaskError::StateDimension {
+                system: self.sys.name(),
+                expected: self.sys.state_dim(),
+                got: s0.len(),
+            });
+        }
+        match s0.iter().position(|x| !x.is_finite()) {
+            Some(index) => Err(TaskError::NonFiniteState { index }),
+            None => Ok(()),
+        }
+    }
+
+    /// The expert's J, zero control's J and the target from `s0` (one expert solve, 1–50 ms).
+    /// Compute it once per state and score every completion of the group against it.
+    pub fn reference(&self, s0: &[f64]) -> Result<Reference, TaskError> {
+        self.check_state(s0)?;
+        Reference::compute(self.system(), s0)
+    }
+
+    /// The prompt for `s0`; the target comes from the reference (orbit raising's depends on
+    /// the start).
+    pub fn prompt(&self, s0: &[f64], reference: &Reference) -> Result<Prompt, TaskError> {
+        self.prompt_with_target(s0, &reference.target)
+    }
+
+    /// The prompt for `s0` with a known target.
+    pub fn prompt_with_target(&self, s0: &[f64], target: &[f64]) -> Result<Prompt, TaskError> {
+        self.check_state(s0)?;
+        prompt::encode(self.system(), s0, target)
+    }
+
+    /// Decodes a model's answer (never fails; see [`Decoded::defects`]).
+    pub fn decode(&self, text: &str) -> Decoded {
+        decoder::decode(self.system(), text)
+    }
+
+    /// Scores an answer at GRPO progress `progress` ∈ [0, 1].
+    pub fn reward(
+        &self,
+        s0: &[f64],
+        reference: &Reference,
+        text: &str,
+        progress: f64,
+    ) -> RewardBreakdown {
+        reward::reward(self.system(), s0, reference, text, progress, &self.reward)
+    }
+
+    /// Scores an answer already decoded.
+    pub fn reward_decoded(
+        &self,
+        s0: &[f64],
+        reference: &Reference,
+        decoded: &Decoded,
+        progress: f64,
+    ) -> RewardBreakdown {
+        reward::reward_decoded(
+            self.system(),
+            s0,
+            reference,
+            decoded,
+            progress,
+            &self.reward,
+        )
+    }
+
+    /// An answer in the protocol: reasoning and controls (row-major N × m) in their tags.
+    pub fn format_answer(&self, reasoning: &str, controls: &[f64]) -> String {
+        format_response(self.system(), reasoning, controls)
+    }
+
+    /// Generates the demonstration dataset (all cores).
+    pub fn generate(&self, opts: &GenerateOptions) -> Result<Dataset, TaskError> {
+        dataset::generate(self, opts)
+    }
+}

@@ -1,0 +1,346 @@
+//! One typed config per stage (TOML, unknown keys rejected), with the paper's defaults
+//! (DESIGN.md §8; Tables I–II of the paper) and the `smoke`, `quick` and `paper` presets.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::grpo_loss::Aggregation;
+
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("reading config {path}: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("unknown preset '{0}' (expected smoke, quick or paper)")]
+    Preset(String),
+    #[error("config: {0}")]
+    Invalid(String),
+}
+
+/// How much compute a run gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Seconds: for CI and end-to-end tests.
+    Smoke,
+    /// Minutes per system on 2 CPU cores with the `tiny` model (the CPU default).
+    Quick,
+    /// The paper's step counts.
+    Paper,
+}
+
+impl Preset {
+    pub fn parse(s: &str) -> Result<Self, ConfigError> {
+        match s {
+            "smoke" => Ok(Preset::Smoke),
+            "quick" => Ok(Preset::Quick),
+            "paper" => Ok(Preset::Paper),
+            other => Err(ConfigError::Preset(other.to_string())),
+        }
+    }
+}
+
+/// LoRA settings (DESIGN.md §7): rank 8, alpha 16, dropout 0.05 on q_proj and v_proj.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoraSettings {
+    pub rank: usize,
+    pub alpha: f64,
+    pub dropout: f64,
+    pub target_modules: Vec<String>,
+}
+
+impl Default for LoraSettings {
+    fn default() -> Self {
+        Self {
+            rank: 8,
+            alpha: 16.0,
+            dropout: 0.05,
+            target_modules: vec!["q_proj".into(), "v_proj".into()],
+        }
+    }
+}
+
+/// Supervised fine-tuning (paper Table I).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SftConfig {
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Peak learning rate (AdamW).
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Linear warm-up steps before the cosine decay.
+    pub warmup_steps: usize,
+    /// Sequences per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches per optimizer step.
+    pub grad_accumulation: usize,
+    /// Longest prompt + completion in tokens; longer records are reported and skipped.
+    pub max_seq_len: usize,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Evaluate every this many steps (0 = only at the end).
+    pub eval_every: usize,
+    /// Eval-split records scored for loss at each evaluation.
+    pub eval_loss_samples: usize,
+    /// Eval-split records answered greedily for format compliance and control metrics.
+    pub eval_generate_samples: usize,
+    /// Max new tokens of the greedy answers.
+    pub eval_max_new_tokens: usize,
+    /// Save a checkpoint every this many steps.
+    pub checkpoint_every: usize,
+    /// Format compliance the run must reach to pass the paper's gate.
+    pub format_gate: f64,
+    /// LoRA on the base model; `None` trains every parameter (the built-in model).
+    pub lora: Option<LoraSettings>,
+    pub seed: u64,
+}
+
+impl Default for SftConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            lr: 2e-4,
+            weight_decay: 0.01,
+            warmup_steps: 50,
+            batch_size: 4,
+            grad_accumulation: 1,
+            max_seq_len: 1024,
+            grad_clip: 1.0,
+            eval_every: 100,
+            eval_loss_samples: 50,
+            eval_generate_samples: 20,
+            eval_max_new_tokens: 768,
+            checkpoint_every: 100,
+            format_gate: 0.95,
+            lora: Some(LoraSettings::default()),
+            seed: 0,
+        }
+    }
+}
+
+/// Group relative policy optimisation (paper Table II).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GrpoConfig {
+    pub steps: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: usize,
+    /// States per step (each gets its own group).
+    pub states_per_step: usize,
+    /// Completions per state, G.
+    pub group_size: usize,
+    pub temperature: f64,
+    pub min_p: f64,
+    pub top_p: f64,
+    pub top_k: usize,
+    pub max_new_tokens: usize,
+    /// Clip range ε.
+    pub epsilon: f64,
+    /// KL coefficient β (k3 estimator against the frozen SFT policy).
+    pub beta: f64,
+    /// Divide advantages by the group's reward std.
+    pub scale_rewards_by_std: bool,
+    pub aggregation: Aggregation,
+    /// Optimisation passes over each generation batch, μ.
+    pub inner_iterations: usize,
+    /// Leave completions cut at `max_new_tokens` out of the loss.
+    pub mask_truncated: bool,
+    pub grad_clip: f64,
+    pub checkpoint_every: usize,
+    /// Eval-split states whose mean reward is measured before and after.
+    pub eval_states: usize,
+    /// Refuse an SFT model below the format gate unless forced.
+    pub format_gate: f64,
+    pub seed: u64,
+}
+
+impl Default for GrpoConfig {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            lr: 1e-6,
+            weight_decay: 0.0,
+            warmup_steps: 100,
+            states_per_step: 1,
+            group_size: 8,
+            temperature: 1.0,
+            min_p: 0.1,
+            top_p: 1.0,
+            top_k: 0,
+            max_new_tokens: 768,
+            epsilon: 0.2,
+            beta: 0.05,
+            scale_rewards_by_std: false,
+            aggregation: Aggregation::Grpo,
+            inner_iterations: 1,
+            mask_truncated: true,
+            grad_clip: 1.0,
+            checkpoint_every: 50,
+            eval_states: 16,
+            format_gate: 0.95,
+            seed: 0,
+        }
+    }
+}
+
+/// The paper's GRPO step count per system (DESIGN.md §3).
+pub fn paper_grpo_steps(system: &str) -> usize {
+    match system {
+        "van_der_pol" => 500,
+        "detumbling" => 3000,
+        _ => 1000,
+    }
+}
+
+impl SftConfig {
+    /// The preset for `system`; the `tiny` model trains all parameters (no LoRA).
+    pub fn preset(preset: Preset, full_parameters: bool) -> Self {
+        let base = Self {
+            lora: if full_parameters { None } else { Some(LoraSettings::default()) },
+            ..Self::default()
+        };
+        match preset {
+            Preset::Paper => base,
+            // A model trained from scratch needs a far larger rate than LoRA on a pretrained one.
+            Preset::Quick => Self {
+                steps: 600,
+                lr: if full_parameters { 2e-3 } else { base.lr },
+                warmup_steps: 30,
+                eval_every: 200,
+                eval_loss_samples: 20,
+                eval_generate_samples: 10,
+                checkpoint_every: 100,
+                ..base
+            },
+            Preset::Smoke => Self {
+                steps: 6,
+                lr: if full_parameters { 2e-3 } else { base.lr },
+                warmup_steps: 2,
+                batch_size: 2,
+                eval_every: 0,
+                eval_loss_samples: 4,
+                eval_generate_samples: 2,
+                eval_max_new_tokens: 64,
+                checkpoint_every: 3,
+                ..base
+            },
+        }
+    }
+}
+
+impl GrpoConfig {
+    pub fn preset(preset: Preset, system: &str, full_parameters: bool) -> Self {
+        let base = Self::default();
+        match preset {
+            Preset::Paper => Self {
+                steps: paper_grpo_steps(system),
+                ..base
+            },
+            // The tiny model learns at a higher rate than a 4B LoRA; fewer warm-up steps.
+            Preset::Quick => Self {
+                steps: 60,
+                lr: if full_parameters { 2e-5 } else { 5e-6 },
+                warmup_steps: 5,
+                checkpoint_every: 20,
+                ..base
+            },
+            Preset::Smoke => Self {
+                steps: 4,
+                lr: if full_parameters { 2e-5 } else { 5e-6 },
+                warmup_steps: 1,
+                group_size: 4,
+                max_new_tokens: 48,
+                checkpoint_every: 2,
+                eval_states: 2,
+                ..base
+            },
+        }
+    }
+}
+
+/// Reads a TOML config of type `T`, rejecting unknown keys with the file and key named.
+pub fn load_toml<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Checks the values a typo could make meaningless.
+pub fn validate_sft(c: &SftConfig) -> Result<(), ConfigError> {
+    let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+    if c.batch_size == 0 || c.grad_accumulation == 0 {
+        return bad("batch_size and grad_accumulation must be at least 1");
+    }
+    if !(c.lr > 0.0 && c.lr.is_finite()) {
+        return bad("lr must be a positive number");
+    }
+    if c.max_seq_len < 16 {
+        return bad("max_seq_len must be at least 16");
+    }
+    Ok(())
+}
+
+pub fn validate_grpo(c: &GrpoConfig) -> Result<(), ConfigError> {
+    let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+    if c.group_size < 2 {
+        return bad("group_size must be at least 2: a group of one has no relative advantage");
+    }
+    if c.states_per_step == 0 || c.inner_iterations == 0 {
+        return bad("states_per_step and inner_iterations must be at least 1");
+    }
+    if !(c.epsilon > 0.0 && c.epsilon < 1.0) {
+        return bad("epsilon must lie in (0, 1)");
+    }
+    if c.beta < 0.0 || !(c.temperature > 0.0) {
+        return bad("beta must be ≥ 0 and temperature > 0");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_tables() {
+        let s = SftConfig::default();
+        assert_eq!((s.lr, s.warmup_steps, s.batch_size, s.max_seq_len, s.grad_clip), (2e-4, 50, 4, 1024, 1.0));
+        let g = GrpoConfig::default();
+        assert_eq!((g.lr, g.warmup_steps, g.states_per_step, g.group_size), (1e-6, 100, 1, 8));
+        assert_eq!((g.temperature, g.min_p, g.epsilon, g.beta), (1.0, 0.1, 0.2, 0.05));
+        assert_eq!(g.aggregation, Aggregation::Grpo);
+        assert_eq!(GrpoConfig::preset(Preset::Paper, "detumbling", false).steps, 3000);
+        assert_eq!(GrpoConfig::preset(Preset::Paper, "van_der_pol", false).steps, 500);
+    }
+
+    #[test]
+    fn toml_overrides_and_unknown_keys_are_rejected() {
+        let dir = std::env::temp_dir().join(format!("llmctrl-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("grpo.toml");
+        std::fs::write(&good, "steps = 7\naggregation = \"dapo\"\nbeta = 0.0\n").unwrap();
+        let g: GrpoConfig = load_toml(&good).unwrap();
+        assert_eq!((g.steps, g.aggregation, g.beta, g.group_size), (7, Aggregation::Dapo, 0.0, 8));
+        let bad = dir.join("bad.toml");
+        std::fs::write(&bad, "stepz = 7\n").unwrap();
+        let err = load_toml::<GrpoConfig>(&bad).unwrap_err().to_string();
+        assert!(err.contains("stepz") && err.contains("bad.toml"), "{err}");
+        assert!(validate_grpo(&GrpoConfig { group_size: 1, ..g }).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

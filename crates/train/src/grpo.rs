@@ -1,0 +1,357 @@
+//! Group relative policy optimisation (paper §"Stage 2", Eq. L_GRPO; DESIGN.md §8).
+//!
+//! Each step: draw a state, sample G completions from the current policy (the prompt's KV
+//! cache shared by the group), decode and simulate each, score it with the task reward under
+//! the curriculum weights of this step, form group-relative advantages, and minimise the
+//! clipped surrogate plus β·KL(k3) against the frozen SFT policy, μ passes per batch.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use llmctrl_lm::{next_token_logprobs, AdamW, AdamWConfig, Completion, FinishReason, Model, SamplingConfig};
+use llmctrl_tasks::{Record, RewardBreakdown, Task};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::checkpoint::{self, Position};
+use crate::config::GrpoConfig;
+use crate::grpo_loss::{group_advantages, GrpoObjective};
+use crate::logs::JsonlLog;
+use crate::policy::Policy;
+use crate::schedule::WarmupCosine;
+use crate::step::{clip_and_step, mix_seed, progress_bar, restore_state, save_state, TrainError};
+
+/// One sampled group, decoded and scored.
+pub struct Group {
+    pub prompt: Vec<u32>,
+    pub completions: Vec<Completion>,
+    pub texts: Vec<String>,
+    pub rewards: Vec<RewardBreakdown>,
+}
+
+/// Samples and scores the G completions of one state.
+pub fn sample_group(policy: &Policy, task: &Task, record: &Record, sampling: &SamplingConfig, g: usize, progress: f64) -> Result<(Group, f64, f64), TrainError> {
+    let prompt = policy.prompt_ids(&record.prompt)?;
+    let t0 = Instant::now();
+    let completions = llmctrl_lm::generate_group(&policy.model, &prompt, g, sampling, Some(&policy.tok))?;
+    let gen_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let reference = record.reference();
+    let mut texts = Vec::with_capacity(g);
+    let mut rewards = Vec::with_capacity(g);
+    for c in &completions {
+        let text = policy.tok.decode(&c.tokens).map_err(|e| TrainError::Policy(e.into()))?;
+        rewards.push(task.reward(&record.initial_state, &reference, &text, progress));
+        texts.push(text);
+    }
+    let sim_s = t1.elapsed().as_secs_f64();
+    Ok((
+        Group {
+            prompt,
+            completions,
+            texts,
+            rewards,
+        },
+        gen_s,
+        sim_s,
+    ))
+}
+
+/// Per-token log-probabilities of each completion under `model` (G, L) with the mask of
+/// valid tokens (G, L); `temperature` scales the logits as the sampler did.
+pub fn completion_logprobs(model: &Model, prompt: &[u32], completions: &[Completion], temperature: f64, pad: u32, device: &Device) -> Result<(Tensor, Tensor), TrainError> {
+    let g = completions.len();
+    let p = prompt.len();
+    let l = completions.iter().map(|c| c.tokens.len()).max().unwrap_or(0).max(1);
+    let t = p + l;
+    let mut ids = vec![pad; g * t];
+    let mut attn = vec![0u32; g * t];
+    let mut mask = vec![0f32; g * l];
+    for (row, c) in completions.iter().enumerate() {
+        for (j, &id) in prompt.iter().chain(&c.tokens).enumerate() {
+            ids[row * t + j] = id;
+            attn[row * t + j] = 1;
+        }
+        for j in 0..c.tokens.len() {
+            mask[row * l + j] = 1.0;
+        }
+    }
+    let ids = Tensor::from_vec(ids, (g, t), device)?;
+    let attn = Tensor::from_vec(attn, (g, t), device)?;
+    let mut logits = model.forward(&ids, Some(&attn))?;
+    if (temperature - 1.0).abs() > 1e-12 {
+        logits = (logits / temperature)?;
+    }
+    // next_token_logprobs[:, j] scores token j + 1: completion token k sits at p + k.
+    let lp = next_token_logprobs(&logits, &ids)?.narrow(1, p - 1, l)?;
+    Ok((lp, Tensor::from_vec(mask, (g, l), device)?))
+}
+
+/// The outcome of a GRPO run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GrpoReport {
+    pub steps: usize,
+    /// Mean reward of the fixed eval states (same seeds) before and after training.
+    pub eval_reward_before: f64,
+    pub eval_reward_after: f64,
+    pub eval_final_error_before: f64,
+    pub eval_final_error_after: f64,
+    pub eval_format_before: f64,
+    pub eval_format_after: f64,
+    pub wall_s: f64,
+    pub policy_dir: PathBuf,
+}
+
+/// Mean reward, final error and format compliance of `policy` on `states` with fixed seeds.
+pub fn eval_reward(policy: &Policy, task: &Task, states: &[Record], cfg: &GrpoConfig) -> Result<(f64, f64, f64), TrainError> {
+    let (mut r, mut e, mut f, mut n, mut ne) = (0.0, 0.0, 0.0, 0usize, 0usize);
+    for (i, rec) in states.iter().enumerate() {
+        let sampling = sampling_config(cfg, mix_seed(cfg.seed, i as u64, 99));
+        let (group, _, _) = sample_group(policy, task, rec, &sampling, cfg.group_size, 1.0)?;
+        for b in &group.rewards {
+            r += b.total;
+            f += (b.format >= 1.0) as u8 as f64;
+            n += 1;
+            if let Some(fe) = b.final_error {
+                e += fe;
+                ne += 1;
+            }
+        }
+    }
+    let n = n.max(1) as f64;
+    Ok((r / n, if ne > 0 { e / ne as f64 } else { f64::NAN }, f / n))
+}
+
+fn sampling_config(cfg: &GrpoConfig, seed: u64) -> SamplingConfig {
+    SamplingConfig {
+        greedy: false,
+        temperature: cfg.temperature,
+        top_k: cfg.top_k,
+        top_p: cfg.top_p,
+        min_p: cfg.min_p,
+        max_new_tokens: cfg.max_new_tokens,
+        seed,
+        ..SamplingConfig::default()
+    }
+}
+
+/// Where a GRPO run writes.
+#[derive(Debug, Clone)]
+pub struct GrpoPaths {
+    pub out: PathBuf,
+    pub log: PathBuf,
+}
+
+impl GrpoPaths {
+    pub fn checkpoint(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+    pub fn report(&self) -> PathBuf {
+        self.out.join("report.json")
+    }
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+/// Runs GRPO on `policy` (prepared for training) against the frozen `reference`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Record], eval: &[Record], cfg: &GrpoConfig, paths: &GrpoPaths, resume: bool, show_progress: bool) -> Result<GrpoReport, TrainError> {
+    crate::config::validate_grpo(cfg)?;
+    if train.is_empty() {
+        return Err(TrainError::Invalid("GRPO needs at least one training state".into()));
+    }
+    crate::interrupt::install();
+    let started = Instant::now();
+    let device = policy.model.device().clone();
+    let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
+    let mut opt = AdamW::new(
+        vars.clone(),
+        AdamWConfig {
+            lr: cfg.lr,
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    let schedule = WarmupCosine {
+        peak: cfg.lr,
+        warmup_steps: cfg.warmup_steps,
+        total_steps: cfg.steps,
+    };
+    let objective = GrpoObjective {
+        epsilon: cfg.epsilon,
+        beta: cfg.beta,
+        aggregation: cfg.aggregation,
+        max_completion_len: cfg.max_new_tokens,
+    };
+    let eval_states = &eval[..cfg.eval_states.min(eval.len())];
+    let mut start_step = 0;
+    let mut keep_lines = None;
+    let mut before = None;
+    if resume && paths.checkpoint().join(checkpoint::MANIFEST).exists() {
+        let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
+        start_step = pos.step;
+        keep_lines = Some(pos.log_lines);
+        if let (Some(r), Some(e), Some(f)) = (pos.extra.get("eval_reward_before"), pos.extra.get("eval_final_error_before"), pos.extra.get("eval_format_before")) {
+            before = Some((*r, *e, *f));
+        }
+        eprintln!("grpo: resuming at step {start_step}");
+    }
+    let before = match before {
+        Some(b) => b,
+        None => eval_reward(policy, task, eval_states, cfg)?,
+    };
+    let mut extra = BTreeMap::new();
+    extra.insert("eval_reward_before".to_string(), before.0);
+    extra.insert("eval_final_error_before".to_string(), before.1);
+    extra.insert("eval_format_before".to_string(), before.2);
+    let mut log = JsonlLog::open(&paths.log, keep_lines)?;
+    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
+    let bar = progress_bar(show_progress, cfg.steps, start_step, "grpo");
+    for step in start_step..cfg.steps {
+        let lr = schedule.lr(step);
+        opt.set_lr(lr);
+        let progress = step as f64 / cfg.steps.max(1) as f64;
+        let (mut t_gen, mut t_sim, mut t_back) = (0.0, 0.0, 0.0);
+        let mut all_rewards: Vec<RewardBreakdown> = Vec::new();
+        let mut zero_std_groups = 0usize;
+        let mut batches = Vec::with_capacity(cfg.states_per_step);
+        for s in 0..cfg.states_per_step {
+            let pick = (mix_seed(cfg.seed, step as u64, 10 + s as u64) % train.len() as u64) as usize;
+            let sampling = sampling_config(cfg, mix_seed(cfg.seed, step as u64, 20 + s as u64));
+            let (group, gen_s, sim_s) = sample_group(policy, task, &train[pick], &sampling, cfg.group_size, progress)?;
+            t_gen += gen_s;
+            t_sim += sim_s;
+            let totals: Vec<f64> = group.rewards.iter().map(|r| r.total).collect();
+            let adv = group_advantages(&totals, cfg.scale_rewards_by_std);
+            if adv.iter().all(|a| a.abs() < 1e-12) {
+                zero_std_groups += 1;
+            }
+            all_rewards.extend(group.rewards.iter().cloned());
+            batches.push((group, adv));
+        }
+        // Old-policy log-probabilities are those the sampler recorded; the reference's come
+        // from one forward pass of the frozen SFT model.
+        let t2 = Instant::now();
+        let mut prepared = Vec::with_capacity(batches.len());
+        for (group, adv) in &batches {
+            let l = group.completions.iter().map(|c| c.tokens.len()).max().unwrap_or(0).max(1);
+            let mut old = vec![0f32; group.completions.len() * l];
+            let mut trunc = vec![1f32; group.completions.len() * l];
+            for (row, c) in group.completions.iter().enumerate() {
+                for (j, &lp) in c.logprobs.iter().enumerate() {
+                    old[row * l + j] = lp;
+                }
+                if cfg.mask_truncated && c.finish == FinishReason::MaxTokens {
+                    trunc[row * l..(row + 1) * l].fill(0.0);
+                }
+            }
+            let old = Tensor::from_vec(old, (group.completions.len(), l), &device)?;
+            let trunc = Tensor::from_vec(trunc, (group.completions.len(), l), &device)?;
+            let (ref_lp, _) = completion_logprobs(reference, &group.prompt, &group.completions, cfg.temperature, pad, &device)?;
+            let adv = Tensor::from_vec(adv.iter().map(|&a| a as f32).collect::<Vec<_>>(), group.completions.len(), &device)?;
+            prepared.push((old, ref_lp.detach(), adv, trunc));
+        }
+        let (mut kl_sum, mut clip_sum, mut pl_sum, mut gn_sum, mut n_upd) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        for _ in 0..cfg.inner_iterations {
+            for ((group, _), (old, ref_lp, adv, trunc)) in batches.iter().zip(&prepared) {
+                if trunc.sum_all()?.to_scalar::<f32>()? == 0.0 {
+                    continue;
+                }
+                let (lp, mask) = completion_logprobs(&policy.model, &group.prompt, &group.completions, cfg.temperature, pad, &device)?;
+                let mask = (mask * trunc)?;
+                let out = objective.loss(&lp, old, ref_lp, adv, &mask)?;
+                let loss = (&out.loss / cfg.states_per_step as f64)?;
+                let mut grads = loss.backward()?;
+                let gn = clip_and_step(&mut opt, &vars, &mut grads, cfg.grad_clip)?;
+                kl_sum += out.kl;
+                clip_sum += out.clip_fraction;
+                pl_sum += out.policy_loss;
+                gn_sum += gn;
+                n_upd += 1;
+            }
+        }
+        t_back += t2.elapsed().as_secs_f64();
+        let totals: Vec<f64> = all_rewards.iter().map(|r| r.total).collect();
+        let reward_mean = mean(totals.iter().copied());
+        let reward_std = (mean(totals.iter().map(|r| (r - reward_mean).powi(2)))).sqrt();
+        let upd = n_upd.max(1) as f64;
+        let done = step + 1;
+        let completion_len = mean(batches.iter().flat_map(|(g, _)| g.completions.iter().map(|c| c.tokens.len() as f64)));
+        log.write(&json!({
+            "step": done,
+            "reward_mean": reward_mean,
+            "reward_std": reward_std,
+            "rewards": totals,
+            "components": {
+                "lqr": mean(all_rewards.iter().map(|r| r.lqr)),
+                "terminal": mean(all_rewards.iter().map(|r| r.terminal)),
+                "constraint": mean(all_rewards.iter().map(|r| r.constraint)),
+                "format": mean(all_rewards.iter().map(|r| r.format)),
+                "aux": mean(all_rewards.iter().map(|r| r.aux)),
+            },
+            "zero_std_fraction": zero_std_groups as f64 / cfg.states_per_step as f64,
+            "kl": kl_sum / upd,
+            "clip_fraction": clip_sum / upd,
+            "policy_loss": pl_sum / upd,
+            "grad_norm": gn_sum / upd,
+            "updates": n_upd,
+            "lr": lr,
+            "completion_len": completion_len,
+            "format_compliance": mean(all_rewards.iter().map(|r| (r.format >= 1.0) as u8 as f64)),
+            "final_error_mean": mean(all_rewards.iter().filter_map(|r| r.final_error)),
+            "time_generation_s": t_gen,
+            "time_simulation_s": t_sim,
+            "time_backward_s": t_back,
+        }))?;
+        if let Some(b) = &bar {
+            b.set_position(done as u64);
+            b.set_message(format!("reward {reward_mean:.3}"));
+        }
+        let interrupted = crate::interrupt::requested();
+        if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || interrupted || done == cfg.steps {
+            save_state(policy, &opt, &paths.checkpoint(), &Position {
+                step: done,
+                seed: cfg.seed,
+                log_lines: log.lines(),
+                extra: extra.clone(),
+            })?;
+        }
+        if interrupted {
+            return Err(TrainError::Interrupted(paths.checkpoint()));
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let after = eval_reward(policy, task, eval_states, cfg)?;
+    let policy_dir = policy.save(&paths.out)?;
+    let report = GrpoReport {
+        steps: cfg.steps,
+        eval_reward_before: before.0,
+        eval_reward_after: after.0,
+        eval_final_error_before: before.1,
+        eval_final_error_after: after.1,
+        eval_format_before: before.2,
+        eval_format_after: after.2,
+        wall_s: started.elapsed().as_secs_f64(),
+        policy_dir,
+    };
+    crate::sft::write_report(&paths.report(), &report)?;
+    Ok(report)
+}
+
+/// Reads a GRPO report.
+pub fn read_report(dir: &Path) -> Result<GrpoReport, TrainError> {
+    let p = dir.join("report.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
+}

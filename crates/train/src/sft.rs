@@ -1,0 +1,369 @@
+//! Supervised fine-tuning (paper §"Stage 1"): next-token NLL on the completion tokens of the
+//! expert demonstrations, AdamW with warm-up and cosine decay, gradient clipping and
+//! accumulation, periodic evaluation, atomic checkpoints, resume, and the format gate.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use llmctrl_lm::{causal_lm_loss, AdamW, AdamWConfig, SamplingConfig};
+use llmctrl_tasks::{Record, Task};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::checkpoint::{self, Position};
+use crate::config::SftConfig;
+use crate::logs::JsonlLog;
+use crate::policy::Policy;
+use crate::schedule::WarmupCosine;
+use crate::step::{clip_and_step, mix_seed, permutation, progress_bar, restore_state, save_state, TrainError};
+
+/// One tokenised demonstration.
+#[derive(Debug, Clone)]
+pub struct Example {
+    pub ids: Vec<u32>,
+    /// Tokens of the prompt (not in the loss).
+    pub prompt_len: usize,
+}
+
+/// Tokenises `records` as prompt ids then completion ids then EOS; records longer than
+/// `max_len` are left out and returned by index so the caller can report them.
+pub fn tokenize(policy: &Policy, records: &[Record], max_len: usize) -> Result<(Vec<Example>, Vec<usize>), TrainError> {
+    let mut out = Vec::with_capacity(records.len());
+    let mut skipped = Vec::new();
+    for (i, r) in records.iter().enumerate() {
+        let p = policy.prompt_ids(&r.prompt)?;
+        let c = policy.tok.encode(&r.completion).map_err(|e| TrainError::Policy(e.into()))?;
+        let mut ids = p.clone();
+        ids.extend(c);
+        ids.push(policy.eos());
+        if ids.len() > max_len {
+            skipped.push(i);
+            continue;
+        }
+        out.push(Example {
+            ids,
+            prompt_len: p.len(),
+        });
+    }
+    Ok((out, skipped))
+}
+
+/// A padded micro-batch: ids (B, T), attention mask (B, T), loss mask (B, T) on the targets.
+pub fn collate(examples: &[&Example], pad: u32, device: &Device) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    let t = examples.iter().map(|e| e.ids.len()).max().unwrap_or(1);
+    let b = examples.len();
+    let mut ids = vec![pad; b * t];
+    let mut attn = vec![0u32; b * t];
+    let mut loss = vec![0f32; b * t];
+    for (row, e) in examples.iter().enumerate() {
+        for (j, &id) in e.ids.iter().enumerate() {
+            ids[row * t + j] = id;
+            attn[row * t + j] = 1;
+            // Position j is a loss target when it lies in the completion (EOS included).
+            if j >= e.prompt_len {
+                loss[row * t + j] = 1.0;
+            }
+        }
+    }
+    Ok((
+        Tensor::from_vec(ids, (b, t), device)?,
+        Tensor::from_vec(attn, (b, t), device)?,
+        Tensor::from_vec(loss, (b, t), device)?,
+    ))
+}
+
+/// What an evaluation on the eval split measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SftEval {
+    pub step: usize,
+    /// Mean completion-token NLL.
+    pub loss: f64,
+    /// Fraction of greedy answers that follow the protocol.
+    pub format_compliance: f64,
+    /// Fraction of greedy answers whose controls could be read.
+    pub parse_success: f64,
+    /// Mean final error of the parsed answers (NaN when none parsed).
+    pub final_error_mean: f64,
+    /// Mean J_model / J_expert of the parsed answers.
+    pub cost_ratio_mean: f64,
+    pub answers: usize,
+}
+
+/// The outcome of an SFT run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SftReport {
+    pub steps: usize,
+    pub final_train_loss: f64,
+    pub eval: Option<SftEval>,
+    /// Format compliance reached the gate (DESIGN.md §8: 95 %).
+    pub gate_passed: bool,
+    pub format_gate: f64,
+    /// Training records longer than max_seq_len, left out.
+    pub skipped_too_long: usize,
+    pub trainable_params: usize,
+    pub wall_s: f64,
+    /// Where the trained policy was saved.
+    pub policy_dir: PathBuf,
+}
+
+/// Mean completion NLL over `examples` (no gradient).
+pub fn eval_loss(policy: &Policy, examples: &[Example], batch: usize) -> Result<f64, TrainError> {
+    let device = policy.model.device().clone();
+    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
+    let (mut total, mut tokens) = (0.0, 0usize);
+    for chunk in examples.chunks(batch.max(1)) {
+        let refs: Vec<&Example> = chunk.iter().collect();
+        let (ids, attn, lmask) = collate(&refs, pad, &device)?;
+        let logits = policy.model.forward(&ids, Some(&attn))?;
+        let (loss, n) = causal_lm_loss(&logits, &ids, &lmask)?;
+        total += loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()? * n as f64;
+        tokens += n;
+    }
+    Ok(total / tokens.max(1) as f64)
+}
+
+/// Greedy answers for `records`: format compliance, parse success and control quality.
+pub fn eval_answers(policy: &Policy, task: &Task, records: &[Record], max_new_tokens: usize) -> Result<(f64, f64, f64, f64), TrainError> {
+    if records.is_empty() {
+        return Ok((f64::NAN, f64::NAN, f64::NAN, f64::NAN));
+    }
+    let cfg = SamplingConfig {
+        greedy: true,
+        max_new_tokens,
+        ..SamplingConfig::default()
+    };
+    let prompts: Vec<Vec<u32>> = records.iter().map(|r| policy.prompt_ids(&r.prompt)).collect::<Result<_, _>>()?;
+    let completions = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
+    let (mut ok, mut parsed, mut err_sum, mut ratio_sum) = (0usize, 0usize, 0.0, 0.0);
+    for (r, c) in records.iter().zip(&completions) {
+        let text = policy.tok.decode(&c.tokens).map_err(|e| TrainError::Policy(e.into()))?;
+        let decoded = task.decode(&text);
+        if decoded.format_ok() {
+            ok += 1;
+        }
+        let b = task.reward_decoded(&r.initial_state, &r.reference(), &decoded, 1.0);
+        if b.parsed {
+            if let (Some(e), Some(j)) = (b.final_error, b.cost) {
+                parsed += 1;
+                err_sum += e;
+                ratio_sum += j / r.expert.cost.max(1e-12);
+            }
+        }
+    }
+    let n = records.len() as f64;
+    let mean = |s: f64| if parsed > 0 { s / parsed as f64 } else { f64::NAN };
+    Ok((ok as f64 / n, parsed as f64 / n, mean(err_sum), mean(ratio_sum)))
+}
+
+fn evaluate(policy: &Policy, task: &Task, eval_examples: &[Example], eval: &[Record], cfg: &SftConfig, step: usize) -> Result<SftEval, TrainError> {
+    let n_loss = cfg.eval_loss_samples.min(eval_examples.len());
+    let loss = eval_loss(policy, &eval_examples[..n_loss], cfg.batch_size)?;
+    let n_gen = cfg.eval_generate_samples.min(eval.len());
+    let (format_compliance, parse_success, final_error_mean, cost_ratio_mean) = eval_answers(policy, task, &eval[..n_gen], cfg.eval_max_new_tokens)?;
+    Ok(SftEval {
+        step,
+        loss,
+        format_compliance,
+        parse_success,
+        final_error_mean,
+        cost_ratio_mean,
+        answers: n_gen,
+    })
+}
+
+/// Where an SFT run writes.
+#[derive(Debug, Clone)]
+pub struct SftPaths {
+    /// The stage directory: `checkpoint/`, the saved policy and `report.json`.
+    pub out: PathBuf,
+    /// `logs/sft.jsonl`.
+    pub log: PathBuf,
+}
+
+impl SftPaths {
+    pub fn checkpoint(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+    pub fn report(&self) -> PathBuf {
+        self.out.join("report.json")
+    }
+}
+
+/// Runs SFT on `policy` (already prepared for training: LoRA added or all weights trainable).
+pub fn run_sft(policy: &mut Policy, task: &Task, train: &[Record], eval: &[Record], cfg: &SftConfig, paths: &SftPaths, resume: bool, show_progress: bool) -> Result<SftReport, TrainError> {
+    crate::config::validate_sft(cfg)?;
+    crate::interrupt::install();
+    let started = Instant::now();
+    let device = policy.model.device().clone();
+    let (examples, skipped) = tokenize(policy, train, cfg.max_seq_len)?;
+    if !skipped.is_empty() {
+        eprintln!(
+            "sft: {} of {} training records are longer than max_seq_len = {} tokens and are skipped",
+            skipped.len(),
+            train.len(),
+            cfg.max_seq_len
+        );
+    }
+    if examples.is_empty() {
+        return Err(TrainError::Invalid("no training record fits max_seq_len".into()));
+    }
+    let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
+    let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
+    let trainable_params: usize = vars.iter().map(|v| v.elem_count()).sum();
+    let mut opt = AdamW::new(
+        vars.clone(),
+        AdamWConfig {
+            lr: cfg.lr,
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    let schedule = WarmupCosine {
+        peak: cfg.lr,
+        warmup_steps: cfg.warmup_steps,
+        total_steps: cfg.steps,
+    };
+    let mut start_step = 0;
+    let mut keep_lines = None;
+    if resume && paths.checkpoint().join(checkpoint::MANIFEST).exists() {
+        let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
+        start_step = pos.step;
+        keep_lines = Some(pos.log_lines);
+        eprintln!("sft: resuming at step {start_step}");
+    }
+    let mut log = JsonlLog::open(&paths.log, keep_lines)?;
+    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
+    let per_step = cfg.batch_size * cfg.grad_accumulation;
+    let bar = progress_bar(show_progress, cfg.steps, start_step, "sft");
+    let mut last_loss = f64::NAN;
+    let mut last_eval = None;
+    let mut perm_cache: Option<(usize, Vec<usize>)> = None;
+    for step in start_step..cfg.steps {
+        let t0 = Instant::now();
+        let lr = schedule.lr(step);
+        opt.set_lr(lr);
+        let mut rng = StdRng::seed_from_u64(mix_seed(cfg.seed, step as u64, 1));
+        let mut grads: Option<candle_core::backprop::GradStore> = None;
+        let mut loss_sum = 0.0;
+        let mut tokens = 0;
+        for micro in 0..cfg.grad_accumulation {
+            let batch: Vec<&Example> = (0..cfg.batch_size)
+                .map(|j| {
+                    let g = step * per_step + micro * cfg.batch_size + j;
+                    let epoch = g / examples.len();
+                    if perm_cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                        perm_cache = Some((epoch, permutation(examples.len(), mix_seed(cfg.seed, epoch as u64, 2))));
+                    }
+                    &examples[perm_cache.as_ref().map(|(_, p)| p[g % examples.len()]).unwrap_or(0)]
+                })
+                .collect();
+            let (ids, attn, lmask) = collate(&batch, pad, &device)?;
+            let logits = policy.model.forward_train(&ids, Some(&attn), &mut rng)?;
+            let (loss, n) = causal_lm_loss(&logits, &ids, &lmask)?;
+            let scaled = (&loss / cfg.grad_accumulation as f64)?;
+            let g = scaled.backward()?;
+            loss_sum += loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            tokens += n;
+            grads = Some(match grads {
+                None => g,
+                Some(mut acc) => {
+                    for v in &vars {
+                        if let Some(new) = g.get(v.as_tensor()) {
+                            let sum = match acc.get(v.as_tensor()) {
+                                Some(old) => (old + new)?,
+                                None => new.clone(),
+                            };
+                            acc.insert(v.as_tensor(), sum);
+                        }
+                    }
+                    acc
+                }
+            });
+        }
+        let mut grads = grads.ok_or_else(|| TrainError::Invalid("no gradient computed".into()))?;
+        let grad_norm = clip_and_step(&mut opt, &vars, &mut grads, cfg.grad_clip)?;
+        last_loss = loss_sum / cfg.grad_accumulation as f64;
+        if !last_loss.is_finite() {
+            return Err(TrainError::Diverged(format!("SFT loss became {last_loss} at step {step}")));
+        }
+        let done = step + 1;
+        log.write(&json!({
+            "kind": "train", "step": done, "loss": last_loss, "lr": lr, "grad_norm": grad_norm,
+            "tokens": tokens, "step_s": t0.elapsed().as_secs_f64(),
+        }))?;
+        if cfg.eval_every > 0 && done % cfg.eval_every == 0 && done < cfg.steps {
+            let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+            log.write(&eval_line(&e))?;
+            last_eval = Some(e);
+        }
+        if let Some(b) = &bar {
+            b.set_position(done as u64);
+            b.set_message(format!("loss {last_loss:.4}"));
+        }
+        let interrupted = crate::interrupt::requested();
+        if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || interrupted {
+            let pos = Position {
+                step: done,
+                seed: cfg.seed,
+                log_lines: log.lines(),
+                extra: BTreeMap::new(),
+            };
+            save_state(policy, &opt, &paths.checkpoint(), &pos)?;
+        }
+        if interrupted {
+            return Err(TrainError::Interrupted(paths.checkpoint()));
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
+    log.write(&eval_line(&final_eval))?;
+    let pos = Position {
+        step: cfg.steps,
+        seed: cfg.seed,
+        log_lines: log.lines(),
+        extra: BTreeMap::new(),
+    };
+    save_state(policy, &opt, &paths.checkpoint(), &pos)?;
+    let policy_dir = policy.save(&paths.out)?;
+    let gate_passed = final_eval.format_compliance >= cfg.format_gate;
+    let report = SftReport {
+        steps: cfg.steps,
+        final_train_loss: last_loss,
+        eval: Some(final_eval).or(last_eval),
+        gate_passed,
+        format_gate: cfg.format_gate,
+        skipped_too_long: skipped.len(),
+        trainable_params,
+        wall_s: started.elapsed().as_secs_f64(),
+        policy_dir,
+    };
+    write_report(&paths.report(), &report)?;
+    Ok(report)
+}
+
+fn eval_line(e: &SftEval) -> serde_json::Value {
+    json!({
+        "kind": "eval", "step": e.step, "eval_loss": e.loss, "format_compliance": e.format_compliance,
+        "parse_success": e.parse_success, "final_error_mean": e.final_error_mean,
+        "cost_ratio_mean": e.cost_ratio_mean, "answers": e.answers,
+    })
+}
+
+pub fn write_report<T: Serialize>(path: &Path, report: &T) -> Result<(), TrainError> {
+    let bytes = serde_json::to_vec_pretty(report).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    checkpoint::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+/// Reads the report of a finished SFT stage (for the GRPO gate).
+pub fn read_report(dir: &Path) -> Result<SftReport, TrainError> {
+    let p = dir.join("report.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
+}
