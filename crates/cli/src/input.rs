@@ -30,7 +30,10 @@ pub fn parse_system(name: &str) -> anyhow::Result<Box<dyn llmctrl_control::syste
 }
 
 /// A comma-separated state such as `0.5,-0.3`, checked against the system's dimension.
-pub fn parse_state(sys: &dyn llmctrl_control::system::System, text: &str) -> anyhow::Result<Vec<f64>> {
+pub fn parse_state(
+    sys: &dyn llmctrl_control::system::System,
+    text: &str,
+) -> anyhow::Result<Vec<f64>> {
     let values: Vec<f64> = text
         .split(',')
         .map(|part| {
@@ -50,7 +53,11 @@ pub fn parse_state(sys: &dyn llmctrl_control::system::System, text: &str) -> any
         )));
     }
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(input_error(format!("--state: value {} ({}) is not finite", i + 1, sys.states()[i].symbol)));
+        return Err(input_error(format!(
+            "--state: value {} ({}) is not finite",
+            i + 1,
+            sys.states()[i].symbol
+        )));
     }
     Ok(values)
 }

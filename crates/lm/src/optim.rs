@@ -52,7 +52,10 @@ impl AdamW {
     /// The first and second moments of every variable, in the order given to `new`, for
     /// checkpoints.
     pub fn moments(&self) -> Vec<(Tensor, Tensor)> {
-        self.vars.iter().map(|(_, m, v)| (m.clone(), v.clone())).collect()
+        self.vars
+            .iter()
+            .map(|(_, m, v)| (m.clone(), v.clone()))
+            .collect()
     }
 
     /// Restores the step count and moments saved from an optimizer over the same variables.
@@ -66,7 +69,11 @@ impl AdamW {
         }
         for ((var, m, v), (m_new, v_new)) in self.vars.iter_mut().zip(moments) {
             if m_new.dims() != var.dims() || v_new.dims() != var.dims() {
-                candle_core::bail!("optimizer moment shape {:?} does not match {:?}", m_new.dims(), var.dims());
+                candle_core::bail!(
+                    "optimizer moment shape {:?} does not match {:?}",
+                    m_new.dims(),
+                    var.dims()
+                );
             }
             *m = m_new;
             *v = v_new;

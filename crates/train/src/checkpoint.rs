@@ -84,10 +84,17 @@ fn io(dir: &Path) -> impl Fn(std::io::Error) -> CheckpointError + '_ {
 }
 
 /// Writes `files` (name → bytes) and the manifest to `dir` atomically.
-pub fn save(dir: &Path, files: &BTreeMap<String, Vec<u8>>, position: &Position) -> Result<(), CheckpointError> {
+pub fn save(
+    dir: &Path,
+    files: &BTreeMap<String, Vec<u8>>,
+    position: &Position,
+) -> Result<(), CheckpointError> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     fs::create_dir_all(parent).map_err(io(dir))?;
-    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint");
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
@@ -144,10 +151,11 @@ pub fn load(dir: &Path) -> Result<(Position, BTreeMap<String, Vec<u8>>), Checkpo
         dir: dir.to_path_buf(),
         why: e.to_string(),
     })?;
-    let manifest: Manifest = serde_json::from_slice(&text).map_err(|e| CheckpointError::NoManifest {
-        dir: dir.to_path_buf(),
-        why: e.to_string(),
-    })?;
+    let manifest: Manifest =
+        serde_json::from_slice(&text).map_err(|e| CheckpointError::NoManifest {
+            dir: dir.to_path_buf(),
+            why: e.to_string(),
+        })?;
     let mut files = BTreeMap::new();
     for (file, entry) in &manifest.files {
         let bytes = fs::read(dir.join(file)).map_err(io(dir))?;
@@ -182,7 +190,10 @@ mod tests {
 
     fn sample() -> (BTreeMap<String, Vec<u8>>, Position) {
         let mut files = BTreeMap::new();
-        files.insert("model.safetensors".to_string(), (0..=255u8).cycle().take(10_000).collect());
+        files.insert(
+            "model.safetensors".to_string(),
+            (0..=255u8).cycle().take(10_000).collect(),
+        );
         files.insert("optimizer.safetensors".to_string(), vec![7u8; 333]);
         let pos = Position {
             step: 42,
@@ -205,7 +216,11 @@ mod tests {
         save(&dir, &files, &pos).unwrap();
         assert_eq!(load(&dir).unwrap().0.step, 43);
         // No temporary or old directories are left behind.
-        let leftovers: Vec<_> = fs::read_dir(&root).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
+        let leftovers: Vec<_> = fs::read_dir(&root)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name())
+            .collect();
         assert_eq!(leftovers.len(), 1, "{leftovers:?}");
         fs::remove_dir_all(&root).unwrap();
     }
@@ -225,9 +240,15 @@ mod tests {
         let mut flipped = bytes.clone();
         flipped[100] ^= 1;
         fs::write(&model, &flipped).unwrap();
-        assert!(matches!(load(&dir).unwrap_err(), CheckpointError::Hash { .. }));
+        assert!(matches!(
+            load(&dir).unwrap_err(),
+            CheckpointError::Hash { .. }
+        ));
         fs::remove_file(dir.join(MANIFEST)).unwrap();
-        assert!(matches!(load(&dir).unwrap_err(), CheckpointError::NoManifest { .. }));
+        assert!(matches!(
+            load(&dir).unwrap_err(),
+            CheckpointError::NoManifest { .. }
+        ));
         fs::remove_dir_all(&root).unwrap();
     }
 

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use llmctrl_lm::{next_token_logprobs, AdamW, AdamWConfig, Completion, FinishReason, Model, SamplingConfig};
+use llmctrl_lm::{
+    next_token_logprobs, AdamW, AdamWConfig, Completion, FinishReason, Model, SamplingConfig,
+};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -32,17 +34,28 @@ pub struct Group {
 }
 
 /// Samples and scores the G completions of one state.
-pub fn sample_group(policy: &Policy, task: &Task, record: &Record, sampling: &SamplingConfig, g: usize, progress: f64) -> Result<(Group, f64, f64), TrainError> {
+pub fn sample_group(
+    policy: &Policy,
+    task: &Task,
+    record: &Record,
+    sampling: &SamplingConfig,
+    g: usize,
+    progress: f64,
+) -> Result<(Group, f64, f64), TrainError> {
     let prompt = policy.prompt_ids(&record.prompt)?;
     let t0 = Instant::now();
-    let completions = llmctrl_lm::generate_group(&policy.model, &prompt, g, sampling, Some(&policy.tok))?;
+    let completions =
+        llmctrl_lm::generate_group(&policy.model, &prompt, g, sampling, Some(&policy.tok))?;
     let gen_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let reference = record.reference();
     let mut texts = Vec::with_capacity(g);
     let mut rewards = Vec::with_capacity(g);
     for c in &completions {
-        let text = policy.tok.decode(&c.tokens).map_err(|e| TrainError::Policy(e.into()))?;
+        let text = policy
+            .tok
+            .decode(&c.tokens)
+            .map_err(|e| TrainError::Policy(e.into()))?;
         rewards.push(task.reward(&record.initial_state, &reference, &text, progress));
         texts.push(text);
     }
@@ -61,10 +74,22 @@ pub fn sample_group(policy: &Policy, task: &Task, record: &Record, sampling: &Sa
 
 /// Per-token log-probabilities of each completion under `model` (G, L) with the mask of
 /// valid tokens (G, L); `temperature` scales the logits as the sampler did.
-pub fn completion_logprobs(model: &Model, prompt: &[u32], completions: &[Completion], temperature: f64, pad: u32, device: &Device) -> Result<(Tensor, Tensor), TrainError> {
+pub fn completion_logprobs(
+    model: &Model,
+    prompt: &[u32],
+    completions: &[Completion],
+    temperature: f64,
+    pad: u32,
+    device: &Device,
+) -> Result<(Tensor, Tensor), TrainError> {
     let g = completions.len();
     let p = prompt.len();
-    let l = completions.iter().map(|c| c.tokens.len()).max().unwrap_or(0).max(1);
+    let l = completions
+        .iter()
+        .map(|c| c.tokens.len())
+        .max()
+        .unwrap_or(0)
+        .max(1);
     let t = p + l;
     let mut ids = vec![pad; g * t];
     let mut attn = vec![0u32; g * t];
@@ -105,7 +130,12 @@ pub struct GrpoReport {
 }
 
 /// Mean reward, final error and format compliance of `policy` on `states` with fixed seeds.
-pub fn eval_reward(policy: &Policy, task: &Task, states: &[Record], cfg: &GrpoConfig) -> Result<(f64, f64, f64), TrainError> {
+pub fn eval_reward(
+    policy: &Policy,
+    task: &Task,
+    states: &[Record],
+    cfg: &GrpoConfig,
+) -> Result<(f64, f64, f64), TrainError> {
     let (mut r, mut e, mut f, mut n, mut ne) = (0.0, 0.0, 0.0, 0usize, 0usize);
     for (i, rec) in states.iter().enumerate() {
         let sampling = sampling_config(cfg, mix_seed(cfg.seed, i as u64, 99));
@@ -164,10 +194,22 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 /// Runs GRPO on `policy` (prepared for training) against the frozen `reference`.
 #[allow(clippy::too_many_arguments)]
-pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Record], eval: &[Record], cfg: &GrpoConfig, paths: &GrpoPaths, resume: bool, show_progress: bool) -> Result<GrpoReport, TrainError> {
+pub fn run_grpo(
+    policy: &mut Policy,
+    reference: &Model,
+    task: &Task,
+    train: &[Record],
+    eval: &[Record],
+    cfg: &GrpoConfig,
+    paths: &GrpoPaths,
+    resume: bool,
+    show_progress: bool,
+) -> Result<GrpoReport, TrainError> {
     crate::config::validate_grpo(cfg)?;
     if train.is_empty() {
-        return Err(TrainError::Invalid("GRPO needs at least one training state".into()));
+        return Err(TrainError::Invalid(
+            "GRPO needs at least one training state".into(),
+        ));
     }
     crate::interrupt::install();
     let started = Instant::now();
@@ -200,7 +242,11 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
         let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
         start_step = pos.step;
         keep_lines = Some(pos.log_lines);
-        if let (Some(r), Some(e), Some(f)) = (pos.extra.get("eval_reward_before"), pos.extra.get("eval_final_error_before"), pos.extra.get("eval_format_before")) {
+        if let (Some(r), Some(e), Some(f)) = (
+            pos.extra.get("eval_reward_before"),
+            pos.extra.get("eval_final_error_before"),
+            pos.extra.get("eval_format_before"),
+        ) {
             before = Some((*r, *e, *f));
         }
         eprintln!("grpo: resuming at step {start_step}");
@@ -225,9 +271,17 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
         let mut zero_std_groups = 0usize;
         let mut batches = Vec::with_capacity(cfg.states_per_step);
         for s in 0..cfg.states_per_step {
-            let pick = (mix_seed(cfg.seed, step as u64, 10 + s as u64) % train.len() as u64) as usize;
+            let pick =
+                (mix_seed(cfg.seed, step as u64, 10 + s as u64) % train.len() as u64) as usize;
             let sampling = sampling_config(cfg, mix_seed(cfg.seed, step as u64, 20 + s as u64));
-            let (group, gen_s, sim_s) = sample_group(policy, task, &train[pick], &sampling, cfg.group_size, progress)?;
+            let (group, gen_s, sim_s) = sample_group(
+                policy,
+                task,
+                &train[pick],
+                &sampling,
+                cfg.group_size,
+                progress,
+            )?;
             t_gen += gen_s;
             t_sim += sim_s;
             let totals: Vec<f64> = group.rewards.iter().map(|r| r.total).collect();
@@ -243,7 +297,13 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
         let t2 = Instant::now();
         let mut prepared = Vec::with_capacity(batches.len());
         for (group, adv) in &batches {
-            let l = group.completions.iter().map(|c| c.tokens.len()).max().unwrap_or(0).max(1);
+            let l = group
+                .completions
+                .iter()
+                .map(|c| c.tokens.len())
+                .max()
+                .unwrap_or(0)
+                .max(1);
             let mut old = vec![0f32; group.completions.len() * l];
             let mut trunc = vec![1f32; group.completions.len() * l];
             for (row, c) in group.completions.iter().enumerate() {
@@ -256,17 +316,36 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
             }
             let old = Tensor::from_vec(old, (group.completions.len(), l), &device)?;
             let trunc = Tensor::from_vec(trunc, (group.completions.len(), l), &device)?;
-            let (ref_lp, _) = completion_logprobs(reference, &group.prompt, &group.completions, cfg.temperature, pad, &device)?;
-            let adv = Tensor::from_vec(adv.iter().map(|&a| a as f32).collect::<Vec<_>>(), group.completions.len(), &device)?;
+            let (ref_lp, _) = completion_logprobs(
+                reference,
+                &group.prompt,
+                &group.completions,
+                cfg.temperature,
+                pad,
+                &device,
+            )?;
+            let adv = Tensor::from_vec(
+                adv.iter().map(|&a| a as f32).collect::<Vec<_>>(),
+                group.completions.len(),
+                &device,
+            )?;
             prepared.push((old, ref_lp.detach(), adv, trunc));
         }
-        let (mut kl_sum, mut clip_sum, mut pl_sum, mut gn_sum, mut n_upd) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        let (mut kl_sum, mut clip_sum, mut pl_sum, mut gn_sum, mut n_upd) =
+            (0.0, 0.0, 0.0, 0.0, 0usize);
         for _ in 0..cfg.inner_iterations {
             for ((group, _), (old, ref_lp, adv, trunc)) in batches.iter().zip(&prepared) {
                 if trunc.sum_all()?.to_scalar::<f32>()? == 0.0 {
                     continue;
                 }
-                let (lp, mask) = completion_logprobs(&policy.model, &group.prompt, &group.completions, cfg.temperature, pad, &device)?;
+                let (lp, mask) = completion_logprobs(
+                    &policy.model,
+                    &group.prompt,
+                    &group.completions,
+                    cfg.temperature,
+                    pad,
+                    &device,
+                )?;
                 let mask = (mask * trunc)?;
                 let out = objective.loss(&lp, old, ref_lp, adv, &mask)?;
                 let loss = (&out.loss / cfg.states_per_step as f64)?;
@@ -285,7 +364,11 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
         let reward_std = (mean(totals.iter().map(|r| (r - reward_mean).powi(2)))).sqrt();
         let upd = n_upd.max(1) as f64;
         let done = step + 1;
-        let completion_len = mean(batches.iter().flat_map(|(g, _)| g.completions.iter().map(|c| c.tokens.len() as f64)));
+        let completion_len = mean(
+            batches
+                .iter()
+                .flat_map(|(g, _)| g.completions.iter().map(|c| c.tokens.len() as f64)),
+        );
         log.write(&json!({
             "step": done,
             "reward_mean": reward_mean,
@@ -317,13 +400,21 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
             b.set_message(format!("reward {reward_mean:.3}"));
         }
         let interrupted = crate::interrupt::requested();
-        if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || interrupted || done == cfg.steps {
-            save_state(policy, &opt, &paths.checkpoint(), &Position {
-                step: done,
-                seed: cfg.seed,
-                log_lines: log.lines(),
-                extra: extra.clone(),
-            })?;
+        if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0)
+            || interrupted
+            || done == cfg.steps
+        {
+            save_state(
+                policy,
+                &opt,
+                &paths.checkpoint(),
+                &Position {
+                    step: done,
+                    seed: cfg.seed,
+                    log_lines: log.lines(),
+                    extra: extra.clone(),
+                },
+            )?;
         }
         if interrupted {
             return Err(TrainError::Interrupted(paths.checkpoint()));
@@ -352,6 +443,7 @@ pub fn run_grpo(policy: &mut Policy, reference: &Model, task: &Task, train: &[Re
 /// Reads a GRPO report.
 pub fn read_report(dir: &Path) -> Result<GrpoReport, TrainError> {
     let p = dir.join("report.json");
-    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
 }

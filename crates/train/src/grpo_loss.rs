@@ -75,7 +75,14 @@ impl GrpoObjective {
     /// `old_logp` and `ref_logp` [B, T] from the sampler and the frozen reference; `advantages`
     /// [B]; `mask` [B, T] is 1 on completion tokens that count and 0 on padding (and on
     /// truncated completions when they are masked).
-    pub fn loss(&self, logp: &Tensor, old_logp: &Tensor, ref_logp: &Tensor, advantages: &Tensor, mask: &Tensor) -> Result<GrpoLoss> {
+    pub fn loss(
+        &self,
+        logp: &Tensor,
+        old_logp: &Tensor,
+        ref_logp: &Tensor,
+        advantages: &Tensor,
+        mask: &Tensor,
+    ) -> Result<GrpoLoss> {
         let (b, t) = logp.dims2()?;
         let adv = advantages.reshape((b, 1))?.to_dtype(logp.dtype())?;
         let mask = mask.to_dtype(logp.dtype())?;
@@ -88,13 +95,31 @@ impl GrpoObjective {
         let kl = ((r.exp()? - &r)? - 1.0)?;
         let per_token = (&surrogate + (&kl * self.beta)?)?;
         let loss = self.aggregate(&per_token, &mask, b, t)?;
-        let policy_loss = self.aggregate(&surrogate, &mask, b, t)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        let tokens = mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.max(1.0);
-        let kl_mean = (&kl.detach() * &mask)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? / tokens;
+        let policy_loss = self
+            .aggregate(&surrogate, &mask, b, t)?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?;
+        let tokens = mask
+            .sum_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?
+            .max(1.0);
+        let kl_mean = (&kl.detach() * &mask)?
+            .sum_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?
+            / tokens;
         // The clip binds where the clipped objective is the smaller one and differs from the
         // unclipped: ρ > 1 + ε with A > 0, or ρ < 1 − ε with A < 0.
-        let active = unclipped_obj.detach().gt(&clipped_obj.detach())?.to_dtype(logp.dtype())?;
-        let clip_fraction = (&active * &mask)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? / tokens;
+        let active = unclipped_obj
+            .detach()
+            .gt(&clipped_obj.detach())?
+            .to_dtype(logp.dtype())?;
+        let clip_fraction = (&active * &mask)?
+            .sum_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?
+            / tokens;
         Ok(GrpoLoss {
             loss,
             kl: kl_mean,
@@ -143,7 +168,10 @@ mod tests {
         for (x, y) in s.iter().zip(&a) {
             assert!((x - y / (std + 1e-4)).abs() < 1e-12);
         }
-        assert!(group_advantages(&[5.0; 8], true).iter().all(|&x| x == 0.0), "no spread, no signal");
+        assert!(
+            group_advantages(&[5.0; 8], true).iter().all(|&x| x == 0.0),
+            "no spread, no signal"
+        );
     }
 
     /// One token, one sequence: loss value and d loss / d logp against the formula.
@@ -154,9 +182,17 @@ mod tests {
         let reference = old.clone();
         let adv = Tensor::new(&[adv], &dev).unwrap();
         let mask = Tensor::new(&[[1.0f64]], &dev).unwrap();
-        let out = obj(Aggregation::Grpo).loss(v.as_tensor(), &old, &reference, &adv, &mask).unwrap();
+        let out = obj(Aggregation::Grpo)
+            .loss(v.as_tensor(), &old, &reference, &adv, &mask)
+            .unwrap();
         let grads = out.loss.backward().unwrap();
-        let g = grads.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()[0];
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[0];
         (out.loss.to_scalar::<f64>().unwrap(), g, out.clip_fraction)
     }
 
@@ -177,7 +213,10 @@ mod tests {
         let (l, g, clip) = single(0.5, 0.0, 2.0);
         let kl = (-0.5f64).exp() + 0.5 - 1.0;
         assert!((l - (-1.2 * 2.0 + beta * kl)).abs() < 1e-12);
-        assert!((g - beta * (1.0 - (-0.5f64).exp())).abs() < 1e-12, "only the KL pulls back");
+        assert!(
+            (g - beta * (1.0 - (-0.5f64).exp())).abs() < 1e-12,
+            "only the KL pulls back"
+        );
         assert_eq!(clip, 1.0);
         // Outside with A < 0: ρ large, the unclipped branch is the min → the gradient stays.
         let (_, g, clip) = single(0.5, 0.0, -2.0);
@@ -195,11 +234,15 @@ mod tests {
         let logp = Tensor::new(&[[-1.0f64, -2.0, -0.3]], &dev).unwrap();
         let mask = Tensor::ones((1, 3), DType::F64, &dev).unwrap();
         let adv = Tensor::new(&[0.0f64], &dev).unwrap();
-        let same = obj(Aggregation::Grpo).loss(&logp, &logp, &logp, &adv, &mask).unwrap();
+        let same = obj(Aggregation::Grpo)
+            .loss(&logp, &logp, &logp, &adv, &mask)
+            .unwrap();
         assert_eq!(same.kl, 0.0);
         for shift in [-3.0, -0.5, 0.2, 2.0] {
             let reference = (&logp + shift).unwrap();
-            let out = obj(Aggregation::Grpo).loss(&logp, &logp, &reference, &adv, &mask).unwrap();
+            let out = obj(Aggregation::Grpo)
+                .loss(&logp, &logp, &reference, &adv, &mask)
+                .unwrap();
             let expected = shift.exp() - shift - 1.0;
             assert!(out.kl > 0.0 && (out.kl - expected).abs() < 1e-12);
         }
@@ -214,8 +257,15 @@ mod tests {
         let adv = Tensor::new(&[1.0f64, -2.0], &dev).unwrap();
         let mask = Tensor::new(&[[1.0f64, 1.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0]], &dev).unwrap();
         let run = |agg| {
-            let o = GrpoObjective { beta: 0.0, ..obj(agg) };
-            o.loss(&logp, &logp, &logp, &adv, &mask).unwrap().loss.to_scalar::<f64>().unwrap()
+            let o = GrpoObjective {
+                beta: 0.0,
+                ..obj(agg)
+            };
+            o.loss(&logp, &logp, &logp, &adv, &mask)
+                .unwrap()
+                .loss
+                .to_scalar::<f64>()
+                .unwrap()
         };
         // grpo: mean(−3/3, 2/1) = 0.5; dr_grpo: (−3 + 2)/(2·4) = −0.125; dapo: (−3 + 2)/4 = −0.25.
         assert!((run(Aggregation::Grpo) - 0.5).abs() < 1e-12);

@@ -19,10 +19,17 @@ impl JsonlLog {
             fs::create_dir_all(dir)?;
         }
         let kept: Vec<String> = match keep_lines {
-            Some(n) if path.exists() => BufReader::new(File::open(path)?).lines().take(n).collect::<Result<_, _>>()?,
+            Some(n) if path.exists() => BufReader::new(File::open(path)?)
+                .lines()
+                .take(n)
+                .collect::<Result<_, _>>()?,
             _ => Vec::new(),
         };
-        let mut file = OpenOptions::new().create(true).write(true).truncate(true).open(path)?;
+        let mut file = OpenOptions::new()
+            .create(true)
+            .write(true)
+            .truncate(true)
+            .open(path)?;
         for l in &kept {
             writeln!(file, "{l}")?;
         }
@@ -66,7 +73,14 @@ mod tests {
         assert_eq!(log.lines(), 3);
         log.write(&serde_json::json!({ "step": 3 })).unwrap();
         let text = fs::read_to_string(&p).unwrap();
-        let steps: Vec<i64> = text.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_i64().unwrap()).collect();
+        let steps: Vec<i64> = text
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                    .as_i64()
+                    .unwrap()
+            })
+            .collect();
         assert_eq!(steps, vec![0, 1, 2, 3]);
         fs::remove_file(&p).unwrap();
     }

@@ -56,7 +56,8 @@ impl Policy {
 
     /// The built-in `tiny` model: a BPE tokenizer trained on `corpus` and a fresh model.
     pub fn tiny(corpus: &[String], seed: u64, device: &Device) -> Result<Self, PolicyError> {
-        let (model, tok) = llmctrl_lm::build_tiny(corpus, &llmctrl_lm::TinySpec::default(), seed, device)?;
+        let (model, tok) =
+            llmctrl_lm::build_tiny(corpus, &llmctrl_lm::TinySpec::default(), seed, device)?;
         Ok(Self {
             model,
             tok,
@@ -67,7 +68,11 @@ impl Policy {
 
     /// Makes every weight trainable (full fine-tuning), or adds LoRA adapters and freezes the
     /// base.
-    pub fn prepare_training(&mut self, lora: Option<&LoraSettings>, seed: u64) -> Result<(), PolicyError> {
+    pub fn prepare_training(
+        &mut self,
+        lora: Option<&LoraSettings>,
+        seed: u64,
+    ) -> Result<(), PolicyError> {
         match lora {
             None => {
                 self.model.set_all_trainable(true);
@@ -106,15 +111,21 @@ impl Policy {
 
     /// The trainable tensors by name, for checkpoints.
     pub fn trainable_tensors(&self) -> HashMap<String, Tensor> {
-        self.trainable().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect()
+        self.trainable()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect()
     }
 
     /// Restores trainable tensors saved by [`Policy::trainable_tensors`].
-    pub fn set_trainable_tensors(&self, tensors: &HashMap<String, Tensor>) -> Result<(), PolicyError> {
+    pub fn set_trainable_tensors(
+        &self,
+        tensors: &HashMap<String, Tensor>,
+    ) -> Result<(), PolicyError> {
         for (name, var) in self.trainable() {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| PolicyError::Invalid(format!("checkpoint has no tensor '{name}'")))?;
+            let t = tensors.get(&name).ok_or_else(|| {
+                PolicyError::Invalid(format!("checkpoint has no tensor '{name}'"))
+            })?;
             if t.dims() != var.dims() {
                 return Err(PolicyError::Invalid(format!(
                     "checkpoint tensor '{name}' has shape {:?}, the model {:?}",
@@ -142,12 +153,19 @@ impl Policy {
 
     /// Loads a policy saved by [`Policy::save`] under `dir`. An adapter needs its base: the
     /// one recorded in `adapter_config.json`, unless `base` overrides it.
-    pub fn load_trained(dir: &Path, base: Option<&str>, device: &Device) -> Result<Self, PolicyError> {
+    pub fn load_trained(
+        dir: &Path,
+        base: Option<&str>,
+        device: &Device,
+    ) -> Result<Self, PolicyError> {
         let adapter = dir.join("adapter");
         if adapter.join("adapter_config.json").exists() {
             let recorded = read_adapter_base(&adapter)?;
             let base_spec = base.map(str::to_string).or(recorded).ok_or_else(|| {
-                PolicyError::Invalid(format!("{}: the adapter names no base model; pass --model", adapter.display()))
+                PolicyError::Invalid(format!(
+                    "{}: the adapter names no base model; pass --model",
+                    adapter.display()
+                ))
             })?;
             let mut p = Self::load_base(&base_spec, device)?;
             p.model.load_lora(&adapter)?;
@@ -173,19 +191,26 @@ impl Policy {
 
 fn read_adapter_base(dir: &Path) -> Result<Option<String>, PolicyError> {
     let p = dir.join("adapter_config.json");
-    let text = std::fs::read_to_string(&p).map_err(|e| PolicyError::Invalid(format!("{}: {e}", p.display())))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| PolicyError::Invalid(format!("{}: {e}", p.display())))?;
-    Ok(v.get("base_model_name_or_path").and_then(|b| b.as_str()).map(str::to_string))
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| PolicyError::Invalid(format!("{}: {e}", p.display())))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| PolicyError::Invalid(format!("{}: {e}", p.display())))?;
+    Ok(v.get("base_model_name_or_path")
+        .and_then(|b| b.as_str())
+        .map(str::to_string))
 }
 
 /// Serialises tensors to safetensors bytes (sorted names: same tensors, same bytes).
 pub fn tensors_to_bytes(tensors: &HashMap<String, Tensor>) -> Result<Vec<u8>, PolicyError> {
     let mut items: Vec<(&String, &Tensor)> = tensors.iter().collect();
     items.sort_by(|a, b| a.0.cmp(b.0));
-    safetensors::serialize(items, None).map_err(|e| PolicyError::Invalid(format!("serialising tensors: {e}")))
+    safetensors::serialize(items, None)
+        .map_err(|e| PolicyError::Invalid(format!("serialising tensors: {e}")))
 }
 
-pub fn tensors_from_bytes(bytes: &[u8], device: &Device) -> Result<HashMap<String, Tensor>, PolicyError> {
+pub fn tensors_from_bytes(
+    bytes: &[u8],
+    device: &Device,
+) -> Result<HashMap<String, Tensor>, PolicyError> {
     Ok(candle_core::safetensors::load_buffer(bytes, device)?)
 }

@@ -40,12 +40,18 @@ mod tests {
             total_steps: 1000,
         };
         assert!((s.lr(0) - 2e-4 / 50.0).abs() < 1e-18);
-        assert!((s.lr(49) - 2e-4).abs() < 1e-18, "end of warm-up is the peak");
+        assert!(
+            (s.lr(49) - 2e-4).abs() < 1e-18,
+            "end of warm-up is the peak"
+        );
         assert!((s.lr(50) - 2e-4).abs() < 1e-18, "cosine starts at the peak");
         // Halfway through the decay: cos(π/2) = 0 → half the peak.
         assert!((s.lr(525) - 1e-4).abs() < 1e-15);
         assert!(s.lr(1000).abs() < 1e-20);
-        assert!(s.lr(5000).abs() < 1e-20, "past the end the rate stays at zero");
+        assert!(
+            s.lr(5000).abs() < 1e-20,
+            "past the end the rate stays at zero"
+        );
         for k in 50..1000 {
             assert!(s.lr(k + 1) <= s.lr(k), "decay is monotone");
         }

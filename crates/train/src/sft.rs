@@ -19,7 +19,9 @@ use crate::config::SftConfig;
 use crate::logs::JsonlLog;
 use crate::policy::Policy;
 use crate::schedule::WarmupCosine;
-use crate::step::{clip_and_step, mix_seed, permutation, progress_bar, restore_state, save_state, TrainError};
+use crate::step::{
+    clip_and_step, mix_seed, permutation, progress_bar, restore_state, save_state, TrainError,
+};
 
 /// One tokenised demonstration.
 #[derive(Debug, Clone)]
@@ -31,12 +33,19 @@ pub struct Example {
 
 /// Tokenises `records` as prompt ids then completion ids then EOS; records longer than
 /// `max_len` are left out and returned by index so the caller can report them.
-pub fn tokenize(policy: &Policy, records: &[Record], max_len: usize) -> Result<(Vec<Example>, Vec<usize>), TrainError> {
+pub fn tokenize(
+    policy: &Policy,
+    records: &[Record],
+    max_len: usize,
+) -> Result<(Vec<Example>, Vec<usize>), TrainError> {
     let mut out = Vec::with_capacity(records.len());
     let mut skipped = Vec::new();
     for (i, r) in records.iter().enumerate() {
         let p = policy.prompt_ids(&r.prompt)?;
-        let c = policy.tok.encode(&r.completion).map_err(|e| TrainError::Policy(e.into()))?;
+        let c = policy
+            .tok
+            .encode(&r.completion)
+            .map_err(|e| TrainError::Policy(e.into()))?;
         let mut ids = p.clone();
         ids.extend(c);
         ids.push(policy.eos());
@@ -53,7 +62,11 @@ pub fn tokenize(policy: &Policy, records: &[Record], max_len: usize) -> Result<(
 }
 
 /// A padded micro-batch: ids (B, T), attention mask (B, T), loss mask (B, T) on the targets.
-pub fn collate(examples: &[&Example], pad: u32, device: &Device) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+pub fn collate(
+    examples: &[&Example],
+    pad: u32,
+    device: &Device,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
     let t = examples.iter().map(|e| e.ids.len()).max().unwrap_or(1);
     let b = examples.len();
     let mut ids = vec![pad; b * t];
@@ -127,7 +140,12 @@ pub fn eval_loss(policy: &Policy, examples: &[Example], batch: usize) -> Result<
 }
 
 /// Greedy answers for `records`: format compliance, parse success and control quality.
-pub fn eval_answers(policy: &Policy, task: &Task, records: &[Record], max_new_tokens: usize) -> Result<(f64, f64, f64, f64), TrainError> {
+pub fn eval_answers(
+    policy: &Policy,
+    task: &Task,
+    records: &[Record],
+    max_new_tokens: usize,
+) -> Result<(f64, f64, f64, f64), TrainError> {
     if records.is_empty() {
         return Ok((f64::NAN, f64::NAN, f64::NAN, f64::NAN));
     }
@@ -136,11 +154,17 @@ pub fn eval_answers(policy: &Policy, task: &Task, records: &[Record], max_new_to
         max_new_tokens,
         ..SamplingConfig::default()
     };
-    let prompts: Vec<Vec<u32>> = records.iter().map(|r| policy.prompt_ids(&r.prompt)).collect::<Result<_, _>>()?;
+    let prompts: Vec<Vec<u32>> = records
+        .iter()
+        .map(|r| policy.prompt_ids(&r.prompt))
+        .collect::<Result<_, _>>()?;
     let completions = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
     let (mut ok, mut parsed, mut err_sum, mut ratio_sum) = (0usize, 0usize, 0.0, 0.0);
     for (r, c) in records.iter().zip(&completions) {
-        let text = policy.tok.decode(&c.tokens).map_err(|e| TrainError::Policy(e.into()))?;
+        let text = policy
+            .tok
+            .decode(&c.tokens)
+            .map_err(|e| TrainError::Policy(e.into()))?;
         let decoded = task.decode(&text);
         if decoded.format_ok() {
             ok += 1;
@@ -155,15 +179,34 @@ pub fn eval_answers(policy: &Policy, task: &Task, records: &[Record], max_new_to
         }
     }
     let n = records.len() as f64;
-    let mean = |s: f64| if parsed > 0 { s / parsed as f64 } else { f64::NAN };
-    Ok((ok as f64 / n, parsed as f64 / n, mean(err_sum), mean(ratio_sum)))
+    let mean = |s: f64| {
+        if parsed > 0 {
+            s / parsed as f64
+        } else {
+            f64::NAN
+        }
+    };
+    Ok((
+        ok as f64 / n,
+        parsed as f64 / n,
+        mean(err_sum),
+        mean(ratio_sum),
+    ))
 }
 
-fn evaluate(policy: &Policy, task: &Task, eval_examples: &[Example], eval: &[Record], cfg: &SftConfig, step: usize) -> Result<SftEval, TrainError> {
+fn evaluate(
+    policy: &Policy,
+    task: &Task,
+    eval_examples: &[Example],
+    eval: &[Record],
+    cfg: &SftConfig,
+    step: usize,
+) -> Result<SftEval, TrainError> {
     let n_loss = cfg.eval_loss_samples.min(eval_examples.len());
     let loss = eval_loss(policy, &eval_examples[..n_loss], cfg.batch_size)?;
     let n_gen = cfg.eval_generate_samples.min(eval.len());
-    let (format_compliance, parse_success, final_error_mean, cost_ratio_mean) = eval_answers(policy, task, &eval[..n_gen], cfg.eval_max_new_tokens)?;
+    let (format_compliance, parse_success, final_error_mean, cost_ratio_mean) =
+        eval_answers(policy, task, &eval[..n_gen], cfg.eval_max_new_tokens)?;
     Ok(SftEval {
         step,
         loss,
@@ -194,7 +237,16 @@ impl SftPaths {
 }
 
 /// Runs SFT on `policy` (already prepared for training: LoRA added or all weights trainable).
-pub fn run_sft(policy: &mut Policy, task: &Task, train: &[Record], eval: &[Record], cfg: &SftConfig, paths: &SftPaths, resume: bool, show_progress: bool) -> Result<SftReport, TrainError> {
+pub fn run_sft(
+    policy: &mut Policy,
+    task: &Task,
+    train: &[Record],
+    eval: &[Record],
+    cfg: &SftConfig,
+    paths: &SftPaths,
+    resume: bool,
+    show_progress: bool,
+) -> Result<SftReport, TrainError> {
     crate::config::validate_sft(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
@@ -209,7 +261,9 @@ pub fn run_sft(policy: &mut Policy, task: &Task, train: &[Record], eval: &[Recor
         );
     }
     if examples.is_empty() {
-        return Err(TrainError::Invalid("no training record fits max_seq_len".into()));
+        return Err(TrainError::Invalid(
+            "no training record fits max_seq_len".into(),
+        ));
     }
     let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
@@ -256,9 +310,15 @@ pub fn run_sft(policy: &mut Policy, task: &Task, train: &[Record], eval: &[Recor
                     let g = step * per_step + micro * cfg.batch_size + j;
                     let epoch = g / examples.len();
                     if perm_cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                        perm_cache = Some((epoch, permutation(examples.len(), mix_seed(cfg.seed, epoch as u64, 2))));
+                        perm_cache = Some((
+                            epoch,
+                            permutation(examples.len(), mix_seed(cfg.seed, epoch as u64, 2)),
+                        ));
                     }
-                    &examples[perm_cache.as_ref().map(|(_, p)| p[g % examples.len()]).unwrap_or(0)]
+                    &examples[perm_cache
+                        .as_ref()
+                        .map(|(_, p)| p[g % examples.len()])
+                        .unwrap_or(0)]
                 })
                 .collect();
             let (ids, attn, lmask) = collate(&batch, pad, &device)?;
@@ -288,7 +348,9 @@ pub fn run_sft(policy: &mut Policy, task: &Task, train: &[Record], eval: &[Recor
         let grad_norm = clip_and_step(&mut opt, &vars, &mut grads, cfg.grad_clip)?;
         last_loss = loss_sum / cfg.grad_accumulation as f64;
         if !last_loss.is_finite() {
-            return Err(TrainError::Diverged(format!("SFT loss became {last_loss} at step {step}")));
+            return Err(TrainError::Diverged(format!(
+                "SFT loss became {last_loss} at step {step}"
+            )));
         }
         let done = step + 1;
         log.write(&json!({
@@ -356,7 +418,8 @@ fn eval_line(e: &SftEval) -> serde_json::Value {
 }
 
 pub fn write_report<T: Serialize>(path: &Path, report: &T) -> Result<(), TrainError> {
-    let bytes = serde_json::to_vec_pretty(report).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    let bytes =
+        serde_json::to_vec_pretty(report).map_err(|e| TrainError::Invalid(e.to_string()))?;
     checkpoint::write_atomic(path, &bytes)?;
     Ok(())
 }
@@ -364,6 +427,7 @@ pub fn write_report<T: Serialize>(path: &Path, report: &T) -> Result<(), TrainEr
 /// Reads the report of a finished SFT stage (for the GRPO gate).
 pub fn read_report(dir: &Path) -> Result<SftReport, TrainError> {
     let p = dir.join("report.json");
-    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
 }

@@ -37,7 +37,12 @@ pub enum TrainError {
 
 /// Clips the global gradient norm to `max_norm` (when > 0), takes the optimizer step, and
 /// returns the norm before clipping.
-pub fn clip_and_step(opt: &mut AdamW, vars: &[Var], grads: &mut GradStore, max_norm: f64) -> Result<f64, TrainError> {
+pub fn clip_and_step(
+    opt: &mut AdamW,
+    vars: &[Var],
+    grads: &mut GradStore,
+    max_norm: f64,
+) -> Result<f64, TrainError> {
     let norm = llmctrl_lm::optim::grad_norm(vars, grads)?;
     if !norm.is_finite() {
         return Err(TrainError::Diverged(format!("gradient norm is {norm}")));
@@ -66,7 +71,12 @@ pub fn optimizer_bytes(opt: &AdamW) -> Result<Vec<u8>, TrainError> {
 }
 
 /// Restores moments saved by [`optimizer_bytes`] and the step count.
-pub fn load_optimizer(opt: &mut AdamW, bytes: &[u8], step: usize, device: &Device) -> Result<(), TrainError> {
+pub fn load_optimizer(
+    opt: &mut AdamW,
+    bytes: &[u8],
+    step: usize,
+    device: &Device,
+) -> Result<(), TrainError> {
     let mut map = crate::policy::tensors_from_bytes(bytes, device)?;
     let n = map.len() / 2;
     let mut moments: Vec<(Tensor, Tensor)> = Vec::with_capacity(n);
@@ -75,7 +85,11 @@ pub fn load_optimizer(opt: &mut AdamW, bytes: &[u8], step: usize, device: &Devic
         let v = map.remove(&format!("v.{i:05}"));
         match (m, v) {
             (Some(m), Some(v)) => moments.push((m, v)),
-            _ => return Err(TrainError::Invalid(format!("optimizer state lacks the moments of variable {i}"))),
+            _ => {
+                return Err(TrainError::Invalid(format!(
+                    "optimizer state lacks the moments of variable {i}"
+                )))
+            }
         }
     }
     opt.restore(step, moments)?;
@@ -83,21 +97,43 @@ pub fn load_optimizer(opt: &mut AdamW, bytes: &[u8], step: usize, device: &Devic
 }
 
 /// Saves the trainable tensors, the optimizer state and the position atomically in `dir`.
-pub fn save_state(policy: &Policy, opt: &AdamW, dir: &Path, pos: &Position) -> Result<(), TrainError> {
+pub fn save_state(
+    policy: &Policy,
+    opt: &AdamW,
+    dir: &Path,
+    pos: &Position,
+) -> Result<(), TrainError> {
     let mut files = BTreeMap::new();
-    files.insert(TRAINABLE.to_string(), crate::policy::tensors_to_bytes(&policy.trainable_tensors())?);
+    files.insert(
+        TRAINABLE.to_string(),
+        crate::policy::tensors_to_bytes(&policy.trainable_tensors())?,
+    );
     files.insert(OPTIMIZER.to_string(), optimizer_bytes(opt)?);
     checkpoint::save(dir, &files, pos)?;
     Ok(())
 }
 
 /// Restores what [`save_state`] wrote, refusing a checkpoint of another seed.
-pub fn restore_state(policy: &Policy, opt: &mut AdamW, dir: &Path, seed: u64, device: &Device) -> Result<Position, TrainError> {
+pub fn restore_state(
+    policy: &Policy,
+    opt: &mut AdamW,
+    dir: &Path,
+    seed: u64,
+    device: &Device,
+) -> Result<Position, TrainError> {
     let (pos, files) = checkpoint::load(dir)?;
     if pos.seed != seed {
-        return Err(TrainError::Invalid(format!("checkpoint {} was made with seed {}, the config says {seed}", dir.display(), pos.seed)));
+        return Err(TrainError::Invalid(format!(
+            "checkpoint {} was made with seed {}, the config says {seed}",
+            dir.display(),
+            pos.seed
+        )));
     }
-    let file = |name: &str| files.get(name).ok_or_else(|| TrainError::Invalid(format!("checkpoint {} lacks {name}", dir.display())));
+    let file = |name: &str| {
+        files.get(name).ok_or_else(|| {
+            TrainError::Invalid(format!("checkpoint {} lacks {name}", dir.display()))
+        })
+    };
     let tensors = crate::policy::tensors_from_bytes(file(TRAINABLE)?, device)?;
     policy.set_trainable_tensors(&tensors)?;
     load_optimizer(opt, file(OPTIMIZER)?, pos.step, device)?;
@@ -133,14 +169,21 @@ pub fn permutation(n: usize, seed: u64) -> Vec<usize> {
 }
 
 /// A progress bar on stderr showing step, message and ETA (none when `show` is false).
-pub fn progress_bar(show: bool, total: usize, start: usize, stage: &str) -> Option<indicatif::ProgressBar> {
+pub fn progress_bar(
+    show: bool,
+    total: usize,
+    start: usize,
+    stage: &str,
+) -> Option<indicatif::ProgressBar> {
     if !show {
         return None;
     }
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!("{stage} {{bar:30}} {{pos}}/{{len}} {{msg}} eta {{eta}}"))
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(&format!(
+            "{stage} {{bar:30}} {{pos}}/{{len}} {{msg}} eta {{eta}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_position(start as u64);
     Some(bar)

@@ -27,13 +27,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let s0 = parse_state(sys.as_ref(), &args.state)?;
     let method = match args.method.as_deref() {
         None => None,
-        Some(m) => Some(Method::parse(m).ok_or_else(|| input_error(format!("--method: unknown '{m}' (expected lqr, sqp or pmp)")))?),
+        Some(m) => Some(Method::parse(m).ok_or_else(|| {
+            input_error(format!(
+                "--method: unknown '{m}' (expected lqr, sqp or pmp)"
+            ))
+        })?),
     };
     let w = CostWeights::for_system(sys.as_ref());
     let sol = experts::solve(sys.as_ref(), &s0, method, &w).map_err(|e| match e {
         experts::ExpertError::Unsupported { .. } => input_error(e.to_string()),
         e => anyhow::anyhow!("{e}"),
     })?;
-    report::print_outcome(sys.as_ref(), &sol.trajectory, &sol.target, &sol.metrics, Some(&sol), args.json);
+    report::print_outcome(
+        sys.as_ref(),
+        &sol.trajectory,
+        &sol.target,
+        &sol.metrics,
+        Some(&sol),
+        args.json,
+    );
     Ok(())
 }

@@ -80,7 +80,11 @@ fn tiny_corpus() -> Vec<String> {
 }
 
 /// Resolve `--model` (and `--adapter`) to a model and its tokenizer.
-pub fn load_model(spec: &str, adapter: Option<&Path>, seed: u64) -> anyhow::Result<(Model, Tokenizer)> {
+pub fn load_model(
+    spec: &str,
+    adapter: Option<&Path>,
+    seed: u64,
+) -> anyhow::Result<(Model, Tokenizer)> {
     let dev = Device::Cpu;
     let (mut model, tok) = if spec == "tiny" {
         eprintln!(

@@ -45,10 +45,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let task = Task::from_system(parse_system(&args.system)?);
     let (train, eval) = read_data(&args.data, task.name())?;
     let full = args.model == "tiny";
-    let cfg: GrpoConfig = layered(GrpoConfig::preset(parse_preset(&args.preset)?, task.name(), full), args.config.as_deref())?;
+    let cfg: GrpoConfig = layered(
+        GrpoConfig::preset(parse_preset(&args.preset)?, task.name(), full),
+        args.config.as_deref(),
+    )?;
     config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let sft = llmctrl_train::sft::read_report(&args.adapter)
-        .map_err(|e| input_error(format!("--adapter: {e} (is it the output directory of `llmctrl sft`?)")))?;
+    let sft = llmctrl_train::sft::read_report(&args.adapter).map_err(|e| {
+        input_error(format!(
+            "--adapter: {e} (is it the output directory of `llmctrl sft`?)"
+        ))
+    })?;
     let compliance = sft.eval.as_ref().map_or(0.0, |e| e.format_compliance);
     if compliance < cfg.format_gate && !args.force {
         return Err(input_error(format!(
@@ -59,7 +65,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let device = Device::Cpu;
     let base = (!full).then_some(args.model.as_str());
-    let mut policy = Policy::load_trained(&args.adapter, base, &device).map_err(|e| input_error(format!("--adapter: {e}")))?;
+    let mut policy = Policy::load_trained(&args.adapter, base, &device)
+        .map_err(|e| input_error(format!("--adapter: {e}")))?;
     // The frozen reference is the SFT policy as loaded.
     let reference = policy.model.deep_clone()?;
     if policy.lora {
@@ -68,13 +75,30 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         policy.model.set_all_trainable(true);
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    llmctrl_train::checkpoint::write_atomic(&args.out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(
+        &args.out.join("config.toml"),
+        toml::to_string(&cfg)?.as_bytes(),
+    )?;
     let paths = GrpoPaths {
         out: args.out.clone(),
-        log: args.log.clone().unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl")),
+        log: args
+            .log
+            .clone()
+            .unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl")),
     };
-    let report = run_grpo(&mut policy, &reference, &task, &train, &eval, &cfg, &paths, args.resume, !args.json)?;
+    let report = run_grpo(
+        &mut policy,
+        &reference,
+        &task,
+        &train,
+        &eval,
+        &cfg,
+        &paths,
+        args.resume,
+        !args.json,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

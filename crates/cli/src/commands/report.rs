@@ -10,7 +10,14 @@ fn rows(flat: &[f64], width: usize) -> Vec<Vec<f64>> {
     flat.chunks(width).map(|c| c.to_vec()).collect()
 }
 
-pub fn print_outcome(sys: &dyn System, traj: &Trajectory, target: &[f64], metrics: &Metrics, expert: Option<&Solution>, as_json: bool) {
+pub fn print_outcome(
+    sys: &dyn System,
+    traj: &Trajectory,
+    target: &[f64],
+    metrics: &Metrics,
+    expert: Option<&Solution>,
+    as_json: bool,
+) {
     if as_json {
         let mut obj = json!({
             "system": sys.name(),
@@ -42,11 +49,21 @@ pub fn print_outcome(sys: &dyn System, traj: &Trajectory, target: &[f64], metric
     }
     let syms: Vec<&str> = sys.states().iter().map(|c| c.symbol.as_str()).collect();
     let csyms: Vec<&str> = sys.controls().iter().map(|c| c.symbol.as_str()).collect();
-    println!("{:>4} {:>8}  {:<36} {}", "step", "t [s]", syms.join(", "), csyms.join(", "));
+    println!(
+        "{:>4} {:>8}  {:<36} {}",
+        "step",
+        "t [s]",
+        syms.join(", "),
+        csyms.join(", ")
+    );
     for k in 0..=traj.steps() {
         let s: Vec<String> = traj.state(k).iter().map(|v| format!("{v:>9.4}")).collect();
         let a = if k < traj.steps() {
-            traj.control(k).iter().map(|v| format!("{v:>8.3}")).collect::<Vec<_>>().join(" ")
+            traj.control(k)
+                .iter()
+                .map(|v| format!("{v:>8.3}"))
+                .collect::<Vec<_>>()
+                .join(" ")
         } else {
             String::new()
         };
@@ -60,7 +77,10 @@ pub fn print_outcome(sys: &dyn System, traj: &Trajectory, target: &[f64], metric
     } else {
         println!("constraints: {} violation(s)", metrics.violations.len());
         for v in &metrics.violations {
-            println!("  {:?} {} at step {}: {:.4} is {:.4} outside its bound", v.kind, v.symbol, v.step, v.value, v.excess);
+            println!(
+                "  {:?} {} at step {}: {:.4} is {:.4} outside its bound",
+                v.kind, v.symbol, v.step, v.value, v.excess
+            );
         }
     }
 }

@@ -56,7 +56,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!("mean NLL {nll:.4} nats/token over {n} tokens (perplexity {:.2})", nll.exp());
+        println!(
+            "mean NLL {nll:.4} nats/token over {n} tokens (perplexity {:.2})",
+            nll.exp()
+        );
     }
     Ok(())
 }

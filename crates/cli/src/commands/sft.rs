@@ -47,11 +47,19 @@ pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<R
     let read = |name: &str| -> anyhow::Result<Vec<Record>> {
         let p = dir.join(name);
         if !p.exists() {
-            return Err(input_error(format!("--data: {} does not exist (run `llmctrl data` first)", p.display())));
+            return Err(input_error(format!(
+                "--data: {} does not exist (run `llmctrl data` first)",
+                p.display()
+            )));
         }
         let recs = read_jsonl(&p).map_err(|e| input_error(format!("{}: {e}", p.display())))?;
         if let Some(r) = recs.iter().find(|r| r.system != system) {
-            return Err(input_error(format!("{}: record {} is for {}, not {system}", p.display(), r.id, r.system)));
+            return Err(input_error(format!(
+                "{}: record {} is for {}, not {system}",
+                p.display(),
+                r.id,
+                r.system
+            )));
         }
         Ok(recs)
     };
@@ -64,8 +72,10 @@ where
     T: serde::Serialize + for<'de> serde::Deserialize<'de>,
 {
     let Some(path) = file else { return Ok(preset) };
-    let text = std::fs::read_to_string(path).map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
-    let overlay: toml::Table = toml::from_str(&text).map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
+    let overlay: toml::Table = toml::from_str(&text)
+        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
     let mut base = toml::Table::try_from(&preset).context("serialising the preset")?;
     for (k, v) in overlay {
         base.insert(k, v);
@@ -81,7 +91,14 @@ pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
 
 /// The policy to fine-tune: a fresh `tiny` (kept in OUT/base so a resume finds the same
 /// tokenizer and initial weights) or a pretrained model.
-pub fn base_policy(model: &str, train: &[Record], out: &Path, seed: u64, resume: bool, device: &Device) -> anyhow::Result<Policy> {
+pub fn base_policy(
+    model: &str,
+    train: &[Record],
+    out: &Path,
+    seed: u64,
+    resume: bool,
+    device: &Device,
+) -> anyhow::Result<Policy> {
     if model != "tiny" {
         return Policy::load_base(model, device).map_err(|e| input_error(format!("--model: {e}")));
     }
@@ -91,9 +108,13 @@ pub fn base_policy(model: &str, train: &[Record], out: &Path, seed: u64, resume:
         p.base = base_dir.display().to_string();
         return Ok(p);
     }
-    let corpus: Vec<String> = train.iter().flat_map(|r| [r.prompt.clone(), r.completion.clone()]).collect();
+    let corpus: Vec<String> = train
+        .iter()
+        .flat_map(|r| [r.prompt.clone(), r.completion.clone()])
+        .collect();
     let p = Policy::tiny(&corpus, seed, device)?;
-    llmctrl_lm::save_pretrained(&p.model, &p.tok, &base_dir).context("saving the tiny base model")?;
+    llmctrl_lm::save_pretrained(&p.model, &p.tok, &base_dir)
+        .context("saving the tiny base model")?;
     Ok(Policy {
         base: base_dir.display().to_string(),
         ..p
@@ -105,18 +126,44 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let task = Task::from_system(sys);
     let (train, eval) = read_data(&args.data, task.name())?;
     let full = args.model == "tiny";
-    let cfg: SftConfig = layered(SftConfig::preset(parse_preset(&args.preset)?, full), args.config.as_deref())?;
+    let cfg: SftConfig = layered(
+        SftConfig::preset(parse_preset(&args.preset)?, full),
+        args.config.as_deref(),
+    )?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
     let device = Device::Cpu;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    llmctrl_train::checkpoint::write_atomic(&args.out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
-    let mut policy = base_policy(&args.model, &train, &args.out, cfg.seed, args.resume, &device)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(
+        &args.out.join("config.toml"),
+        toml::to_string(&cfg)?.as_bytes(),
+    )?;
+    let mut policy = base_policy(
+        &args.model,
+        &train,
+        &args.out,
+        cfg.seed,
+        args.resume,
+        &device,
+    )?;
     policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
     let paths = SftPaths {
         out: args.out.clone(),
-        log: args.log.clone().unwrap_or_else(|| args.out.join("logs").join("sft.jsonl")),
+        log: args
+            .log
+            .clone()
+            .unwrap_or_else(|| args.out.join("logs").join("sft.jsonl")),
     };
-    let report = run_sft(&mut policy, &task, &train, &eval, &cfg, &paths, args.resume, !args.json)?;
+    let report = run_sft(
+        &mut policy,
+        &task,
+        &train,
+        &eval,
+        &cfg,
+        &paths,
+        args.resume,
+        !args.json,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

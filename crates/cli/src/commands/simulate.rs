@@ -25,14 +25,18 @@ pub struct Args {
 
 /// Parses a JSON list of numbers or of vectors into row-major N × m controls.
 pub fn parse_controls(sys: &dyn System, text: &str, source: &str) -> anyhow::Result<Vec<f64>> {
-    let value: serde_json::Value =
-        serde_json::from_str(text).map_err(|e| input_error(format!("{source}: not valid JSON ({e})")))?;
+    let value: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| input_error(format!("{source}: not valid JSON ({e})")))?;
     let list = value
         .as_array()
         .ok_or_else(|| input_error(format!("{source}: expected a JSON list of controls")))?;
     let (m, steps) = (sys.control_dim(), sys.steps());
     if list.len() != steps {
-        return Err(input_error(format!("{source}: {} needs {steps} controls, got {}", sys.name(), list.len())));
+        return Err(input_error(format!(
+            "{source}: {} needs {steps} controls, got {}",
+            sys.name(),
+            list.len()
+        )));
     }
     let mut out = Vec::with_capacity(steps * m);
     for (k, item) in list.iter().enumerate() {
@@ -41,12 +45,20 @@ pub fn parse_controls(sys: &dyn System, text: &str, source: &str) -> anyhow::Res
             x => vec![x.as_f64()],
         };
         if row.len() != m {
-            return Err(input_error(format!("{source}: control {k} has {} values, {} needs {m}", row.len(), sys.name())));
+            return Err(input_error(format!(
+                "{source}: control {k} has {} values, {} needs {m}",
+                row.len(),
+                sys.name()
+            )));
         }
         for (i, v) in row.into_iter().enumerate() {
             match v {
                 Some(v) if v.is_finite() => out.push(v),
-                _ => return Err(input_error(format!("{source}: control {k}, component {i} is not a finite number"))),
+                _ => {
+                    return Err(input_error(format!(
+                        "{source}: control {k}, component {i} is not a finite number"
+                    )))
+                }
             }
         }
     }
@@ -57,13 +69,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let sys = parse_system(&args.system)?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
     let text = read_text(&args.controls)?;
-    let source = if args.controls == "-" { "stdin" } else { args.controls.as_str() };
+    let source = if args.controls == "-" {
+        "stdin"
+    } else {
+        args.controls.as_str()
+    };
     let controls = parse_controls(sys.as_ref(), &text, source)?;
     let traj = Simulator::default()
         .rollout(sys.as_ref(), &s0, &controls)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let target = sys.target(&s0);
-    let metrics = evaluate(sys.as_ref(), &traj, &target, &CostWeights::for_system(sys.as_ref()));
+    let metrics = evaluate(
+        sys.as_ref(),
+        &traj,
+        &target,
+        &CostWeights::for_system(sys.as_ref()),
+    );
     report::print_outcome(sys.as_ref(), &traj, &target, &metrics, None, args.json);
     Ok(())
 }

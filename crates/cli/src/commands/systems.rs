@@ -30,9 +30,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", json!({ "systems": rows }));
         return Ok(());
     }
-    println!("{:<18} {:<28} {:<40} {:<22} {:>9} {:>5}", "system", "state", "bounds", "control", "horizon", "N");
+    println!(
+        "{:<18} {:<28} {:<40} {:<22} {:>9} {:>5}",
+        "system", "state", "bounds", "control", "horizon", "N"
+    );
     for s in &systems {
-        let state: Vec<_> = s.states().iter().map(|c| format!("{} [{}]", c.symbol, c.unit)).collect();
+        let state: Vec<_> = s
+            .states()
+            .iter()
+            .map(|c| format!("{} [{}]", c.symbol, c.unit))
+            .collect();
         let bounds: Vec<_> = s
             .states()
             .iter()
@@ -58,7 +65,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             s.horizon_s(),
             s.steps()
         );
-        let params: Vec<_> = s.parameters().iter().map(|(k, v)| format!("{k} = {v}")).collect();
+        let params: Vec<_> = s
+            .parameters()
+            .iter()
+            .map(|(k, v)| format!("{k} = {v}"))
+            .collect();
         if !params.is_empty() {
             println!("{:<18} parameters: {}", "", params.join(", "));
         }

@@ -251,6 +251,28 @@ pub fn orbit_pmp(sys: &OrbitRaising, s0: &[f64]) -> Result<PmpSolution, ExpertEr
         ..Tolerances::default()
     };
     let fine = shooting_tolerances();
+    let solve = |start: &[f64]| {
+        newton(
+            |x| {
+                orbit_flow(sys, s0, &[x[0], x[1], 1.0], &fine).map(|(y, _)| orbit_residual(sys, &y))
+            },
+            start,
+            1e-10,
+            60,
+        )
+    };
+    // Starts near the nominal circular orbit have costates close to the nominal transfer's:
+    // Newton from those first, the grid search only when that fails. The nominal costates are
+    // a pure function of the parameters, so the result does not depend on the order of solves.
+    if s0 != NOMINAL_START {
+        if let Some(warm) = nominal_costates(sys) {
+            if let Ok(sol) =
+                solve(&warm).and_then(|(ab, res, it)| orbit_finish(sys, s0, &ab, res, it, &fine))
+            {
+                return Ok(sol);
+            }
+        }
+    }
     // Coarse grid over (λ_r/λ_v, tan φ0) for a starting point inside Newton's basin.
     let mut best: Option<(f64, [f64; 2])> = None;
     for ia in 0..13 {
@@ -269,14 +291,41 @@ pub fn orbit_pmp(sys: &OrbitRaising, s0: &[f64]) -> Result<PmpSolution, ExpertEr
     let (_, start) = best.ok_or_else(|| {
         ExpertError::Simulation("no orbit costate guess could be integrated".into())
     })?;
-    let (ab, residual, iters) = newton(
-        |x| orbit_flow(sys, s0, &[x[0], x[1], 1.0], &fine).map(|(y, _)| orbit_residual(sys, &y)),
-        &start,
-        1e-10,
-        60,
-    )?;
+    let (ab, residual, iters) = solve(&start)?;
+    orbit_finish(sys, s0, &ab, residual, iters, &fine)
+}
+
+/// The classic start: the circular orbit of radius 1.
+const NOMINAL_START: [f64; 3] = [1.0, 0.0, 1.0];
+
+/// (λ_r/λ_v, λ_u/λ_v) at t = 0 of the transfer from [`NOMINAL_START`], per parameter set.
+static NOMINAL_COSTATES: std::sync::Mutex<Vec<(String, Option<[f64; 2]>)>> =
+    std::sync::Mutex::new(Vec::new());
+
+fn nominal_costates(sys: &OrbitRaising) -> Option<[f64; 2]> {
+    let key = format!("{:?}", sys.params);
+    let mut cache = NOMINAL_COSTATES.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, ab)) = cache.iter().find(|(k, _)| *k == key) {
+        return *ab;
+    }
+    let ab = orbit_pmp(sys, &NOMINAL_START)
+        .ok()
+        .map(|p| [p.costate0[0], p.costate0[1]]);
+    cache.push((key, ab));
+    ab
+}
+
+/// Checks the transversality sign of a converged shooting solution and packages it.
+fn orbit_finish(
+    sys: &OrbitRaising,
+    s0: &[f64],
+    ab: &[f64],
+    residual: f64,
+    iters: usize,
+    fine: &Tolerances,
+) -> Result<PmpSolution, ExpertError> {
     let lambda0 = vec![ab[0], ab[1], 1.0];
-    let (y, angles) = orbit_flow(sys, s0, &lambda0, &fine)?;
+    let (y, angles) = orbit_flow(sys, s0, &lambda0, fine)?;
     let scale = y[3] - y[5] * sys.params.mu.sqrt() / (2.0 * y[0].powf(1.5));
     if scale <= 0.0 {
         return Err(ExpertError::NotConverged(

@@ -545,8 +545,10 @@ pub fn solve_sqp(
             continue;
         }
         if alpha < 1e-8 {
-            // No descent along the QP step: accept the point if it is already optimal enough.
-            if viol < 1e-7 && da_max < 1e-5 {
+            // No descent along the QP step: near the optimum the merit change of a step this
+            // small is below the integration noise. Accept the point when it is feasible and
+            // the remaining step is negligible (1e-4 in the controls' units).
+            if viol < 1e-8 && da_max < 1e-4 {
                 return Ok(finish(&p, &z, iter, viol, da_max));
             }
             return Err(ExpertError::NotConverged(format!(
@@ -575,7 +577,7 @@ pub fn solve_sqp(
         .chain(&lin.term)
         .map(|v| v.abs())
         .fold(0.0, f64::max);
-    if viol < 1e-7 && last_step < 1e-5 {
+    if viol < 1e-8 && last_step < 1e-4 {
         return Ok(finish(&p, &z, opts.max_iterations, viol, last_step));
     }
     Err(ExpertError::NotConverged(format!(
