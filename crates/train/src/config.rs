@@ -310,7 +310,7 @@ pub fn validate_grpo(c: &GrpoConfig) -> Result<(), ConfigError> {
     if !(c.epsilon > 0.0 && c.epsilon < 1.0) {
         return bad("epsilon must lie in (0, 1)");
     }
-    if c.beta < 0.0 || !(c.temperature > 0.0) {
+    if c.beta < 0.0 || c.temperature.is_nan() || c.temperature <= 0.0 {
         return bad("beta must be ≥ 0 and temperature > 0");
     }
     Ok(())

@@ -237,6 +237,7 @@ impl SftPaths {
 }
 
 /// Runs SFT on `policy` (already prepared for training: LoRA added or all weights trainable).
+#[allow(clippy::too_many_arguments)]
 pub fn run_sft(
     policy: &mut Policy,
     task: &Task,
