@@ -124,13 +124,15 @@ pub fn load_model(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if !args.greedy && !(args.temperature > 0.0 && args.temperature.is_finite()) {
+    let temperature_ok = args.temperature > 0.0 && args.temperature.is_finite();
+    if !args.greedy && !temperature_ok {
         return Err(anyhow::Error::new(InputError(format!(
             "--temperature {}: expected a number > 0",
             args.temperature
         ))));
     }
-    if !(0.0..=1.0).contains(&args.min_p) || !(args.top_p > 0.0 && args.top_p <= 1.0) {
+    let top_p_ok = args.top_p > 0.0 && args.top_p <= 1.0;
+    if !(0.0..=1.0).contains(&args.min_p) || !top_p_ok {
         return Err(anyhow::Error::new(InputError(format!(
             "--min-p {} / --top-p {}: expected 0 ≤ min-p ≤ 1 and 0 < top-p ≤ 1",
             args.min_p, args.top_p
