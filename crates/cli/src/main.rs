@@ -33,10 +33,18 @@ enum Command {
     Generate(commands::generate::Args),
     /// Print the mean negative log-likelihood per token of a text under a model.
     Score(commands::score::Args),
+    /// Evaluate the expert, zero control and models on a system's eval split.
+    Eval(commands::eval::Args),
+    /// Write a run's report (report/index.html, README.md and plots) from its directory.
+    Report(commands::report_cmd::Args),
+    /// One decision: the model's reasoning and controls from a state, simulated next to the expert's.
+    Control(commands::control::Args),
     /// Supervised fine-tuning on a system's demonstrations.
     Sft(commands::sft::Args),
     /// Improve an SFT policy by GRPO in simulation.
     Grpo(commands::grpo::Args),
+    /// The whole pipeline: data, SFT, GRPO, evaluation and report (resumable).
+    Run(commands::run::Args),
 }
 
 fn main() {
@@ -51,8 +59,12 @@ fn main() {
         Command::Data(args) => commands::data::run(args),
         Command::Generate(args) => commands::generate::run(args),
         Command::Score(args) => commands::score::run(args),
+        Command::Eval(args) => commands::eval::run(args),
+        Command::Report(args) => commands::report_cmd::run(args),
+        Command::Control(args) => commands::control::run(args),
         Command::Sft(args) => commands::sft::run(args),
         Command::Grpo(args) => commands::grpo::run(args),
+        Command::Run(args) => commands::run::run(args),
     };
     if let Err(err) = result {
         // Input faults (a bad flag value, a malformed file) exit 2, as clap does for bad usage;

@@ -119,12 +119,19 @@ pub fn completion_logprobs(
 pub struct GrpoReport {
     pub steps: usize,
     /// Mean reward of the fixed eval states (same seeds) before and after training.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_reward_before: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_reward_after: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_final_error_before: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_final_error_after: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_format_before: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub eval_format_after: f64,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub wall_s: f64,
     pub policy_dir: PathBuf,
 }

@@ -94,14 +94,19 @@ pub fn collate(
 pub struct SftEval {
     pub step: usize,
     /// Mean completion-token NLL.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub loss: f64,
     /// Fraction of greedy answers that follow the protocol.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub format_compliance: f64,
     /// Fraction of greedy answers whose controls could be read.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub parse_success: f64,
     /// Mean final error of the parsed answers (NaN when none parsed).
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub final_error_mean: f64,
     /// Mean J_model / J_expert of the parsed answers.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub cost_ratio_mean: f64,
     pub answers: usize,
 }
@@ -110,14 +115,17 @@ pub struct SftEval {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SftReport {
     pub steps: usize,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub final_train_loss: f64,
     pub eval: Option<SftEval>,
     /// Format compliance reached the gate (DESIGN.md §8: 95 %).
     pub gate_passed: bool,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub format_gate: f64,
     /// Training records longer than max_seq_len, left out.
     pub skipped_too_long: usize,
     pub trainable_params: usize,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
     pub wall_s: f64,
     /// Where the trained policy was saved.
     pub policy_dir: PathBuf,

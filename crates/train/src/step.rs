@@ -143,6 +143,13 @@ pub fn restore_state(
 const TRAINABLE: &str = "trainable.safetensors";
 const OPTIMIZER: &str = "optimizer.safetensors";
 
+/// Reads a float that JSON may hold as `null`: serde_json writes NaN (e.g. "no answer
+/// parsed, so no mean final error") as null.
+pub fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// A seed for stream `stream` of step `step`: every random draw of a step comes from
 /// (run seed, step), so a resumed run draws exactly what an uninterrupted one would.
 pub fn mix_seed(seed: u64, step: u64, stream: u64) -> u64 {

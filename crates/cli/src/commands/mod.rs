@@ -1,13 +1,17 @@
 //! One module per `llmctrl` subcommand: its flags (`Args`) and its `run`.
 
+pub mod control;
 pub mod data;
+pub mod eval;
 pub mod expert;
 pub mod generate;
 pub mod grpo;
 pub mod parse;
 pub mod prompt;
 mod report;
+pub mod report_cmd;
 pub mod reward;
+pub mod run;
 pub mod score;
 pub mod sft;
 pub mod simulate;

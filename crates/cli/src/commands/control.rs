@@ -1,0 +1,183 @@
+//! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
+//! gives the controls; both its controls and the expert's are simulated side by side.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use llmctrl_eval::{decide, load_model, Decoding, ModelPolicy, Outcome, PromptStyle};
+
+use crate::input::{input_error, parse_state, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The system: double_integrator, van_der_pol, orbit_raising or detumbling.
+    #[arg(long)]
+    pub system: String,
+    /// The initial state, comma-separated (e.g. `0.5,-0.3`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub state: String,
+    /// The model: a trained model directory (e.g. runs/x/grpo), any HF model directory, a
+    /// .gguf file, or `tiny` (random weights: noise, for trying the command).
+    #[arg(long)]
+    pub model: String,
+    /// A PEFT LoRA adapter directory to apply on the model.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// Sample the answer (temperature --temperature, min-p 0.1, seeded by --seed) instead of
+    /// decoding greedily.
+    #[arg(long)]
+    pub sample: bool,
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Most new tokens of the answer.
+    #[arg(long, default_value_t = 768)]
+    pub max_tokens: usize,
+    /// Wrap the prompt in the model's ChatML template.
+    #[arg(long)]
+    pub chat: bool,
+    /// Print one JSON object (prompt, answer, both outcomes).
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn print_outcome(who: &str, o: &Outcome) {
+    let m = &o.metrics;
+    let controls: Vec<String> = o
+        .controls
+        .iter()
+        .map(|r| {
+            let v: Vec<String> = r.iter().map(|a| format!("{a:.3}")).collect();
+            if r.len() == 1 {
+                v[0].clone()
+            } else {
+                format!("[{}]", v.join(", "))
+            }
+        })
+        .collect();
+    let last = o.states.last().cloned().unwrap_or_default();
+    let s: Vec<String> = last.iter().map(|x| format!("{x:.4}")).collect();
+    println!("{who}:");
+    println!("  controls    {}", controls.join(", "));
+    println!("  s_N         ({})", s.join(", "));
+    println!(
+        "  J = {:.5}   final error = {:.3e}   effort = {:.4}   convergence = {:.0} %   {}",
+        m.cost,
+        m.final_error,
+        m.effort,
+        100.0 * m.convergence,
+        if m.constraints_satisfied {
+            "all bounds hold".to_string()
+        } else {
+            format!(
+                "{} bound violation(s), max {:.4}",
+                m.violations, m.max_violation
+            )
+        }
+    );
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let sys = parse_system(&args.system)?;
+    let s0 = parse_state(sys.as_ref(), &args.state)?;
+    if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
+        return Err(input_error(format!(
+            "--temperature {}: expected a number > 0",
+            args.temperature
+        )));
+    }
+    if args.model != "tiny" && !Path::new(&args.model).exists() {
+        return Err(input_error(format!(
+            "--model {}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)",
+            args.model
+        )));
+    }
+    if let Some(a) = &args.adapter {
+        if !a.join("adapter_config.json").is_file() {
+            return Err(input_error(format!(
+                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
+                a.display()
+            )));
+        }
+    }
+    if args.model == "tiny" {
+        eprintln!("note: `--model tiny` has random weights: pass a trained model directory for a real decision");
+    }
+    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), &[], args.seed)
+        .with_context(|| format!("loading --model {}", args.model))?;
+    let mut policy = ModelPolicy::new("model", &args.model, model, tok)
+        .with_max_new_tokens(args.max_tokens)
+        .with_prompt_style(if args.chat {
+            PromptStyle::Chat
+        } else {
+            PromptStyle::Plain
+        });
+    if args.sample {
+        policy = policy.with_decoding(Decoding::Sampled {
+            temperature: args.temperature,
+            min_p: 0.1,
+            top_p: 1.0,
+            seed: args.seed,
+        });
+    }
+    let d = decide(sys.as_ref(), &s0, &policy)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&d)?);
+        return Ok(());
+    }
+    let a = &d.answer;
+    println!(
+        "{}: s0 = {:?}, target = {:?}",
+        d.system, d.initial_state, d.target
+    );
+    println!();
+    println!("reasoning ({} characters):", a.reasoning_chars);
+    println!(
+        "{}",
+        a.reasoning
+            .as_deref()
+            .unwrap_or("(no <REASONING> section)")
+            .trim()
+    );
+    println!();
+    if !a.format_ok {
+        println!(
+            "raw response ({} tokens):\n{}\n",
+            a.tokens,
+            a.response.trim_end()
+        );
+    }
+    if let Some(e) = &a.error {
+        println!("generation failed: {e}");
+    }
+    if a.defects.is_empty() {
+        println!("decoder: the answer follows the protocol");
+    } else {
+        println!(
+            "decoder: {}{}",
+            if a.fallback {
+                "no controls read, zero control used; "
+            } else {
+                ""
+            },
+            a.defects
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join("; ")
+        );
+    }
+    match &d.model {
+        Some(o) => print_outcome("model", o),
+        None => println!(
+            "model: simulation failed: {}",
+            d.model_error.as_deref().unwrap_or("unknown")
+        ),
+    }
+    print_outcome("expert", &d.expert);
+    if let Some(r) = d.cost_ratio {
+        println!("J_model / J_expert = {r:.3}");
+    }
+    Ok(())
+}

@@ -1,0 +1,258 @@
+//! `llmctrl run`: the whole pipeline for one system or all four — data → SFT → GRPO → eval →
+//! report — each stage skipped when its output already exists, so an interrupted run
+//! continues where it stopped.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use llmctrl_eval::{Controller, EvalOptions, ModelPolicy};
+use llmctrl_lm::candle_core::Device;
+use llmctrl_tasks::{GenerateOptions, Task};
+use llmctrl_train::config::{GrpoConfig, Preset, SftConfig};
+use llmctrl_train::{run_grpo, run_sft, GrpoPaths, Policy, SftPaths};
+use serde::Serialize;
+
+use super::sft::{base_policy, layered, parse_preset, read_data};
+use crate::input::{input_error, parse_system};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A system name, or `all` for the four built-in systems (one run directory each).
+    #[arg(long, default_value = "double_integrator")]
+    pub system: String,
+    /// smoke (seconds: a plumbing check), quick (the CPU default) or paper (the paper's steps).
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// `tiny` (built in, trained from scratch), a HF directory or a .gguf file (LoRA).
+    #[arg(long, default_value = "tiny")]
+    pub model: String,
+    /// The run directory (`runs/<name>`); with `--system all`, one subdirectory per system.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Dataset size (default: 2000, or 40 for smoke).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Eval-split states evaluated per controller (default: smoke 4, quick 50, paper 200).
+    #[arg(long)]
+    pub eval_states: Option<usize>,
+    /// TOML overrides for the SFT stage.
+    #[arg(long)]
+    pub sft_config: Option<PathBuf>,
+    /// TOML overrides for the GRPO stage.
+    #[arg(long)]
+    pub grpo_config: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run GRPO even when SFT missed the format gate (implied by the smoke preset).
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Everything a run was made with, written to `config.toml`.
+#[derive(Serialize)]
+struct RunConfig<'a> {
+    system: &'a str,
+    preset: &'a str,
+    model: &'a str,
+    samples: usize,
+    seed: u64,
+    eval_states: usize,
+    sft: &'a SftConfig,
+    grpo: &'a GrpoConfig,
+}
+
+fn stage(name: &str, run_dir: &Path) {
+    eprintln!("== {name} ({})", run_dir.display());
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let preset = parse_preset(&args.preset)?;
+    let systems: Vec<String> = if args.system == "all" {
+        llmctrl_control::systems::NAMES
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    } else {
+        parse_system(&args.system)?;
+        vec![args.system.clone()]
+    };
+    for name in &systems {
+        let dir = if systems.len() > 1 {
+            args.out.join(name)
+        } else {
+            args.out.clone()
+        };
+        run_one(&args, preset, name, &dir)
+            .with_context(|| format!("run of {name} in {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Result<()> {
+    let task = Task::new(system).map_err(|e| input_error(e.to_string()))?;
+    let full = args.model == "tiny";
+    let sft_cfg: SftConfig = layered(
+        SftConfig {
+            seed: args.seed,
+            ..SftConfig::preset(preset, full)
+        },
+        args.sft_config.as_deref(),
+    )?;
+    let grpo_cfg: GrpoConfig = layered(
+        GrpoConfig {
+            seed: args.seed,
+            ..GrpoConfig::preset(preset, system, full)
+        },
+        args.grpo_config.as_deref(),
+    )?;
+    let samples = args
+        .samples
+        .unwrap_or(if preset == Preset::Smoke { 40 } else { 2000 });
+    let eval_states = args.eval_states.unwrap_or(match preset {
+        Preset::Smoke => 4,
+        Preset::Quick => 50,
+        Preset::Paper => 200,
+    });
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let cfg = RunConfig {
+        system,
+        preset: &args.preset,
+        model: &args.model,
+        samples,
+        seed: args.seed,
+        eval_states,
+        sft: &sft_cfg,
+        grpo: &grpo_cfg,
+    };
+    llmctrl_train::checkpoint::write_atomic(
+        &dir.join("config.toml"),
+        toml::to_string(&cfg)?.as_bytes(),
+    )?;
+    let mut times: Vec<(&str, f64)> = Vec::new();
+
+    let data_dir = dir.join("data");
+    if !data_dir.join("eval.jsonl").exists() {
+        stage("data", dir);
+        let t = Instant::now();
+        let data = task.generate(&GenerateOptions {
+            samples,
+            seed: args.seed,
+            progress: true,
+            ..GenerateOptions::default()
+        })?;
+        llmctrl_tasks::dataset::write_dataset(&data_dir, &data)?;
+        times.push(("data", t.elapsed().as_secs_f64()));
+    }
+    let (train, eval) = read_data(&data_dir, system)?;
+    let device = Device::Cpu;
+    let logs = dir.join("logs");
+
+    let sft_dir = dir.join("sft");
+    if !sft_dir.join("report.json").exists() {
+        stage("sft", dir);
+        let t = Instant::now();
+        let resume = sft_dir.join("checkpoint").exists();
+        let mut policy = base_policy(&args.model, &train, &sft_dir, sft_cfg.seed, resume, &device)?;
+        policy.prepare_training(sft_cfg.lora.as_ref(), sft_cfg.seed)?;
+        let paths = SftPaths {
+            out: sft_dir.clone(),
+            log: logs.join("sft.jsonl"),
+        };
+        let r = run_sft(
+            &mut policy,
+            &task,
+            &train,
+            &eval,
+            &sft_cfg,
+            &paths,
+            resume,
+            true,
+        )?;
+        let e = r.eval.as_ref();
+        eprintln!(
+            "sft: format compliance {:.1} % (gate {}), eval loss {:.4}",
+            100.0 * e.map_or(f64::NAN, |e| e.format_compliance),
+            if r.gate_passed {
+                "passed"
+            } else {
+                "not passed"
+            },
+            e.map_or(f64::NAN, |e| e.loss)
+        );
+        times.push(("sft", t.elapsed().as_secs_f64()));
+    }
+    let sft_report = llmctrl_train::sft::read_report(&sft_dir)?;
+    let base = (!full).then_some(args.model.as_str());
+
+    let grpo_dir = dir.join("grpo");
+    if !grpo_dir.join("report.json").exists() {
+        if !sft_report.gate_passed && !args.force && preset != Preset::Smoke {
+            return Err(input_error(format!(
+                "SFT reached {:.1} % format compliance, below the {:.0} % gate: train longer (--sft-config) or pass --force",
+                100.0 * sft_report.eval.as_ref().map_or(0.0, |e| e.format_compliance),
+                100.0 * sft_report.format_gate
+            )));
+        }
+        stage("grpo", dir);
+        let t = Instant::now();
+        let resume = grpo_dir.join("checkpoint").exists();
+        let mut policy = Policy::load_trained(&sft_dir, base, &device)?;
+        let reference = policy.model.deep_clone()?;
+        policy.model.set_all_trainable(!policy.lora);
+        let paths = GrpoPaths {
+            out: grpo_dir.clone(),
+            log: logs.join("grpo.jsonl"),
+        };
+        let r = run_grpo(
+            &mut policy,
+            &reference,
+            &task,
+            &train,
+            &eval,
+            &grpo_cfg,
+            &paths,
+            resume,
+            true,
+        )?;
+        eprintln!(
+            "grpo: eval reward {:.4} -> {:.4}, final error {:.4} -> {:.4}, format {:.1} % -> {:.1} %",
+            r.eval_reward_before, r.eval_reward_after, r.eval_final_error_before, r.eval_final_error_after, 100.0 * r.eval_format_before, 100.0 * r.eval_format_after
+        );
+        times.push(("grpo", t.elapsed().as_secs_f64()));
+    }
+
+    let eval_dir = dir.join("eval");
+    if !eval_dir.join("summary.json").exists() {
+        stage("eval", dir);
+        let t = Instant::now();
+        let mut controllers = vec![Controller::Expert, Controller::Zero];
+        for (name, stage_dir) in [("sft", &sft_dir), ("grpo", &grpo_dir)] {
+            let p = Policy::load_trained(stage_dir, base, &device)?;
+            let source = stage_dir.display().to_string();
+            controllers.push(Controller::model(
+                ModelPolicy::new(name, &source, p.model, p.tok)
+                    .with_max_new_tokens(sft_cfg.eval_max_new_tokens),
+            ));
+        }
+        let evaluation = llmctrl_eval::evaluate(
+            task.system(),
+            &eval,
+            &controllers,
+            &EvalOptions {
+                limit: Some(eval_states),
+                progress: true,
+                ..EvalOptions::default()
+            },
+        )?;
+        llmctrl_eval::write(&evaluation, &eval_dir)?;
+        times.push(("eval", t.elapsed().as_secs_f64()));
+    }
+    stage("report", dir);
+    let files = llmctrl_eval::write_report(dir)?;
+    for (s, secs) in &times {
+        eprintln!("time {s}: {secs:.1} s");
+    }
+    println!("{}: report in {}", system, files.html.display());
+    Ok(())
+}

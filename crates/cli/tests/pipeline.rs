@@ -1,0 +1,300 @@
+//! End-to-end checks of the `llmctrl` binary: the smoke pipeline, resume after SIGKILL, and
+//! the exit code of bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_llmctrl"));
+    // One thread: the resume check compares bytes, and floating-point sums must not depend
+    // on how work is split between threads.
+    c.env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("llmctrl-e2e-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("llmctrl runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed:\n{}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+#[test]
+fn smoke_run_writes_every_output() {
+    let dir = tmp("run");
+    let run = dir.join("run");
+    ok(bin()
+        .args([
+            "run",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--out",
+        ])
+        .arg(&run));
+    let report = llmctrl_eval::smoke_check(&run).expect("every output exists and parses");
+    let summary =
+        llmctrl_eval::output::read_summary(&run.join("eval").join("summary.json")).unwrap();
+    let names: Vec<&str> = summary
+        .controllers
+        .iter()
+        .map(|c| c.name.as_str())
+        .collect();
+    for want in ["expert", "zero", "sft", "grpo"] {
+        assert!(names.contains(&want), "summary rows {names:?} lack {want}");
+    }
+    let _ = report;
+    // A second run finds every stage done and only rewrites the report.
+    let t = Instant::now();
+    ok(bin()
+        .args([
+            "run",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--out",
+        ])
+        .arg(&run));
+    assert!(t.elapsed() < Duration::from_secs(60), "stages were redone");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn manifest_step(dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.join("checkpoint").join("manifest.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["position"]["step"].as_u64()
+}
+
+#[test]
+fn grpo_resumed_after_sigkill_matches_an_uninterrupted_run() {
+    let dir = tmp("resume");
+    let data = dir.join("data");
+    let sft = dir.join("sft");
+    ok(bin()
+        .args([
+            "data",
+            "--system",
+            "double_integrator",
+            "--samples",
+            "24",
+            "--out",
+        ])
+        .arg(&data));
+    ok(bin()
+        .args([
+            "sft",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--json",
+            "--data",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&sft));
+    let cfg = dir.join("grpo.toml");
+    std::fs::write(&cfg, "steps = 8\ncheckpoint_every = 1\n").unwrap();
+    let grpo = |out: &Path| {
+        let mut c = bin();
+        c.args([
+            "grpo",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--force",
+            "--json",
+            "--adapter",
+        ])
+        .arg(&sft)
+        .arg("--data")
+        .arg(&data)
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(out);
+        c
+    };
+    let straight = dir.join("straight");
+    ok(&mut grpo(&straight));
+
+    let killed = dir.join("killed");
+    let mut child = grpo(&killed)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    loop {
+        if manifest_step(&killed).is_some_and(|s| s >= 2) {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "no checkpoint appeared"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it could be killed"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    let at = manifest_step(&killed).unwrap();
+    assert!(at < 8, "killed too late to test resume (step {at})");
+    assert!(!killed.join("report.json").exists());
+    ok(grpo(&killed).arg("--resume"));
+    let a = std::fs::read(straight.join("model").join("model.safetensors")).unwrap();
+    let b = std::fs::read(killed.join("model").join("model.safetensors")).unwrap();
+    assert!(
+        a == b,
+        "the resumed run's weights differ from the uninterrupted run's"
+    );
+    // The resumed log has one line per step, like the uninterrupted one.
+    let lines = |p: &Path| {
+        std::fs::read_to_string(p.join("logs").join("grpo.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(lines(&straight), 8);
+    assert_eq!(lines(&killed), 8);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_corrupt_checkpoint_is_refused_with_a_clear_message() {
+    let dir = tmp("corrupt");
+    let data = dir.join("data");
+    let sft = dir.join("sft");
+    ok(bin()
+        .args([
+            "data",
+            "--system",
+            "double_integrator",
+            "--samples",
+            "12",
+            "--out",
+        ])
+        .arg(&data));
+    ok(bin()
+        .args([
+            "sft",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--json",
+            "--data",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&sft));
+    let ckpt = sft.join("checkpoint").join("trainable.safetensors");
+    let bytes = std::fs::read(&ckpt).unwrap();
+    std::fs::write(&ckpt, &bytes[..bytes.len() / 3]).unwrap();
+    let out = bin()
+        .args([
+            "sft",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--resume",
+            "--data",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&sft)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("truncated or corrupt"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_input_exits_2_with_one_line_naming_the_fault() {
+    let cases: [(&[&str], &str); 5] = [
+        (
+            &["expert", "--system", "pendulum", "--state", "1,2"],
+            "unknown system 'pendulum'",
+        ),
+        (
+            &["expert", "--system", "detumbling", "--state", "0.1,0.2"],
+            "has 3 state values",
+        ),
+        (
+            &["expert", "--system", "van_der_pol", "--state", "0.1,nan"],
+            "not finite",
+        ),
+        (
+            &[
+                "simulate",
+                "--system",
+                "double_integrator",
+                "--state",
+                "0,0",
+                "--controls",
+                "/nonexistent.json",
+            ],
+            "/nonexistent.json",
+        ),
+        (
+            &[
+                "run",
+                "--system",
+                "double_integrator",
+                "--preset",
+                "huge",
+                "--out",
+                "/tmp/x",
+            ],
+            "unknown preset",
+        ),
+    ];
+    for (args, needle) in cases {
+        let out = bin().args(args).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+    let mut child = bin()
+        .args([
+            "simulate",
+            "--system",
+            "double_integrator",
+            "--state",
+            "0,0",
+            "--controls",
+            "-",
+        ])
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child.stdin.take().unwrap().write_all(b"[1, 2, 3]").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs 10 controls, got 3"));
+}

@@ -1,0 +1,228 @@
+//! The controllers an evaluation compares: the optimal expert (the record's controls), zero
+//! control, and language-model policies (a model, optionally with a LoRA adapter, answering the
+//! record's prompt).
+
+use std::path::Path;
+
+use llmctrl_lm::candle_core::Device;
+use llmctrl_lm::generation::SamplingConfig;
+use llmctrl_lm::tiny::{tiny_model, TinySpec};
+use llmctrl_lm::tokenizer::train_bpe;
+use llmctrl_lm::weights::load_path;
+use llmctrl_lm::{Model, Tokenizer};
+use serde::{Deserialize, Serialize};
+
+use crate::error::EvalError;
+
+/// What kind of controller a row of the summary is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    /// The optimal expert's controls stored in the record.
+    Expert,
+    /// Zero control (the safe fallback; the bottom of the R_lqr scale).
+    Zero,
+    /// A language model answering the prompt.
+    Model,
+}
+
+/// How a model policy picks tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case")]
+pub enum Decoding {
+    /// The most likely token at every step (the evaluation default: deterministic).
+    Greedy,
+    /// Sampled with a seeded RNG (same seed, same answers).
+    Sampled {
+        temperature: f64,
+        min_p: f64,
+        top_p: f64,
+        seed: u64,
+    },
+}
+
+/// How a record's system and user prompts become the model's input text. Training and
+/// evaluation must use the same rendering.
+#[derive(Debug, Clone, Copy)]
+pub enum PromptStyle {
+    /// `system + "\n\n" + user + "\n"`: the record's `prompt` field and the newline the
+    /// training stage puts before the answer (`llmctrl_train::policy::PROMPT_SEPARATOR`).
+    Plain,
+    /// The tokenizer's ChatML template (system and user turns, then the assistant's turn);
+    /// plain when the tokenizer has none.
+    Chat,
+    /// A renderer given by the caller (e.g. the one the training stage used).
+    Custom(fn(&Tokenizer, &str, &str) -> String),
+}
+
+/// The model's input text for one problem.
+pub fn render_prompt(tok: &Tokenizer, system: &str, user: &str, style: PromptStyle) -> String {
+    match style {
+        PromptStyle::Plain => format!("{system}\n\n{user}\n"),
+        PromptStyle::Chat => tok
+            .chat_prompt(Some(system), user)
+            .unwrap_or_else(|| format!("{system}\n\n{user}\n")),
+        PromptStyle::Custom(f) => f(tok, system, user),
+    }
+}
+
+/// A language-model controller.
+pub struct ModelPolicy {
+    /// The row name in the summary, e.g. `sft` or `grpo`.
+    pub name: String,
+    /// What was loaded, for the report (`runs/x/sft`, `tiny`, a .gguf path).
+    pub source: String,
+    pub model: Model,
+    pub tokenizer: Tokenizer,
+    pub decoding: Decoding,
+    pub prompt_style: PromptStyle,
+    /// Most new tokens per answer (cut further when the prompt nears the context length).
+    pub max_new_tokens: usize,
+}
+
+impl ModelPolicy {
+    /// A greedy policy with plain prompts and a 768-token answer budget.
+    pub fn new(name: &str, source: &str, model: Model, tokenizer: Tokenizer) -> Self {
+        Self {
+            name: name.to_string(),
+            source: source.to_string(),
+            model,
+            tokenizer,
+            decoding: Decoding::Greedy,
+            prompt_style: PromptStyle::Plain,
+            max_new_tokens: 768,
+        }
+    }
+
+    pub fn with_decoding(mut self, d: Decoding) -> Self {
+        self.decoding = d;
+        self
+    }
+
+    pub fn with_prompt_style(mut self, s: PromptStyle) -> Self {
+        self.prompt_style = s;
+        self
+    }
+
+    pub fn with_max_new_tokens(mut self, n: usize) -> Self {
+        self.max_new_tokens = n;
+        self
+    }
+
+    /// The sampler settings of this policy for answers of at most `max_new_tokens`.
+    pub fn sampling(&self, max_new_tokens: usize) -> SamplingConfig {
+        let base = SamplingConfig {
+            max_new_tokens,
+            stop_strings: vec!["</CONTROLS>".into()],
+            ..SamplingConfig::default()
+        };
+        match self.decoding {
+            Decoding::Greedy => SamplingConfig {
+                greedy: true,
+                ..base
+            },
+            Decoding::Sampled {
+                temperature,
+                min_p,
+                top_p,
+                seed,
+            } => SamplingConfig {
+                greedy: false,
+                temperature,
+                min_p,
+                top_p,
+                seed,
+                ..base
+            },
+        }
+    }
+}
+
+/// One row of the comparison.
+pub enum Controller {
+    Expert,
+    Zero,
+    Model(Box<ModelPolicy>),
+}
+
+impl Controller {
+    pub fn model(p: ModelPolicy) -> Self {
+        Controller::Model(Box::new(p))
+    }
+
+    pub fn name(&self) -> &str {
+        match self {
+            Controller::Expert => "expert",
+            Controller::Zero => "zero",
+            Controller::Model(p) => &p.name,
+        }
+    }
+
+    pub fn kind(&self) -> ControllerKind {
+        match self {
+            Controller::Expert => ControllerKind::Expert,
+            Controller::Zero => ControllerKind::Zero,
+            Controller::Model(_) => ControllerKind::Model,
+        }
+    }
+
+    /// What the row is, for the report: the model source and decoding for a model.
+    pub fn source(&self) -> String {
+        match self {
+            Controller::Expert => "optimal expert (record's expert controls)".into(),
+            Controller::Zero => "zero control".into(),
+            Controller::Model(p) => match p.decoding {
+                Decoding::Greedy => format!("{} (greedy)", p.source),
+                Decoding::Sampled {
+                    temperature, seed, ..
+                } => format!("{} (sampled, T = {temperature}, seed {seed})", p.source),
+            },
+        }
+    }
+}
+
+/// Loads a model spec: `tiny` (the built-in architecture with random weights and a BPE
+/// trained on `tiny_corpus`; its answers are noise until trained), a HF directory, or a .gguf
+/// file; then the PEFT adapter in `adapter`, if any.
+pub fn load_model(
+    spec: &str,
+    adapter: Option<&Path>,
+    tiny_corpus: &[String],
+    seed: u64,
+) -> Result<(Model, Tokenizer), EvalError> {
+    let dev = Device::Cpu;
+    let err = |why: String| EvalError::Model {
+        name: spec.to_string(),
+        why,
+    };
+    let (mut model, tok) = if spec == "tiny" {
+        let s = TinySpec::default();
+        let mut corpus: Vec<String> = tiny_corpus.to_vec();
+        // Every printable character, so that any prompt tokenises.
+        corpus.push((32u8..127).map(char::from).collect());
+        let tok = train_bpe(&corpus, s.vocab_size).map_err(|e| err(e.to_string()))?;
+        let model = tiny_model(&s, &tok, seed, &dev).map_err(|e| err(e.to_string()))?;
+        (model, tok)
+    } else {
+        let p = Path::new(spec);
+        if !p.exists() {
+            return Err(err(
+                "no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
+                    .into(),
+            ));
+        }
+        load_path(p, &dev).map_err(|e| err(e.to_string()))?
+    };
+    if let Some(dir) = adapter {
+        if !dir.join("adapter_config.json").exists() {
+            return Err(err(format!(
+                "adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
+                dir.display()
+            )));
+        }
+        model
+            .load_lora(dir)
+            .map_err(|e| err(format!("adapter {}: {e}", dir.display())))?;
+    }
+    Ok((model, tok))
+}

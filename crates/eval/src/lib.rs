@@ -1,0 +1,36 @@
+//! llmctrl-eval: how good is a trained controller, why, and how far from the optimum
+//! (DESIGN.md §9).
+//!
+//! - [`evaluate`]: the expert, zero control and language-model policies on the eval split,
+//!   simulated with the one integrator, with per-state metrics.
+//! - [`summary`] and [`stats`]: mean, median, 90th percentile and the J ratio per controller.
+//! - [`output`]: `eval/summary.json` and `eval/per_state.jsonl`, written atomically.
+//! - [`logs`]: readers of the SFT and GRPO training logs.
+//! - [`plots`]: the paper's figures as PNG and SVG.
+//! - [`report`]: `report/index.html` and `report/README.md` of a run directory.
+//! - [`decision`]: one state, one answer, simulated next to the expert's.
+//! - [`smoke`]: a check that a run directory holds every output and that each parses.
+
+pub mod controller;
+pub mod decision;
+pub mod error;
+pub mod evaluate;
+pub mod logs;
+pub mod output;
+pub mod plots;
+pub mod report;
+pub mod smoke;
+pub mod stats;
+pub mod summary;
+
+pub use controller::{
+    load_model, render_prompt, Controller, ControllerKind, Decoding, ModelPolicy, PromptStyle,
+};
+pub use decision::{decide, Decision, Outcome};
+pub use error::EvalError;
+pub use evaluate::{evaluate, Answer, EvalOptions, Evaluation, StateMetrics, StateResult};
+pub use output::{read, write, EvalFiles};
+pub use report::{write_report, ReportFiles};
+pub use smoke::{smoke_check, SmokeReport};
+pub use stats::Stats;
+pub use summary::{ControllerSummary, Summary};

@@ -1,0 +1,152 @@
+//! Readers of the training logs (`logs/sft.jsonl`, `logs/grpo.jsonl`). Fields the plots do not
+//! use are ignored and missing optional fields are `None`, so the logs can grow.
+
+use std::collections::BTreeMap;
+use std::io::BufRead;
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+use serde::Deserialize;
+
+use crate::error::EvalError;
+
+/// One line of `logs/sft.jsonl`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum SftEntry {
+    Train(SftTrain),
+    Eval(SftEval),
+    /// Any other kind of line (a header, a checkpoint note).
+    #[serde(other)]
+    Other,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct SftTrain {
+    pub step: usize,
+    pub loss: f64,
+    #[serde(default)]
+    pub lr: Option<f64>,
+    #[serde(default)]
+    pub grad_norm: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct SftEval {
+    pub step: usize,
+    #[serde(default)]
+    pub eval_loss: Option<f64>,
+    #[serde(default)]
+    pub format_compliance: Option<f64>,
+    #[serde(default)]
+    pub parse_success: Option<f64>,
+    #[serde(default)]
+    pub final_error_mean: Option<f64>,
+}
+
+/// The SFT log split by kind.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SftLog {
+    pub train: Vec<SftTrain>,
+    pub eval: Vec<SftEval>,
+}
+
+/// One line of `logs/grpo.jsonl`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct GrpoStep {
+    pub step: usize,
+    pub reward_mean: f64,
+    #[serde(default)]
+    pub reward_std: Option<f64>,
+    /// The G rewards of the step's group.
+    #[serde(default)]
+    pub rewards: Vec<f64>,
+    /// Weighted reward components (lqr, terminal, constraint, format, aux).
+    #[serde(default)]
+    pub components: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub kl: Option<f64>,
+    #[serde(default)]
+    pub format_compliance: Option<f64>,
+    #[serde(default)]
+    pub final_error_mean: Option<f64>,
+    #[serde(default)]
+    pub completion_len: Option<f64>,
+}
+
+fn read_lines<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, EvalError> {
+    let f = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| EvalError::io(path, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push(serde_json::from_str(&line).map_err(|e| EvalError::Parse {
+            path: path.display().to_string(),
+            line: i + 1,
+            why: e.to_string(),
+        })?);
+    }
+    Ok(out)
+}
+
+/// Reads an SFT log.
+pub fn read_sft(path: &Path) -> Result<SftLog, EvalError> {
+    let mut log = SftLog::default();
+    for e in read_lines::<SftEntry>(path)? {
+        match e {
+            SftEntry::Train(t) => log.train.push(t),
+            SftEntry::Eval(e) => log.eval.push(e),
+            SftEntry::Other => {}
+        }
+    }
+    Ok(log)
+}
+
+/// Reads a GRPO log; lines without `step` and `reward_mean` are an error that names the line.
+pub fn read_grpo(path: &Path) -> Result<Vec<GrpoStep>, EvalError> {
+    read_lines(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn readers_ignore_extra_fields_and_unknown_kinds() {
+        let dir = std::env::temp_dir().join(format!("llmctrl-eval-logs-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let sft = dir.join("sft.jsonl");
+        std::fs::write(
+            &sft,
+            "{\"kind\":\"train\",\"step\":1,\"loss\":2.5,\"lr\":1e-4,\"grad_norm\":0.3,\"tokens\":99}\n\
+             \n{\"kind\":\"header\",\"model\":\"tiny\"}\n\
+             {\"kind\":\"eval\",\"step\":1,\"eval_loss\":2.0,\"format_compliance\":0.5,\"new\":1}\n",
+        )
+        .unwrap();
+        let log = read_sft(&sft).unwrap();
+        assert_eq!(log.train.len(), 1);
+        assert_eq!(log.train[0].loss, 2.5);
+        assert_eq!(log.eval[0].format_compliance, Some(0.5));
+        assert_eq!(log.eval[0].parse_success, None);
+        let grpo = dir.join("grpo.jsonl");
+        std::fs::write(
+            &grpo,
+            "{\"step\":0,\"reward_mean\":0.1,\"reward_std\":0.2,\"rewards\":[0.0,0.2],\"components\":{\"lqr\":0.05},\"time_backward_s\":1.0}\n\
+             {\"step\":1}\n",
+        )
+        .unwrap();
+        let err = read_grpo(&grpo).unwrap_err().to_string();
+        assert!(err.contains("line 2"), "{err}");
+        std::fs::write(
+            &grpo,
+            "{\"step\":0,\"reward_mean\":0.1,\"rewards\":[0.0,0.2],\"components\":{\"lqr\":0.05}}\n",
+        )
+        .unwrap();
+        let g = read_grpo(&grpo).unwrap();
+        assert_eq!(g[0].rewards, vec![0.0, 0.2]);
+        assert_eq!(g[0].components["lqr"], 0.05);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
