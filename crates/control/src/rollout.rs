@@ -170,6 +170,49 @@ impl Simulator {
         Ok((traj, fine))
     }
 
+    /// Runs a state-feedback law `policy(step, state)` under zero-order hold on the true
+    /// dynamics: each step's control comes from the state at the step start, is brought into
+    /// the admissible set (clipped, or wrapped for angles) and held. Returns the controls
+    /// (row-major N × m).
+    pub fn closed_loop<P>(
+        &self,
+        sys: &dyn System,
+        s0: &[f64],
+        mut policy: P,
+    ) -> Result<Vec<f64>, RolloutError>
+    where
+        P: FnMut(usize, &[f64]) -> Vec<f64>,
+    {
+        validate(sys, s0, &vec![0.0; sys.steps() * sys.control_dim()])?;
+        let mut ws = Workspace::new(sys.state_dim());
+        let mut s = s0.to_vec();
+        let dt = sys.step_s();
+        let mut controls = Vec::with_capacity(sys.steps() * sys.control_dim());
+        for k in 0..sys.steps() {
+            let a: Vec<f64> = policy(k, &s)
+                .into_iter()
+                .zip(sys.controls())
+                .map(|(a, c)| c.admit(a))
+                .collect();
+            if let Some(index) = a.iter().position(|v| !v.is_finite()) {
+                return Err(RolloutError::NonFiniteControl { step: k, index });
+            }
+            integrators::integrate(
+                self.method,
+                |t, y, dy| sys.dynamics(t, y, &a, dy),
+                k as f64 * dt,
+                (k + 1) as f64 * dt,
+                &mut s,
+                &mut ws,
+                &self.tol,
+                |_, _, _| {},
+            )
+            .map_err(|source| RolloutError::Integration { step: k, source })?;
+            controls.extend(a);
+        }
+        Ok(controls)
+    }
+
     /// The rollout loop; `observe(t, y, dydt)` sees every accepted integrator step.
     pub fn rollout_observed<O>(
         &self,

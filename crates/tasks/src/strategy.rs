@@ -4,7 +4,6 @@
 
 use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts::{self, Method, Solution};
-use llmctrl_control::integrators::{self, Workspace};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
 use llmctrl_control::systems::OrbitRaising;
@@ -198,35 +197,13 @@ fn reweighted(
 }
 
 /// Runs a state-feedback law `policy(step, state)` under zero-order hold on the true dynamics.
-pub fn closed_loop<P>(sys: &dyn System, s0: &[f64], mut policy: P) -> Result<Vec<f64>, TaskError>
+pub fn closed_loop<P>(sys: &dyn System, s0: &[f64], policy: P) -> Result<Vec<f64>, TaskError>
 where
     P: FnMut(usize, &[f64]) -> Vec<f64>,
 {
-    let sim = Simulator::default();
-    let mut ws = Workspace::new(sys.state_dim());
-    let mut s = s0.to_vec();
-    let dt = sys.step_s();
-    let mut controls = Vec::with_capacity(sys.steps() * sys.control_dim());
-    for k in 0..sys.steps() {
-        let a: Vec<f64> = policy(k, &s)
-            .into_iter()
-            .zip(sys.controls())
-            .map(|(a, c)| c.admit(a))
-            .collect();
-        integrators::integrate(
-            sim.method,
-            |t, y, dy| sys.dynamics(t, y, &a, dy),
-            k as f64 * dt,
-            (k + 1) as f64 * dt,
-            &mut s,
-            &mut ws,
-            &sim.tol,
-            |_, _, _| {},
-        )
-        .map_err(|e| TaskError::Simulation(format!("closed loop, step {k}: {e}")))?;
-        controls.extend(a);
-    }
-    Ok(controls)
+    Simulator::default()
+        .closed_loop(sys, s0, policy)
+        .map_err(|e| TaskError::Simulation(format!("closed loop: {e}")))
 }
 
 fn sign(x: f64) -> f64 {

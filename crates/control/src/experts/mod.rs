@@ -197,28 +197,12 @@ pub fn lqr_saturated(
     let (a, b) = lqr::zoh_discretization(sys, target, &zero, 0.0);
     let ric = lqr::dlqr(&a, &b, w, steps)
         .ok_or_else(|| ExpertError::NotConverged("Riccati recursion lost definiteness".into()))?;
-    let sim = Simulator::default();
-    let mut controls = Vec::with_capacity(steps * m);
-    let mut s = s0.to_vec();
-    let mut ws = crate::integrators::Workspace::new(n);
-    let dt = sys.step_s();
-    for k in 0..steps {
-        let e = nalgebra::DVector::from_iterator(n, s.iter().zip(target).map(|(a, b)| a - b));
-        let u = -&ric.gains[k] * e;
-        let u: Vec<f64> = (0..m).map(|i| sys.controls()[i].admit(u[i])).collect();
-        crate::integrators::integrate(
-            sim.method,
-            |t, y, dy| sys.dynamics(t, y, &u, dy),
-            k as f64 * dt,
-            (k + 1) as f64 * dt,
-            &mut s,
-            &mut ws,
-            &sim.tol,
-            |_, _, _| {},
-        )
-        .map_err(|e| ExpertError::Simulation(format!("LQR closed loop, step {k}: {e}")))?;
-        controls.extend(u);
-    }
+    let controls = Simulator::default()
+        .closed_loop(sys, s0, |k, s| {
+            let e = nalgebra::DVector::from_iterator(n, s.iter().zip(target).map(|(a, b)| a - b));
+            (-&ric.gains[k] * e).iter().copied().collect()
+        })
+        .map_err(|e| ExpertError::Simulation(format!("LQR closed loop: {e}")))?;
     solution(sys, s0, Method::Lqr, controls, target.to_vec(), w, 0, None)
 }
 
