@@ -1,12 +1,12 @@
 //! `llmctrl grpo`: improve an SFT policy by GRPO in simulation.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
-use llmctrl_tasks::Task;
+use llmctrl_tasks::{Record, Task};
 use llmctrl_train::config::{self, GrpoConfig};
-use llmctrl_train::{run_grpo, GrpoPaths, Policy};
+use llmctrl_train::{run_grpo, GrpoPaths, GrpoReport, Policy};
 
 use super::sft::{layered, parse_preset, read_data};
 use crate::input::{input_error, parse_system};
@@ -41,6 +41,65 @@ pub struct Args {
     pub json: bool,
 }
 
+/// The GRPO stage: the SFT policy in `sft_dir` (checked against the format gate unless
+/// `force`) improved into `out`, with the SFT policy as the frozen reference.
+#[allow(clippy::too_many_arguments)]
+pub fn grpo_stage(
+    task: &Task,
+    model: &str,
+    sft_dir: &Path,
+    train: &[Record],
+    eval: &[Record],
+    cfg: &GrpoConfig,
+    out: &Path,
+    log: PathBuf,
+    resume: bool,
+    force: bool,
+    progress: bool,
+) -> anyhow::Result<GrpoReport> {
+    let sft = llmctrl_train::sft::read_report(sft_dir).map_err(|e| {
+        input_error(format!(
+            "--adapter: {e} (is it the output directory of `llmctrl sft`?)"
+        ))
+    })?;
+    let compliance = sft.eval.as_ref().map_or(0.0, |e| e.format_compliance);
+    if compliance < cfg.format_gate && !force {
+        return Err(input_error(format!(
+            "the SFT policy's format compliance is {:.1} %, below the gate of {:.0} %; train SFT longer or pass --force",
+            100.0 * compliance,
+            100.0 * cfg.format_gate
+        )));
+    }
+    let device = Device::Cpu;
+    let base = (model != "tiny").then_some(model);
+    let mut policy = Policy::load_trained(sft_dir, base, &device)
+        .map_err(|e| input_error(format!("--adapter: {e}")))?;
+    // The frozen reference is the SFT policy as loaded (a deep copy: `Clone` shares weights).
+    let reference = policy.model.deep_clone()?;
+    // With an adapter only the adapter trains; a full model trains every weight.
+    policy.model.set_all_trainable(!policy.lora);
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(
+        &out.join("config.toml"),
+        toml::to_string(cfg)?.as_bytes(),
+    )?;
+    let paths = GrpoPaths {
+        out: out.to_path_buf(),
+        log,
+    };
+    Ok(run_grpo(
+        &mut policy,
+        &reference,
+        task,
+        train,
+        eval,
+        cfg,
+        &paths,
+        resume,
+        progress,
+    )?)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let task = Task::from_system(parse_system(&args.system)?);
     let (train, eval) = read_data(&args.data, task.name())?;
@@ -50,53 +109,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.config.as_deref(),
     )?;
     config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let sft = llmctrl_train::sft::read_report(&args.adapter).map_err(|e| {
-        input_error(format!(
-            "--adapter: {e} (is it the output directory of `llmctrl sft`?)"
-        ))
-    })?;
-    let compliance = sft.eval.as_ref().map_or(0.0, |e| e.format_compliance);
-    if compliance < cfg.format_gate && !args.force {
-        return Err(input_error(format!(
-            "--adapter: the SFT policy's format compliance is {:.1} %, below the gate of {:.0} %; train SFT longer or pass --force",
-            100.0 * compliance,
-            100.0 * cfg.format_gate
-        )));
-    }
-    let device = Device::Cpu;
-    let base = (!full).then_some(args.model.as_str());
-    let mut policy = Policy::load_trained(&args.adapter, base, &device)
-        .map_err(|e| input_error(format!("--adapter: {e}")))?;
-    // The frozen reference is the SFT policy as loaded.
-    let reference = policy.model.deep_clone()?;
-    if policy.lora {
-        // load_trained attached the adapter: train it, keep the base frozen.
-        policy.model.set_all_trainable(false);
-    } else {
-        policy.model.set_all_trainable(true);
-    }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    llmctrl_train::checkpoint::write_atomic(
-        &args.out.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
-    let paths = GrpoPaths {
-        out: args.out.clone(),
-        log: args
-            .log
-            .clone()
-            .unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl")),
-    };
-    let report = run_grpo(
-        &mut policy,
-        &reference,
+    let log = args
+        .log
+        .clone()
+        .unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl"));
+    let report = grpo_stage(
         &task,
+        &args.model,
+        &args.adapter,
         &train,
         &eval,
         &cfg,
-        &paths,
+        &args.out,
+        log,
         args.resume,
+        args.force,
         !args.json,
     )?;
     if args.json {

@@ -10,10 +10,11 @@ use llmctrl_eval::{Controller, EvalOptions, ModelPolicy};
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{GenerateOptions, Task};
 use llmctrl_train::config::{GrpoConfig, Preset, SftConfig};
-use llmctrl_train::{run_grpo, run_sft, GrpoPaths, Policy, SftPaths};
+use llmctrl_train::Policy;
 use serde::Serialize;
 
-use super::sft::{base_policy, layered, parse_preset, read_data};
+use super::grpo::grpo_stage;
+use super::sft::{layered, parse_preset, read_data, sft_stage};
 use crate::input::{input_error, parse_system};
 
 #[derive(clap::Args)]
@@ -153,19 +154,14 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         stage("sft", dir);
         let t = Instant::now();
         let resume = sft_dir.join("checkpoint").exists();
-        let mut policy = base_policy(&args.model, &train, &sft_dir, sft_cfg.seed, resume, &device)?;
-        policy.prepare_training(sft_cfg.lora.as_ref(), sft_cfg.seed)?;
-        let paths = SftPaths {
-            out: sft_dir.clone(),
-            log: logs.join("sft.jsonl"),
-        };
-        let r = run_sft(
-            &mut policy,
+        let r = sft_stage(
             &task,
+            &args.model,
             &train,
             &eval,
             &sft_cfg,
-            &paths,
+            &sft_dir,
+            logs.join("sft.jsonl"),
             resume,
             true,
         )?;
@@ -182,37 +178,26 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         );
         times.push(("sft", t.elapsed().as_secs_f64()));
     }
-    let sft_report = llmctrl_train::sft::read_report(&sft_dir)?;
     let base = (!full).then_some(args.model.as_str());
 
     let grpo_dir = dir.join("grpo");
     if !grpo_dir.join("report.json").exists() {
-        if !sft_report.gate_passed && !args.force && preset != Preset::Smoke {
-            return Err(input_error(format!(
-                "SFT reached {:.1} % format compliance, below the {:.0} % gate: train longer (--sft-config) or pass --force",
-                100.0 * sft_report.eval.as_ref().map_or(0.0, |e| e.format_compliance),
-                100.0 * sft_report.format_gate
-            )));
-        }
         stage("grpo", dir);
         let t = Instant::now();
         let resume = grpo_dir.join("checkpoint").exists();
-        let mut policy = Policy::load_trained(&sft_dir, base, &device)?;
-        let reference = policy.model.deep_clone()?;
-        policy.model.set_all_trainable(!policy.lora);
-        let paths = GrpoPaths {
-            out: grpo_dir.clone(),
-            log: logs.join("grpo.jsonl"),
-        };
-        let r = run_grpo(
-            &mut policy,
-            &reference,
+        // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
+        let force = args.force || preset == Preset::Smoke;
+        let r = grpo_stage(
             &task,
+            &args.model,
+            &sft_dir,
             &train,
             &eval,
             &grpo_cfg,
-            &paths,
+            &grpo_dir,
+            logs.join("grpo.jsonl"),
             resume,
+            force,
             true,
         )?;
         eprintln!(

@@ -6,7 +6,7 @@ use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{read_jsonl, Record, Task};
 use llmctrl_train::config::{self, Preset, SftConfig};
-use llmctrl_train::{run_sft, Policy, SftPaths};
+use llmctrl_train::{run_sft, Policy, SftPaths, SftReport};
 
 use crate::input::{input_error, parse_system};
 
@@ -121,6 +121,43 @@ pub fn base_policy(
     })
 }
 
+/// The SFT stage: the base policy, prepared for training, fine-tuned into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn sft_stage(
+    task: &Task,
+    model: &str,
+    train: &[Record],
+    eval: &[Record],
+    cfg: &SftConfig,
+    out: &Path,
+    log: PathBuf,
+    resume: bool,
+    progress: bool,
+) -> anyhow::Result<SftReport> {
+    let device = Device::Cpu;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    llmctrl_train::checkpoint::write_atomic(
+        &out.join("config.toml"),
+        toml::to_string(cfg)?.as_bytes(),
+    )?;
+    let mut policy = base_policy(model, train, out, cfg.seed, resume, &device)?;
+    policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
+    let paths = SftPaths {
+        out: out.to_path_buf(),
+        log,
+    };
+    Ok(run_sft(
+        &mut policy,
+        task,
+        train,
+        eval,
+        cfg,
+        &paths,
+        resume,
+        progress,
+    )?)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sys = parse_system(&args.system)?;
     let task = Task::from_system(sys);
@@ -131,36 +168,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.config.as_deref(),
     )?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let device = Device::Cpu;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    llmctrl_train::checkpoint::write_atomic(
-        &args.out.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
-    let mut policy = base_policy(
-        &args.model,
-        &train,
-        &args.out,
-        cfg.seed,
-        args.resume,
-        &device,
-    )?;
-    policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
-    let paths = SftPaths {
-        out: args.out.clone(),
-        log: args
-            .log
-            .clone()
-            .unwrap_or_else(|| args.out.join("logs").join("sft.jsonl")),
-    };
-    let report = run_sft(
-        &mut policy,
+    let log = args
+        .log
+        .clone()
+        .unwrap_or_else(|| args.out.join("logs").join("sft.jsonl"));
+    let report = sft_stage(
         &task,
+        &args.model,
         &train,
         &eval,
         &cfg,
-        &paths,
+        &args.out,
+        log,
         args.resume,
         !args.json,
     )?;
