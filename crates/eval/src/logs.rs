@@ -74,7 +74,8 @@ pub struct GrpoStep {
     pub completion_len: Option<f64>,
 }
 
-fn read_lines<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, EvalError> {
+/// Reads a JSONL file (blank lines skipped; a bad line names its number).
+pub(crate) fn read_lines<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, EvalError> {
     let f = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {

@@ -2,7 +2,7 @@
 //! reader never sees half a file and an interrupted run leaves no output that looks finished),
 //! and read back for plots and the report.
 
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -79,20 +79,7 @@ pub fn read_summary(path: &Path) -> Result<Summary, EvalError> {
 
 /// Reads `per_state.jsonl` (blank lines skipped; a bad line names its number).
 pub fn read_per_state(path: &Path) -> Result<Vec<StateResult>, EvalError> {
-    let f = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
-    let mut out = Vec::new();
-    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| EvalError::io(path, e))?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        out.push(serde_json::from_str(&line).map_err(|e| EvalError::Parse {
-            path: path.display().to_string(),
-            line: i + 1,
-            why: e.to_string(),
-        })?);
-    }
-    Ok(out)
+    crate::logs::read_lines(path)
 }
 
 /// Reads an evaluation written by [`write`] from `dir`.

@@ -10,9 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use llmctrl_lm::{
-    next_token_logprobs, AdamW, AdamWConfig, Completion, FinishReason, Model, SamplingConfig,
-};
+use llmctrl_lm::{next_token_logprobs, Completion, FinishReason, Model, SamplingConfig};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -22,8 +20,9 @@ use crate::config::GrpoConfig;
 use crate::grpo_loss::{group_advantages, GrpoObjective};
 use crate::logs::JsonlLog;
 use crate::policy::Policy;
-use crate::schedule::WarmupCosine;
-use crate::step::{clip_and_step, mix_seed, progress_bar, restore_state, save_state, TrainError};
+use crate::step::{
+    clip_and_step, mix_seed, optimizer, progress_bar, restore_state, save_state, TrainError,
+};
 
 /// One sampled group, decoded and scored.
 pub struct Group {
@@ -222,19 +221,8 @@ pub fn run_grpo(
     let started = Instant::now();
     let device = policy.model.device().clone();
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
-    let mut opt = AdamW::new(
-        vars.clone(),
-        AdamWConfig {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        },
-    )?;
-    let schedule = WarmupCosine {
-        peak: cfg.lr,
-        warmup_steps: cfg.warmup_steps,
-        total_steps: cfg.steps,
-    };
+    let (mut opt, schedule) =
+        optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
     let objective = GrpoObjective {
         epsilon: cfg.epsilon,
         beta: cfg.beta,
@@ -443,14 +431,11 @@ pub fn run_grpo(
         wall_s: started.elapsed().as_secs_f64(),
         policy_dir,
     };
-    crate::sft::write_report(&paths.report(), &report)?;
+    crate::step::write_report(&paths.report(), &report)?;
     Ok(report)
 }
 
-/// Reads a GRPO report.
+/// Reads the report of a finished stage in `dir`.
 pub fn read_report(dir: &Path) -> Result<GrpoReport, TrainError> {
-    let p = dir.join("report.json");
-    let text = std::fs::read_to_string(&p)
-        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
+    crate::step::read_report(dir)
 }

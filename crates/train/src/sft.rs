@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use llmctrl_lm::{causal_lm_loss, AdamW, AdamWConfig, SamplingConfig};
+use llmctrl_lm::{causal_lm_loss, SamplingConfig};
 use llmctrl_tasks::{Record, Task};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -18,9 +18,9 @@ use crate::checkpoint::{self, Position};
 use crate::config::SftConfig;
 use crate::logs::JsonlLog;
 use crate::policy::Policy;
-use crate::schedule::WarmupCosine;
 use crate::step::{
-    clip_and_step, mix_seed, permutation, progress_bar, restore_state, save_state, TrainError,
+    clip_and_step, mix_seed, optimizer, permutation, progress_bar, restore_state, save_state,
+    TrainError,
 };
 
 /// One tokenised demonstration.
@@ -277,19 +277,8 @@ pub fn run_sft(
     let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let trainable_params: usize = vars.iter().map(|v| v.elem_count()).sum();
-    let mut opt = AdamW::new(
-        vars.clone(),
-        AdamWConfig {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..AdamWConfig::default()
-        },
-    )?;
-    let schedule = WarmupCosine {
-        peak: cfg.lr,
-        warmup_steps: cfg.warmup_steps,
-        total_steps: cfg.steps,
-    };
+    let (mut opt, schedule) =
+        optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
     let mut start_step = 0;
     let mut keep_lines = None;
     if resume && paths.checkpoint().join(checkpoint::MANIFEST).exists() {
@@ -414,7 +403,7 @@ pub fn run_sft(
         wall_s: started.elapsed().as_secs_f64(),
         policy_dir,
     };
-    write_report(&paths.report(), &report)?;
+    crate::step::write_report(&paths.report(), &report)?;
     Ok(report)
 }
 
@@ -426,17 +415,7 @@ fn eval_line(e: &SftEval) -> serde_json::Value {
     })
 }
 
-pub fn write_report<T: Serialize>(path: &Path, report: &T) -> Result<(), TrainError> {
-    let bytes =
-        serde_json::to_vec_pretty(report).map_err(|e| TrainError::Invalid(e.to_string()))?;
-    checkpoint::write_atomic(path, &bytes)?;
-    Ok(())
-}
-
-/// Reads the report of a finished SFT stage (for the GRPO gate).
+/// Reads the report of a finished stage in `dir`.
 pub fn read_report(dir: &Path) -> Result<SftReport, TrainError> {
-    let p = dir.join("report.json");
-    let text = std::fs::read_to_string(&p)
-        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
+    crate::step::read_report(dir)
 }

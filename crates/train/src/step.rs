@@ -6,12 +6,13 @@ use std::path::{Path, PathBuf};
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
-use llmctrl_lm::AdamW;
+use llmctrl_lm::{AdamW, AdamWConfig};
 use thiserror::Error;
 
 use crate::checkpoint::{self, CheckpointError, Position};
 use crate::config::ConfigError;
 use crate::policy::{Policy, PolicyError};
+use crate::schedule::WarmupCosine;
 
 #[derive(Debug, Error)]
 pub enum TrainError {
@@ -142,6 +143,46 @@ pub fn restore_state(
 
 const TRAINABLE: &str = "trainable.safetensors";
 const OPTIMIZER: &str = "optimizer.safetensors";
+
+/// AdamW over `vars` and its warm-up + cosine schedule, both peaking at `lr`.
+pub fn optimizer(
+    vars: &[Var],
+    lr: f64,
+    weight_decay: f64,
+    warmup_steps: usize,
+    total_steps: usize,
+) -> Result<(AdamW, WarmupCosine), TrainError> {
+    let opt = AdamW::new(
+        vars.to_vec(),
+        AdamWConfig {
+            lr,
+            weight_decay,
+            ..AdamWConfig::default()
+        },
+    )?;
+    let schedule = WarmupCosine {
+        peak: lr,
+        warmup_steps,
+        total_steps,
+    };
+    Ok((opt, schedule))
+}
+
+/// Writes a stage report as pretty JSON, atomically.
+pub fn write_report<T: serde::Serialize>(path: &Path, report: &T) -> Result<(), TrainError> {
+    let bytes =
+        serde_json::to_vec_pretty(report).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    checkpoint::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+/// Reads the `report.json` a finished stage wrote in `dir`.
+pub fn read_report<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, TrainError> {
+    let p = dir.join("report.json");
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))
+}
 
 /// Reads a float that JSON may hold as `null`: serde_json writes NaN (e.g. "no answer
 /// parsed, so no mean final error") as null.
