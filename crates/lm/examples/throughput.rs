@@ -1,6 +1,6 @@
 //! Print generation and training throughput of a model.
 //!
-//! cargo run --release -p llmctrl-lm --example throughput -- [MODEL] [--lora] [--train B T]
+//! cargo run --release -p llmctrl-lm --example throughput -- [MODEL] [--lora] [--train B T] [--steps N] [--new-tokens N]
 //!
 //! MODEL is a HF directory, a .gguf file, or `tiny` (the default: the built-in architecture,
 //! randomly initialised, with the 1024-token vocabulary of its default spec).
@@ -23,6 +23,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         spec.train_batch = args.get(i + 1).ok_or("--train B T")?.parse()?;
         spec.train_seq_len = args.get(i + 2).ok_or("--train B T")?.parse()?;
     }
+    if let Some(i) = args.iter().position(|a| a == "--steps") {
+        spec.train_steps = args.get(i + 1).ok_or("--steps N")?.parse()?;
+    }
+    if let Some(i) = args.iter().position(|a| a == "--new-tokens") {
+        spec.new_tokens = args.get(i + 1).ok_or("--new-tokens N")?.parse()?;
+    }
+    llmctrl_lm::alloc::keep_freed_memory();
     let dev = Device::Cpu;
     let model = match name.as_deref() {
         None | Some("tiny") => {

@@ -4,6 +4,7 @@
 //! temperature-scaled model distribution before top-k/top-p/min-p truncation (what GRPO's ratio
 //! and TRL's `logprobs` use).
 
+use crate::decode::DecodeWeights;
 use crate::error::{LmError, Result};
 use crate::kv_cache::KvCache;
 use crate::model::Model;
@@ -84,9 +85,21 @@ pub fn sample_token(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (
         }
         return (best as u32, logp(best));
     }
-    // Candidates sorted by probability, then truncated by top-k, min-p and top-p.
-    let mut idx: Vec<usize> = (0..logits.len()).collect();
-    idx.sort_unstable_by(|&a, &b| logits[b].total_cmp(&logits[a]));
+    // Candidates sorted by probability (ties by id, so the order is total), then truncated by
+    // top-k, min-p and top-p. Tokens that can pass min-p lie within ln(min_p) of the top logit
+    // and form a prefix of that order, so only they need sorting (a full sort of the vocabulary
+    // per row is most of the cost of a step otherwise); the margin absorbs rounding and the
+    // exact test below still decides.
+    let mut idx: Vec<usize> = Vec::new();
+    if cfg.min_p > 0.0 {
+        let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) / t;
+        let floor = top + (cfg.min_p as f32).ln() - 1e-3 * (1.0 + top.abs());
+        idx.extend((0..logits.len()).filter(|&i| logits[i] / t >= floor));
+    }
+    if idx.is_empty() {
+        idx.extend(0..logits.len());
+    }
+    idx.sort_unstable_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
     if cfg.top_k > 0 {
         idx.truncate(cfg.top_k.max(1));
     }
@@ -184,6 +197,9 @@ fn decode_loop(
         cfg.eos_ids.clone()
     };
     let max_pos = model.cfg.max_position_embeddings;
+    let vocab = model.cfg.vocab_size;
+    // The candle graph is the reference; decoding one token per row is far cheaper without it.
+    let weights = DecodeWeights::new(model)?;
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     let mut out: Vec<Completion> = (0..n)
         .map(|_| Completion {
@@ -230,10 +246,8 @@ fn decode_loop(
                 "sequence reached max_position_embeddings = {max_pos}"
             )));
         }
-        let l = model.forward_decode(&next, &mut cache)?;
-        let v = l.dim(1)?;
-        let flat: Vec<f32> = l.flatten_all()?.to_vec1()?;
-        logits = flat.chunks(v).map(|c| c.to_vec()).collect();
+        let flat = weights.step(&next, &mut cache)?;
+        logits = flat.chunks(vocab).map(|c| c.to_vec()).collect();
     }
     Ok(out)
 }

@@ -3,7 +3,10 @@
 //! PEFT adapters), tokenizers (tokenizer.json, GGUF vocabulary, BPE training for the built-in
 //! `tiny` model), KV-cache generation and sampling, AdamW and a throughput benchmark.
 
+pub mod alloc;
+pub mod attention;
 pub mod config;
+pub mod decode;
 pub mod error;
 pub mod kv_cache;
 pub mod linear;
@@ -12,6 +15,7 @@ pub mod model;
 pub mod ops;
 
 pub use config::{Config, Family};
+pub use decode::DecodeWeights;
 pub use error::{LmError, Result};
 pub use kv_cache::{KvCache, RowCache};
 pub use lora::{LoraConfig, LoraLayer};

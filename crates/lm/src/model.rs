@@ -3,12 +3,13 @@
 //! weights: `forward` (batch × sequence, autograd through every op, used by training and
 //! scoring) and `forward_decode` (one new token per row against a KV cache, used by sampling).
 
+use crate::attention::causal_attention;
 use crate::config::{Config, Family};
 use crate::error::{LmError, Result};
 use crate::kv_cache::{attend_cached, KvCache, RowCache};
 use crate::linear::{Linear, Param};
 use crate::lora::LoraConfig;
-use crate::ops::{self, AttnMask, RopeTable};
+use crate::ops::{self, RopeTable};
 use candle_core::{DType, Device, Tensor, D};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -466,7 +467,6 @@ impl Model {
         let (b, t) = input_ids.dims2()?;
         let cfg = &self.cfg;
         let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
-        let rep = nh / nkv;
         let key_mask = match attention_mask {
             Some(m) => {
                 let m: Vec<u32> = m.to_dtype(DType::U32)?.flatten_all()?.to_vec1()?;
@@ -480,13 +480,6 @@ impl Model {
                 Some(Arc::new(m.into_iter().map(|x| (x != 0) as u8).collect()))
             }
             None => None,
-        };
-        // Rows of the score tensor are (kv head, group, t): the query position is row mod T.
-        let mask = AttnMask {
-            q_len: t,
-            q_offset: 0,
-            rows_per_batch: nkv * rep * t,
-            key_mask,
         };
         let positions: Vec<usize> = (0..b).flat_map(|_| 0..t).collect();
         let rope = RopeTable::new(&positions, d, cfg.rope_theta());
@@ -525,22 +518,8 @@ impl Model {
             if collect_kv {
                 kvs.push((k.detach(), v.detach()));
             }
-            // (B, Hkv, rep·T, D): the rep query heads sharing a kv head stacked along rows,
-            // so grouped-query attention needs no copy of k and v.
-            let q = q
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((b, nkv, rep * t, d))?;
-            let k = k.transpose(1, 2)?.contiguous()?; // (B, Hkv, T, D)
-            let v = v.transpose(1, 2)?.contiguous()?; // (B, Hkv, T, D)
-            let scores = q.matmul(&k.t()?)?; // (B, Hkv, rep·T, T)
-            let p = ops::masked_softmax(&scores, scale, mask.clone())?;
-            let o = p.matmul(&v)?; // (B, Hkv, rep·T, D)
-            let o = o
-                .reshape((b, nh, t, d))?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((b, t, nh * d))?;
+            // (B, T, H·D): fused causal attention, probabilities kept for its backward.
+            let o = causal_attention(&q, &k, &v, scale, key_mask.clone())?;
             let o = a.o_proj.forward(&o, rng.as_deref_mut())?;
             x = (x + o)?;
             // 3. Pre-norm SwiGLU MLP: down(silu(gate(h)) ∘ up(h)).
@@ -550,7 +529,7 @@ impl Model {
             let m = layer
                 .mlp
                 .down_proj
-                .forward(&(g.silu()? * u)?, rng.as_deref_mut())?;
+                .forward(&ops::swiglu(&g, &u)?, rng.as_deref_mut())?;
             x = (x + m)?;
         }
         // 4. Final norm: (B, T, C)

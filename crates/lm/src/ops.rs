@@ -39,6 +39,71 @@ where
     }
 }
 
+/// e^x to within 2 ulp for the softmax, cross-entropy and SiLU kernels. libm's `expf` is a
+/// call per element; this branch-free form (Cephes' range reduction and polynomial, rounding
+/// by the 1.5·2²³ trick) is inlined and vectorised by the compiler. Exactly 0 below −87.3.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2^23
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let xc = x.clamp(-87.3, 88.3);
+    let n = (xc * LOG2E + ROUND) - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    if x < -87.3 {
+        0.0
+    } else {
+        y * scale
+    }
+}
+
+/// max(xs), −∞ for an empty slice. Eight independent lanes, because a float `fold` is a serial
+/// dependency chain the compiler may not reorder.
+#[inline]
+pub fn max_f32(xs: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = xs.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (l, &x) in lanes.iter_mut().zip(c) {
+            *l = l.max(x);
+        }
+    }
+    let mut m = lanes.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    for &x in tail {
+        m = m.max(x);
+    }
+    m
+}
+
+/// xs ← e^(xs − m) in place; returns the sum of the new values (eight lanes, as `max_f32`).
+#[inline]
+pub fn exp_sub_sum(xs: &mut [f32], m: f32) -> f32 {
+    let mut lanes = [0f32; 8];
+    let mut chunks = xs.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(c.iter_mut()) {
+            *x = exp_f32(*x - m);
+            *l += *x;
+        }
+    }
+    let mut s: f32 = lanes.iter().sum();
+    for x in chunks.into_remainder() {
+        *x = exp_f32(*x - m);
+        s += *x;
+    }
+    s
+}
+
 // ---------------------------------------------------------------------------------------------
 // RMSNorm: y = x / sqrt(mean(x²) + eps) · w, over the last dimension.
 
@@ -360,7 +425,7 @@ impl CustomOp1 for MaskedSoftmax {
             let mut sum = 0f32;
             for j in 0..=last {
                 if allowed(j) {
-                    let e = (xr[j] * scale - max).exp();
+                    let e = exp_f32(xr[j] * scale - max);
                     o[j] = e;
                     sum += e;
                 }
@@ -479,8 +544,16 @@ impl CustomOp1 for CrossEntropy {
 }
 
 pub(crate) fn log_sum_exp(z: &[f32]) -> f32 {
-    let max = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-    let s: f32 = z.iter().map(|x| (x - max).exp()).sum();
+    let max = max_f32(z);
+    let mut lanes = [0f32; 8];
+    let chunks = z.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (l, &x) in lanes.iter_mut().zip(c) {
+            *l += exp_f32(x - max);
+        }
+    }
+    let s: f32 = lanes.iter().sum::<f32>() + tail.iter().map(|&x| exp_f32(x - max)).sum::<f32>();
     max + s.ln()
 }
 
@@ -514,7 +587,7 @@ impl CustomOp2 for CrossEntropyBwd {
             let zr = &z[r * v..(r + 1) * v];
             let lse = log_sum_exp(zr);
             for j in 0..v {
-                o[j] = k * (zr[j] - lse).exp();
+                o[j] = k * exp_f32(zr[j] - lse);
             }
             o[self.targets[r] as usize] -= k;
         });
@@ -533,65 +606,332 @@ pub fn cross_entropy_rows(logits: &Tensor, targets: &[u32], weights: &[f32]) -> 
 }
 
 // ---------------------------------------------------------------------------------------------
-// Frozen linear: candle's matmul backward always computes the weight gradient. A frozen layer
-// computes its output without autograd and re-attaches only dL/dx = g·W.
+// SwiGLU: y = silu(g) ∘ u, one pass forward and one backward (candle composes SiLU's backward
+// from eight elementwise passes over the (B, T, intermediate) tensors).
 
-struct AttachInputGrad {
-    /// (out, in)
-    weight: Tensor,
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp_f32(-x))
 }
 
-impl CustomOp2 for AttachInputGrad {
+struct SwiGlu;
+
+impl CustomOp2 for SwiGlu {
     fn name(&self) -> &'static str {
-        "llmctrl-frozen-linear"
+        "llmctrl-swiglu"
     }
 
     fn cpu_fwd(
         &self,
-        _s1: &CpuStorage,
-        _l1: &Layout,
+        s1: &CpuStorage,
+        l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
     ) -> CResult<(CpuStorage, Shape)> {
-        let y = f32_data(s2, l2, self.name())?;
-        Ok((CpuStorage::F32(y.to_vec()), l2.shape().clone()))
+        let g = f32_data(s1, l1, self.name())?;
+        let u = f32_data(s2, l2, self.name())?;
+        if l1.dims() != l2.dims() {
+            bail!("swiglu: gate {:?} and up {:?} differ", l1.dims(), l2.dims());
+        }
+        let mut out = vec![0f32; g.len()];
+        let row = *l1.dims().last().unwrap_or(&1);
+        for_rows(&mut out, row, |r, o| {
+            let (gr, ur) = (&g[r * row..(r + 1) * row], &u[r * row..(r + 1) * row]);
+            for ((y, &a), &b) in o.iter_mut().zip(gr).zip(ur) {
+                *y = a * sigmoid(a) * b;
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        g: &Tensor,
+        u: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        // (2, …): [dL/dg, dL/du]
+        let both = g.apply_op3_no_bwd(u, &grad, &SwiGluBwd)?;
+        Ok((Some(both.get(0)?), Some(both.get(1)?)))
+    }
+}
+
+/// dg = dy ∘ u ∘ σ(g)(1 + g(1 − σ(g))), du = dy ∘ silu(g); stacked as (2, …).
+struct SwiGluBwd;
+
+impl CustomOp3 for SwiGluBwd {
+    fn name(&self) -> &'static str {
+        "llmctrl-swiglu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let g = f32_data(s1, l1, self.name())?;
+        let u = f32_data(s2, l2, self.name())?;
+        let dy = f32_data(s3, l3, self.name())?;
+        let n = g.len();
+        let mut out = vec![0f32; 2 * n];
+        let (dg, du) = out.split_at_mut(n);
+        let row = *l1.dims().last().unwrap_or(&1);
+        let kernel = |(r, (dgr, dur)): (usize, (&mut [f32], &mut [f32]))| {
+            let span = r * row..(r + 1) * row;
+            let (gr, ur, yr) = (&g[span.clone()], &u[span.clone()], &dy[span]);
+            for j in 0..row {
+                let sg = sigmoid(gr[j]);
+                let silu = gr[j] * sg;
+                dur[j] = yr[j] * silu;
+                dgr[j] = yr[j] * ur[j] * (sg + silu * (1.0 - sg));
+            }
+        };
+        if n >= PAR_MIN_ELEMS {
+            dg.par_chunks_mut(row)
+                .zip(du.par_chunks_mut(row))
+                .enumerate()
+                .for_each(kernel);
+        } else {
+            dg.chunks_mut(row)
+                .zip(du.chunks_mut(row))
+                .enumerate()
+                .for_each(kernel);
+        }
+        let mut dims = vec![2];
+        dims.extend_from_slice(l1.dims());
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+}
+
+/// silu(gate) ∘ up, elementwise, differentiable in both.
+pub fn swiglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
+    let (gate, up) = (gate.contiguous()?, up.contiguous()?);
+    if gate.track_op() || up.track_op() {
+        gate.apply_op2(&up, SwiGlu)
+    } else {
+        gate.apply_op2_no_bwd(&up, &SwiGlu)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Linear: y = x·Wᵀ as one op. Through candle's matmul the weight enters as a transposed view,
+// so its gradient arrives transposed and is accumulated by a strided add, and candle always
+// computes the weight gradient, so a frozen layer (LoRA) would cost as much as a trained one.
+// Here the backward pass writes dL/dx = g·W and, only when the weight trains, dL/dW = gᵀ·x
+// straight into contiguous (N, in) and (out, in) buffers.
+
+/// dst (m × n, row-major) = lhs (m × k) · rhs (k × n), with explicit element strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm_into(
+    dst: &mut [f32],
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    assert_eq!(dst.len(), m * n, "linear: output size");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst.fill(0.0);
+        return;
+    }
+    assert!(
+        (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len(),
+        "linear: lhs extent"
+    );
+    assert!(
+        (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(),
+        "linear: rhs extent"
+    );
+    let threads = rayon::current_num_threads();
+    // Below ~a million multiply-adds the thread hand-off costs more than it saves.
+    let par = if m * n * k >= 1 << 20 && threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the extents read from `lhs`/`rhs` and written to `dst` were checked above, and
+    // `dst` is an exclusive borrow distinct from the inputs.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+struct LinearOp {
+    /// Compute dL/dW in the backward pass (false for a frozen weight).
+    weight_grad: bool,
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "llmctrl-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_data(s1, l1, self.name())?;
+        let w = f32_data(s2, l2, self.name())?;
+        let (rows, inp) = l1.shape().dims2()?;
+        let (out, win) = l2.shape().dims2()?;
+        if win != inp {
+            bail!("linear: input has {inp} features, weight expects {win}");
+        }
+        let mut y = vec![0f32; rows * out];
+        // y = x · Wᵀ: element (depth i, column o) of Wᵀ is W[o, i].
+        gemm_into(&mut y, x, (inp, 1), w, (1, inp), rows, out, inp);
+        Ok((CpuStorage::F32(y), Shape::from((rows, out))))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
-        _y: &Tensor,
+        w: &Tensor,
         _res: &Tensor,
         g: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
-        let out = self.weight.dim(0)?;
-        let g2 = g.contiguous()?.reshape(((), out))?;
-        let dx = g2.matmul(&self.weight)?.reshape(x.shape())?;
-        Ok((Some(dx), None))
+        let g = g.contiguous()?;
+        let dx = g.apply_op2_no_bwd(w, &LinearDx)?;
+        let dw = if self.weight_grad {
+            Some(g.apply_op2_no_bwd(x, &LinearDw)?)
+        } else {
+            None
+        };
+        Ok((Some(dx), dw))
     }
 }
 
-/// x·Wᵀ for (…, in) → (…, out) where `weight` (out, in) gets no gradient.
-pub fn frozen_matmul(x: &Tensor, weight: &Tensor) -> CResult<Tensor> {
-    // The weight may be a Var: detach it so no path from the loss reaches it.
-    let weight = weight.detach();
-    let y = plain_matmul(&x.detach(), &weight)?;
-    if !x.track_op() {
-        return Ok(y);
+/// dL/dx = g (N, out) · W (out, in).
+struct LinearDx;
+
+impl CustomOp2 for LinearDx {
+    fn name(&self) -> &'static str {
+        "llmctrl-linear-dx"
     }
-    x.apply_op2(&y, AttachInputGrad { weight })
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let g = f32_data(s1, l1, self.name())?;
+        let w = f32_data(s2, l2, self.name())?;
+        let (rows, out) = l1.shape().dims2()?;
+        let (_, inp) = l2.shape().dims2()?;
+        let mut dx = vec![0f32; rows * inp];
+        gemm_into(&mut dx, g, (out, 1), w, (inp, 1), rows, inp, out);
+        Ok((CpuStorage::F32(dx), Shape::from((rows, inp))))
+    }
 }
 
-/// x·Wᵀ for (…, in) → (…, out) with ordinary autograd.
-pub fn plain_matmul(x: &Tensor, weight: &Tensor) -> CResult<Tensor> {
+/// dL/dW = gᵀ (out, N) · x (N, in).
+struct LinearDw;
+
+impl CustomOp2 for LinearDw {
+    fn name(&self) -> &'static str {
+        "llmctrl-linear-dw"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let g = f32_data(s1, l1, self.name())?;
+        let x = f32_data(s2, l2, self.name())?;
+        let (rows, out) = l1.shape().dims2()?;
+        let (_, inp) = l2.shape().dims2()?;
+        let mut dw = vec![0f32; out * inp];
+        gemm_into(&mut dw, g, (1, out), x, (inp, 1), out, inp, rows);
+        Ok((CpuStorage::F32(dw), Shape::from((out, inp))))
+    }
+}
+
+fn linear(x: &Tensor, weight: &Tensor, weight_grad: bool) -> CResult<Tensor> {
     let dims = x.dims().to_vec();
     let inp = *dims.last().unwrap_or(&1);
     let out = weight.dim(0)?;
-    let x2 = x.reshape(((), inp))?;
-    let y = x2.matmul(&weight.t()?)?;
+    let x2 = x.reshape(((), inp))?.contiguous()?;
+    let weight = weight.contiguous()?;
+    let op = LinearOp { weight_grad };
+    let y = if x2.track_op() || (weight_grad && weight.track_op()) {
+        x2.apply_op2(&weight, op)?
+    } else {
+        x2.apply_op2_no_bwd(&weight, &op)?
+    };
     let mut od = dims;
     if let Some(l) = od.last_mut() {
         *l = out;
     }
     y.reshape(od)
+}
+
+/// x·Wᵀ for (…, in) → (…, out) where `weight` (out, in) gets no gradient; dL/dx still flows.
+pub fn frozen_matmul(x: &Tensor, weight: &Tensor) -> CResult<Tensor> {
+    // The weight may be a Var: detach it so no path from the loss reaches it.
+    linear(x, &weight.detach(), false)
+}
+
+/// x·Wᵀ for (…, in) → (…, out), differentiable in x and W.
+pub fn plain_matmul(x: &Tensor, weight: &Tensor) -> CResult<Tensor> {
+    linear(x, weight, true)
+}
+
+#[cfg(test)]
+mod exp_tests {
+    use super::exp_f32;
+
+    #[test]
+    fn exp_matches_f64_exp_to_float_precision() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let want = (x as f64).exp();
+            let rel = ((exp_f32(x) as f64 - want) / want).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert_eq!(exp_f32(-100.0), 0.0);
+        assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+    }
 }

@@ -18,6 +18,7 @@ use std::time::Instant;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ThroughputSpec {
     pub prompt_len: usize,
+    /// New tokens per generated row; 0 skips the generation figures.
     pub new_tokens: usize,
     pub train_batch: usize,
     pub train_seq_len: usize,
@@ -75,9 +76,15 @@ pub fn measure(model: &Model, spec: &ThroughputSpec) -> Result<ThroughputReport>
         .map(|_| rng.random_range(0..v))
         .collect();
     // Warm-up (allocator, thread pool), then the timed runs.
-    gen_rate(model, &prompt, 1, 8, spec.seed)?;
-    let b1 = gen_rate(model, &prompt, 1, spec.new_tokens, spec.seed)?;
-    let b8 = gen_rate(model, &prompt, 8, spec.new_tokens, spec.seed)?;
+    let (b1, b8) = if spec.new_tokens > 0 {
+        gen_rate(model, &prompt, 1, 8, spec.seed)?;
+        (
+            gen_rate(model, &prompt, 1, spec.new_tokens, spec.seed)?,
+            gen_rate(model, &prompt, 8, spec.new_tokens, spec.seed)?,
+        )
+    } else {
+        (f64::NAN, f64::NAN)
+    };
 
     // Own copies of the weights, so training does not write into `model`'s variables.
     let mut m = model.deep_clone()?;

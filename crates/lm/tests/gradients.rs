@@ -300,3 +300,116 @@ fn adamw_step_moves_only_the_copy_and_lowers_the_loss() {
     assert!(after < before, "loss {before} → {after}");
     assert_eq!(lm_loss(&base).to_scalar::<f32>().unwrap(), before);
 }
+
+/// softmax(scale·q kᵀ) v with the causal and key masks, by the definition, for (B, T, H, D)
+/// queries and (B, T, Hkv, D) keys and values.
+fn attention_by_definition(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    (b, t, h, hkv, d): (usize, usize, usize, usize, usize),
+    scale: f32,
+    mask: &[u8],
+) -> Vec<f32> {
+    let mut out = vec![0f32; b * t * h * d];
+    for bb in 0..b {
+        for hh in 0..h {
+            let g = hh / (h / hkv);
+            for i in 0..t {
+                let qi = &q[((bb * t + i) * h + hh) * d..][..d];
+                let keys: Vec<usize> = (0..=i).filter(|&j| mask[bb * t + j] != 0).collect();
+                let s: Vec<f32> = keys
+                    .iter()
+                    .map(|&j| {
+                        let kj = &k[((bb * t + j) * hkv + g) * d..][..d];
+                        scale * qi.iter().zip(kj).map(|(a, c)| a * c).sum::<f32>()
+                    })
+                    .collect();
+                let max = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+                let e: Vec<f32> = s.iter().map(|x| (x - max).exp()).collect();
+                let z: f32 = e.iter().sum();
+                let o = &mut out[((bb * t + i) * h + hh) * d..][..d];
+                for (&j, &w) in keys.iter().zip(&e) {
+                    let vj = &v[((bb * t + j) * hkv + g) * d..][..d];
+                    for (oo, &x) in o.iter_mut().zip(vj) {
+                        *oo += w / z * x;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn fused_attention_matches_definition_and_finite_differences() {
+    use llmctrl_lm::attention::causal_attention;
+    // T = 70 crosses a 64-row chunk; 4 query heads share 2 kv heads; batch row 1 is padded.
+    let (b, t, h, hkv, d) = (2, 70, 4, 2, 8);
+    let mut flags = vec![1u8; b * t];
+    for f in flags[b * t - 9..].iter_mut() {
+        *f = 0;
+    }
+    let mask = Arc::new(flags);
+    let q = Var::from_tensor(&randn(&[b, t, h, d], 11)).unwrap();
+    let k = Var::from_tensor(&randn(&[b, t, hkv, d], 12)).unwrap();
+    let v = Var::from_tensor(&randn(&[b, t, hkv, d], 13)).unwrap();
+    let scale = 0.6;
+    let flat = |x: &Var| -> Vec<f32> { x.flatten_all().unwrap().to_vec1().unwrap() };
+    let o = causal_attention(&q, &k, &v, scale, Some(mask.clone())).unwrap();
+    assert_eq!(o.dims(), &[b, t, h * d]);
+    let want = attention_by_definition(
+        &flat(&q),
+        &flat(&k),
+        &flat(&v),
+        (b, t, h, hkv, d),
+        scale as f32,
+        &mask,
+    );
+    let got: Vec<f32> = o.flatten_all().unwrap().to_vec1().unwrap();
+    for (i, (a, w)) in got.iter().zip(&want).enumerate() {
+        assert!((a - w).abs() < 1e-5, "o[{i}] = {a}, by definition {w}");
+    }
+    let r = randn(&[b, t, h * d], 14);
+    let loss = || {
+        (causal_attention(&q, &k, &v, scale, Some(mask.clone())).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    check_fd(&q, &loss, 25, 1e-2, 2e-3, "attention dq");
+    check_fd(&k, &loss, 25, 1e-2, 2e-3, "attention dk");
+    check_fd(&v, &loss, 25, 1e-2, 2e-3, "attention dv");
+}
+
+#[test]
+fn swiglu_matches_definition_and_finite_differences() {
+    let g = Var::from_tensor(&(randn(&[3, 5, 16], 21) * 4.0).unwrap()).unwrap();
+    let u = Var::from_tensor(&randn(&[3, 5, 16], 22)).unwrap();
+    let y: Vec<f32> = ops::swiglu(&g, &u)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let gv: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+    let uv: Vec<f32> = u.flatten_all().unwrap().to_vec1().unwrap();
+    for i in 0..y.len() {
+        let (a, b) = (gv[i] as f64, uv[i] as f64);
+        let want = a / (1.0 + (-a).exp()) * b;
+        assert!(
+            (y[i] as f64 - want).abs() < 1e-5,
+            "y[{i}] = {}, want {want}",
+            y[i]
+        );
+    }
+    let r = randn(&[3, 5, 16], 23);
+    let loss = || {
+        (ops::swiglu(&g, &u).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    check_fd(&g, &loss, 30, 1e-2, 2e-3, "swiglu dg");
+    check_fd(&u, &loss, 30, 1e-2, 2e-3, "swiglu du");
+}

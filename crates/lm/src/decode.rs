@@ -1,0 +1,760 @@
+//! A plain-Rust decoding step: the mathematics of `Model::forward_decode` without candle. At one
+//! new token per row every tensor is a few KB, so the ~20 candle ops of a layer cost more in
+//! dispatch, allocation and copies than in arithmetic. Here the weights are copied once per
+//! `generate` call into panels laid out for the (B, in)·Wᵀ product, with any unmerged LoRA
+//! delta folded in, and a step only streams f32 slices.
+//!
+//! Parallelism: the rows of a step are independent, so the batch is split into one chunk per
+//! rayon thread and each chunk runs the whole layer stack; one fork-join per step instead of
+//! one per matmul, which matters on a 2-core machine where a join costs as much as a small
+//! matmul.
+
+use crate::error::{LmError, Result};
+use crate::kv_cache::{KvCache, RowCache};
+use crate::linear::Linear;
+use crate::model::Model;
+use rayon::prelude::*;
+
+/// Output features per weight panel: two AVX2 registers.
+const PANEL: usize = 16;
+/// Rows of x per register tile: 4 rows × 2 registers = 8 independent FMA chains, enough to hide
+/// the FMA latency with room left in the 16 AVX2 registers for the panel row and broadcasts.
+const TILE_ROWS: usize = 4;
+
+/// A linear layer y = x·Wᵀ + b with W (out, in) repacked as ⌈out/16⌉ panels, each (in, 16)
+/// row-major and zero-padded past `out`: the product streams one panel contiguously while a
+/// tile of rows of x accumulates its 16 outputs in registers.
+struct PackedLinear {
+    panels: Vec<f32>,
+    in_f: usize,
+    out_f: usize,
+    bias: Option<Vec<f32>>,
+}
+
+impl PackedLinear {
+    /// From a row-major (out, in) weight.
+    fn from_rows(w: &[f32], out_f: usize, in_f: usize, bias: Option<Vec<f32>>) -> Self {
+        let mut panels = vec![0f32; out_f.div_ceil(PANEL) * in_f * PANEL];
+        for (o, row) in w.chunks_exact(in_f).enumerate() {
+            let base = (o / PANEL) * in_f * PANEL + o % PANEL;
+            for (i, &v) in row.iter().enumerate() {
+                panels[base + i * PANEL] = v;
+            }
+        }
+        PackedLinear {
+            panels,
+            in_f,
+            out_f,
+            bias,
+        }
+    }
+
+    /// Linears that read the same input stacked along their outputs (q|k|v, gate|up), so one
+    /// pass over x computes all of them. Missing biases are zeros when any part has one.
+    fn stacked(parts: &[&Linear]) -> Result<Self> {
+        let in_f = parts[0].in_features();
+        let mut w = Vec::new();
+        let mut out_f = 0;
+        for lin in parts {
+            if lin.in_features() != in_f {
+                return Err(LmError::Generation(format!(
+                    "stacked linears read {} and {} features",
+                    in_f,
+                    lin.in_features()
+                )));
+            }
+            w.extend(effective_weight(lin)?);
+            out_f += lin.out_features();
+        }
+        let bias = if parts.iter().any(|l| l.bias.is_some()) {
+            let mut b = Vec::with_capacity(out_f);
+            for lin in parts {
+                match &lin.bias {
+                    Some(p) => b.extend(p.var.as_tensor().flatten_all()?.to_vec1::<f32>()?),
+                    None => b.extend(std::iter::repeat_n(0f32, lin.out_features())),
+                }
+            }
+            Some(b)
+        } else {
+            None
+        };
+        Ok(Self::from_rows(&w, out_f, in_f, bias))
+    }
+}
+
+/// W + (α/r)·B·A when an adapter is attached and not merged, else W; row-major (out, in).
+fn effective_weight(lin: &Linear) -> Result<Vec<f32>> {
+    let w = lin.weight.var.as_tensor().detach();
+    let w = match &lin.lora {
+        Some(l) if !l.merged => (w + l.dense_delta()?.detach())?,
+        _ => w,
+    };
+    Ok(w.flatten_all()?.to_vec1::<f32>()?)
+}
+
+fn param_vec(p: &crate::linear::Param) -> Result<Vec<f32>> {
+    Ok(p.var.as_tensor().flatten_all()?.to_vec1::<f32>()?)
+}
+
+struct DecodeLayer {
+    input_norm: Vec<f32>,
+    /// q | k | v: (H + 2·Hkv)·D outputs.
+    qkv: PackedLinear,
+    /// Qwen3 per-head RMSNorm weights (D each).
+    qk_norm: Option<(Vec<f32>, Vec<f32>)>,
+    o: PackedLinear,
+    post_norm: Vec<f32>,
+    /// gate | up: 2·I outputs.
+    gate_up: PackedLinear,
+    down: PackedLinear,
+}
+
+/// The weights of a model in the layout of `step`, a snapshot: later changes to the model's
+/// variables (training) are not seen, so build it once per generation call.
+pub struct DecodeWeights {
+    hidden: usize,
+    vocab: usize,
+    intermediate: usize,
+    n_heads: usize,
+    n_kv_heads: usize,
+    head_dim: usize,
+    eps: f32,
+    /// θ_i = theta^(−2i/D) in f32, computed as `RopeTable` does so positions round the same.
+    inv_freq: Vec<f32>,
+    /// (V, C) row-major.
+    embed: Vec<f32>,
+    layers: Vec<DecodeLayer>,
+    norm: Vec<f32>,
+    head: PackedLinear,
+    /// Whether this CPU runs the AVX2 + FMA kernels.
+    avx2_fma: bool,
+}
+
+impl DecodeWeights {
+    pub fn new(model: &Model) -> Result<Self> {
+        let cfg = &model.cfg;
+        let (c, v, d) = (cfg.hidden_size, cfg.vocab_size, cfg.head_dim());
+        let embed = param_vec(&model.embed_tokens)?;
+        let mut layers = Vec::with_capacity(model.layers.len());
+        for layer in &model.layers {
+            let a = &layer.self_attn;
+            let m = &layer.mlp;
+            let qk_norm = match (&a.q_norm, &a.k_norm) {
+                (Some(q), Some(k)) => Some((param_vec(q)?, param_vec(k)?)),
+                _ => None,
+            };
+            layers.push(DecodeLayer {
+                input_norm: param_vec(&layer.input_layernorm)?,
+                qkv: PackedLinear::stacked(&[&a.q_proj, &a.k_proj, &a.v_proj])?,
+                qk_norm,
+                o: PackedLinear::stacked(&[&a.o_proj])?,
+                post_norm: param_vec(&layer.post_attention_layernorm)?,
+                gate_up: PackedLinear::stacked(&[&m.gate_proj, &m.up_proj])?,
+                down: PackedLinear::stacked(&[&m.down_proj])?,
+            });
+        }
+        let head = match &model.lm_head {
+            Some(lin) => PackedLinear::stacked(&[lin])?,
+            None => PackedLinear::from_rows(&embed, v, c, None),
+        };
+        let half = d / 2;
+        let theta = cfg.rope_theta();
+        let inv_freq = (0..half)
+            .map(|i| 1.0 / (theta.powf((2 * i) as f64 / d as f64)) as f32)
+            .collect();
+        Ok(DecodeWeights {
+            hidden: c,
+            vocab: v,
+            intermediate: cfg.intermediate_size,
+            n_heads: cfg.num_attention_heads,
+            n_kv_heads: cfg.num_kv_heads(),
+            head_dim: d,
+            eps: cfg.rms_norm_eps as f32,
+            inv_freq,
+            embed,
+            layers,
+            norm: param_vec(&model.norm)?,
+            head,
+            avx2_fma: avx2_fma_detected(),
+        })
+    }
+
+    /// One decoding step, as `Model::forward_decode`: append `tokens[r]` to row r of `cache`
+    /// and return the logits (B, V) row-major.
+    pub fn step(&self, tokens: &[u32], cache: &mut KvCache) -> Result<Vec<f32>> {
+        let b = tokens.len();
+        if b != cache.rows.len() {
+            return Err(LmError::Generation(format!(
+                "{} tokens for {} cache rows",
+                b,
+                cache.rows.len()
+            )));
+        }
+        if let Some(&t) = tokens.iter().find(|&&t| t as usize >= self.vocab) {
+            return Err(LmError::Generation(format!(
+                "token id {t} is outside the vocabulary of {} tokens",
+                self.vocab
+            )));
+        }
+        let kv_row = self.n_kv_heads * self.head_dim;
+        for (r, row) in cache.rows.iter().enumerate() {
+            let consistent = row.layers.len() == self.layers.len()
+                && row
+                    .layers
+                    .iter()
+                    .all(|(k, v)| k.len() == row.len * kv_row && v.len() == row.len * kv_row);
+            if !consistent {
+                return Err(LmError::Generation(format!(
+                    "cache row {r} does not hold {} layers of {} cached positions",
+                    self.layers.len(),
+                    row.len
+                )));
+            }
+        }
+        let mut logits = vec![0f32; b * self.vocab];
+        let chunk = b.div_ceil(rayon::current_num_threads().max(1)).max(1);
+        if chunk >= b {
+            self.step_rows(tokens, &mut cache.rows, &mut logits);
+        } else {
+            logits
+                .par_chunks_mut(chunk * self.vocab)
+                .zip(cache.rows.par_chunks_mut(chunk))
+                .zip(tokens.par_chunks(chunk))
+                .for_each(|((l, rows), t)| self.step_rows(t, rows, l));
+        }
+        Ok(logits)
+    }
+
+    /// The step for a chunk of rows.
+    fn step_rows(&self, tokens: &[u32], rows: &mut [RowCache], logits: &mut [f32]) {
+        let b = tokens.len();
+        let (c, i_f) = (self.hidden, self.intermediate);
+        let (nh, nkv, d) = (self.n_heads, self.n_kv_heads, self.head_dim);
+        let half = d / 2;
+        let (q_n, kv_n) = (nh * d, nkv * d);
+        let qkv_n = q_n + 2 * kv_n;
+        let eps = self.eps;
+
+        // Cos/sin of each row's own position, shared by every layer and head.
+        let mut cos = vec![0f32; b * half];
+        let mut sin = vec![0f32; b * half];
+        for (r, row) in rows.iter().enumerate() {
+            for (j, &f) in self.inv_freq.iter().enumerate() {
+                let a = row.len as f32 * f;
+                cos[r * half + j] = a.cos();
+                sin[r * half + j] = a.sin();
+            }
+        }
+
+        // 1. Embedding: (B, C)
+        let mut x = vec![0f32; b * c];
+        for (xr, &t) in x.chunks_exact_mut(c).zip(tokens) {
+            xr.copy_from_slice(&self.embed[t as usize * c..(t as usize + 1) * c]);
+        }
+        let mut hn = vec![0f32; b * c];
+        let mut qkv = vec![0f32; b * qkv_n];
+        let mut att = vec![0f32; b * q_n];
+        let mut delta = vec![0f32; b * c];
+        let mut gate_up = vec![0f32; b * 2 * i_f];
+        let mut act = vec![0f32; b * i_f];
+        let max_len = rows.iter().map(|r| r.len + 1).max().unwrap_or(1);
+        let mut scores = vec![0f32; nh * max_len];
+
+        for (li, layer) in self.layers.iter().enumerate() {
+            // 2. Pre-norm attention block.
+            rms_norm_rows(&x, &layer.input_norm, eps, &mut hn);
+            self.matmul(&layer.qkv, &hn, b, &mut qkv); // (B, (H + 2·Hkv)·D)
+            for (r, row) in rows.iter_mut().enumerate() {
+                let (q, kv) = qkv[r * qkv_n..(r + 1) * qkv_n].split_at_mut(q_n);
+                let (k, v) = kv.split_at_mut(kv_n);
+                let (cs, sn) = (
+                    &cos[r * half..(r + 1) * half],
+                    &sin[r * half..(r + 1) * half],
+                );
+                let (q_norm, k_norm) = match &layer.qk_norm {
+                    Some((qw, kw)) => (Some(qw), Some(kw)),
+                    None => (None, None),
+                };
+                for (heads, norm) in [(&mut *q, q_norm), (&mut *k, k_norm)] {
+                    for hd in heads.chunks_exact_mut(d) {
+                        if let Some(w) = norm {
+                            rms_norm_in_place(hd, w, eps);
+                        }
+                        rope_in_place(hd, cs, sn);
+                    }
+                }
+                let (kc, vc) = &mut row.layers[li];
+                kc.extend_from_slice(k);
+                vc.extend_from_slice(v);
+                self.attend_row(
+                    q,
+                    kc,
+                    vc,
+                    nkv,
+                    d,
+                    &mut scores,
+                    &mut att[r * q_n..(r + 1) * q_n],
+                );
+            }
+            self.matmul(&layer.o, &att, b, &mut delta);
+            add_assign(&mut x, &delta);
+            // 3. Pre-norm SwiGLU MLP: down(silu(gate(h)) ∘ up(h)).
+            rms_norm_rows(&x, &layer.post_norm, eps, &mut hn);
+            self.matmul(&layer.gate_up, &hn, b, &mut gate_up);
+            for (ar, gu) in act.chunks_exact_mut(i_f).zip(gate_up.chunks_exact(2 * i_f)) {
+                let (g, u) = gu.split_at(i_f);
+                self.swiglu(g, u, ar);
+            }
+            self.matmul(&layer.down, &act, b, &mut delta);
+            add_assign(&mut x, &delta);
+        }
+        for row in rows.iter_mut() {
+            row.len += 1;
+        }
+        // 4. Final norm and head: (B, V)
+        rms_norm_rows(&x, &self.norm, eps, &mut hn);
+        self.matmul(&self.head, &hn, b, logits);
+    }
+}
+
+fn avx2_fma_detected() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Σ a_i·b_i with 8 partial sums, so the loop vectorises (a single f32 sum cannot be reordered).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let (ac, at) = a.as_chunks::<8>();
+    let (bc, bt) = b.as_chunks::<8>();
+    let mut acc = [0f32; 8];
+    for (x, y) in ac.iter().zip(bc) {
+        for j in 0..8 {
+            acc[j] += x[j] * y[j];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in at.iter().zip(bt) {
+        s += x * y;
+    }
+    s
+}
+
+fn add_assign(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
+    }
+}
+
+/// 1/sqrt(mean(x²) + eps), the RMSNorm factor.
+fn rms_factor(x: &[f32], eps: f32) -> f32 {
+    1.0 / (dot(x, x) / x.len() as f32 + eps).sqrt()
+}
+
+/// RMSNorm of each row of x (rows of w.len()) into `out`.
+fn rms_norm_rows(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
+    let c = w.len();
+    for (xr, o) in x.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
+        let inv = rms_factor(xr, eps);
+        for ((o, &x), &w) in o.iter_mut().zip(xr).zip(w) {
+            *o = x * inv * w;
+        }
+    }
+}
+
+fn rms_norm_in_place(x: &mut [f32], w: &[f32], eps: f32) {
+    let inv = rms_factor(x, eps);
+    for (x, &w) in x.iter_mut().zip(w) {
+        *x = *x * inv * w;
+    }
+}
+
+/// Half-split RoPE of one head, the convention of `ops::RopeTable`.
+fn rope_in_place(x: &mut [f32], cos: &[f32], sin: &[f32]) {
+    let (lo, hi) = x.split_at_mut(cos.len());
+    for (((a, b), &c), &s) in lo.iter_mut().zip(hi.iter_mut()).zip(cos).zip(sin) {
+        let (x0, x1) = (*a, *b);
+        *a = x0 * c - x1 * s;
+        *b = x1 * c + x0 * s;
+    }
+}
+
+fn softmax_in_place(s: &mut [f32]) {
+    let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0f32;
+    for x in s.iter_mut() {
+        *x = (*x - max).exp();
+        sum += *x;
+    }
+    let inv = 1.0 / sum;
+    for x in s.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// x (rows, in) transposed in tiles of 4 rows, (tile, in, 4), rows past `rows` zero: a kernel
+/// then reads the 4 values it broadcasts from one place, without bounds checks.
+fn transpose_tiles(x: &[f32], rows: usize, k: usize) -> Vec<[f32; TILE_ROWS]> {
+    let mut xt = vec![[0f32; TILE_ROWS]; rows.div_ceil(TILE_ROWS) * k];
+    for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
+        let tile = &mut xt[(r / TILE_ROWS) * k..(r / TILE_ROWS + 1) * k];
+        for (t, &v) in tile.iter_mut().zip(xr) {
+            t[r % TILE_ROWS] = v;
+        }
+    }
+    xt
+}
+
+/// Write the 16 outputs n0.. of a tile's rows (those below `rows`) into y (rows, n).
+fn store_tile(acc: &[[f32; PANEL]; TILE_ROWS], tile: usize, rows: usize, n0: usize, y: &mut [f32]) {
+    let n = y.len() / rows;
+    let width = PANEL.min(n - n0);
+    for (r, a) in acc.iter().enumerate() {
+        let row = tile * TILE_ROWS + r;
+        if row < rows {
+            y[row * n + n0..row * n + n0 + width].copy_from_slice(&a[..width]);
+        }
+    }
+}
+
+impl DecodeWeights {
+    /// y (rows, out) = x (rows, in)·Wᵀ + b.
+    fn matmul(&self, lin: &PackedLinear, x: &[f32], rows: usize, y: &mut [f32]) {
+        let y = &mut y[..rows * lin.out_f];
+        self.product(&lin.panels, lin.in_f, x, rows, y);
+        if let Some(bias) = &lin.bias {
+            for yr in y.chunks_exact_mut(lin.out_f) {
+                add_assign(yr, bias);
+            }
+        }
+    }
+
+    /// y (rows, n) = x (rows, k) times the panels of n outputs.
+    fn product(&self, panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2_fma {
+            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
+            unsafe { avx2::product(panels, k, x, rows, y) };
+            return;
+        }
+        product_portable(panels, k, x, rows, y);
+    }
+
+    /// Attention of one row's new query heads q (H·D) against its cache (len, Hkv, D), the new
+    /// position already appended; writes (H·D) into `out`.
+    #[allow(clippy::too_many_arguments)]
+    fn attend_row(
+        &self,
+        q: &[f32],
+        kc: &[f32],
+        vc: &[f32],
+        nkv: usize,
+        d: usize,
+        scores: &mut Vec<f32>,
+        out: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2_fma && d.is_multiple_of(8) {
+            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
+            unsafe { avx2::attend_row(q, kc, vc, nkv, d, scores, out) };
+            return;
+        }
+        attend_row_portable(q, kc, vc, nkv, d, scores, out);
+    }
+
+    /// silu(g)·u, silu(g) = g / (1 + e^(−g)) as candle computes it.
+    fn swiglu(&self, g: &[f32], u: &[f32], out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2_fma {
+            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
+            unsafe { avx2::swiglu(g, u, out) };
+            return;
+        }
+        for ((o, &g), &u) in out.iter_mut().zip(g).zip(u) {
+            *o = g / (1.0 + (-g).exp()) * u;
+        }
+    }
+}
+
+fn product_portable(panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
+    let xt = transpose_tiles(x, rows, k);
+    for (p, panel) in panels.chunks_exact(k * PANEL).enumerate() {
+        let panel = panel.as_chunks::<PANEL>().0;
+        for (t, xt) in xt.chunks_exact(k).enumerate() {
+            let mut acc = [[0f32; PANEL]; TILE_ROWS];
+            for (w, xv) in panel.iter().zip(xt) {
+                for r in 0..TILE_ROWS {
+                    for j in 0..PANEL {
+                        acc[r][j] += xv[r] * w[j];
+                    }
+                }
+            }
+            store_tile(&acc, t, rows, p * PANEL, y);
+        }
+    }
+}
+
+/// The `rep` query heads of a kv head are handled together, so each cached key and value is
+/// read once.
+fn attend_row_portable(
+    q: &[f32],
+    kc: &[f32],
+    vc: &[f32],
+    nkv: usize,
+    d: usize,
+    scores: &mut Vec<f32>,
+    out: &mut [f32],
+) {
+    let rep = q.len() / (nkv * d);
+    let len = kc.len() / (nkv * d);
+    let scale = 1.0 / (d as f32).sqrt();
+    scores.resize(rep * len, 0.0);
+    for g in 0..nkv {
+        let qg = &q[g * rep * d..(g + 1) * rep * d];
+        for (t, kt) in kc.chunks_exact(d).skip(g).step_by(nkv).enumerate() {
+            for (j, qh) in qg.chunks_exact(d).enumerate() {
+                scores[j * len + t] = dot(qh, kt) * scale;
+            }
+        }
+        for s in scores.chunks_exact_mut(len) {
+            softmax_in_place(s);
+        }
+        let og = &mut out[g * rep * d..(g + 1) * rep * d];
+        og.fill(0.0);
+        for (t, vt) in vc.chunks_exact(d).skip(g).step_by(nkv).enumerate() {
+            for (j, oh) in og.chunks_exact_mut(d).enumerate() {
+                let p = scores[j * len + t];
+                for (o, &v) in oh.iter_mut().zip(vt) {
+                    *o += p * v;
+                }
+            }
+        }
+    }
+}
+
+/// The same kernels with AVX2 and FMA intrinsics: LLVM does not keep the 4×16 accumulator tile
+/// in registers when left to autovectorise (it spills lanes to the stack every iteration), and
+/// the crate is built for baseline x86-64, where `f32::mul_add` is a libm call.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{store_tile, transpose_tiles, PANEL, TILE_ROWS};
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn load(a: &[f32; 8]) -> __m256 {
+        // SAFETY: `a` is 8 initialised floats and the load is unaligned.
+        unsafe { _mm256_loadu_ps(a.as_ptr()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn store(a: &mut [f32; 8], v: __m256) {
+        // SAFETY: `a` is 8 writable floats and the store is unaligned.
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)))
+    }
+
+    /// As `super::product_portable`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn product(panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
+        let xt = transpose_tiles(x, rows, k);
+        for (p, panel) in panels.chunks_exact(k * PANEL).enumerate() {
+            // (in, 2, 8): one panel row is two registers.
+            let panel = panel.as_chunks::<8>().0.as_chunks::<2>().0;
+            for (t, xt) in xt.chunks_exact(k).enumerate() {
+                let mut acc = [[_mm256_setzero_ps(); 2]; TILE_ROWS];
+                for (w, xv) in panel.iter().zip(xt) {
+                    let (w0, w1) = (load(&w[0]), load(&w[1]));
+                    for r in 0..TILE_ROWS {
+                        let b = _mm256_set1_ps(xv[r]);
+                        acc[r][0] = _mm256_fmadd_ps(b, w0, acc[r][0]);
+                        acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
+                    }
+                }
+                let mut out = [[0f32; PANEL]; TILE_ROWS];
+                for (o, a) in out.iter_mut().zip(&acc) {
+                    let (lo, hi) = o.as_chunks_mut::<8>().0.split_at_mut(1);
+                    store(&mut lo[0], a[0]);
+                    store(&mut hi[0], a[1]);
+                }
+                store_tile(&out, t, rows, p * PANEL, y);
+            }
+        }
+    }
+
+    /// e^x for each lane, Cephes' `expf` (Moshier, Cephes Math Library, 1984): x = n·ln2 + r,
+    /// |r| ≤ ln2/2, e^r by a degree-6 polynomial, 2^n through the exponent bits; ≈1 ulp,
+    /// well inside the 1e-4 the decoder is checked to.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn exp(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(-87.336_55)),
+            _mm256_set1_ps(88.376_26),
+        );
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(
+            x,
+            _mm256_set1_ps(std::f32::consts::LOG2_E),
+            _mm256_set1_ps(0.5),
+        ));
+        // ln2 in two parts so that n·ln2 is exact in its high part.
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut y = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        }
+        let y = _mm256_fmadd_ps(
+            y,
+            _mm256_mul_ps(r, r),
+            _mm256_add_ps(r, _mm256_set1_ps(1.0)),
+        );
+        let pow2n = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_cvtps_epi32(n),
+            _mm256_set1_epi32(127),
+        ));
+        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2n))
+    }
+
+    /// As `super::softmax_in_place`.
+    #[target_feature(enable = "avx2,fma")]
+    fn softmax_in_place(s: &mut [f32]) {
+        let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let (chunks, tail) = s.as_chunks_mut::<8>();
+        let m = _mm256_set1_ps(max);
+        let mut sum = _mm256_setzero_ps();
+        for c in chunks.iter_mut() {
+            let e = exp(_mm256_sub_ps(load(c), m));
+            store(c, e);
+            sum = _mm256_add_ps(sum, e);
+        }
+        let mut sum = hsum(sum);
+        for x in tail.iter_mut() {
+            *x = (*x - max).exp();
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        for x in s.iter_mut() {
+            *x *= inv;
+        }
+    }
+
+    /// silu(g)·u for each lane, silu(g) = g / (1 + e^(−g)) as candle computes it.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn swiglu(g: &[f32], u: &[f32], out: &mut [f32]) {
+        let (gc, gt) = g.as_chunks::<8>();
+        let (uc, ut) = u.as_chunks::<8>();
+        let (oc, ot) = out.as_chunks_mut::<8>();
+        let one = _mm256_set1_ps(1.0);
+        for ((o, g), u) in oc.iter_mut().zip(gc).zip(uc) {
+            let g = load(g);
+            let e = exp(_mm256_sub_ps(_mm256_setzero_ps(), g));
+            store(
+                o,
+                _mm256_mul_ps(_mm256_div_ps(g, _mm256_add_ps(one, e)), load(u)),
+            );
+        }
+        for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
+            *o = g / (1.0 + (-g).exp()) * u;
+        }
+    }
+
+    /// As `super::attend_row_portable`, for D a multiple of 8, in one pass over the keys and
+    /// one over the values for all heads (a (Hkv, D) cache row is contiguous).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn attend_row(
+        q: &[f32],
+        kc: &[f32],
+        vc: &[f32],
+        nkv: usize,
+        d: usize,
+        scores: &mut Vec<f32>,
+        out: &mut [f32],
+    ) {
+        let c = d / 8;
+        let nh = q.len() / d;
+        let rep = nh / nkv;
+        let len = kc.len() / (nkv * d);
+        let scale = 1.0 / (d as f32).sqrt();
+        scores.resize(nh * len, 0.0);
+        let qv = q.as_chunks::<8>().0;
+        for (t, kt) in kc.as_chunks::<8>().0.chunks_exact(nkv * c).enumerate() {
+            for (h, qh) in qv.chunks_exact(c).enumerate() {
+                let kg = &kt[(h / rep) * c..(h / rep + 1) * c];
+                let mut acc = _mm256_setzero_ps();
+                for (a, b) in qh.iter().zip(kg) {
+                    acc = _mm256_fmadd_ps(load(a), load(b), acc);
+                }
+                scores[h * len + t] = hsum(acc) * scale;
+            }
+        }
+        for s in scores.chunks_exact_mut(len) {
+            softmax_in_place(s);
+        }
+        let ov = out.as_chunks_mut::<8>().0;
+        ov.fill([0.0; 8]);
+        for (t, vt) in vc.as_chunks::<8>().0.chunks_exact(nkv * c).enumerate() {
+            for (h, oh) in ov.chunks_exact_mut(c).enumerate() {
+                let vg = &vt[(h / rep) * c..(h / rep + 1) * c];
+                let p = _mm256_set1_ps(scores[h * len + t]);
+                for (o, v) in oh.iter_mut().zip(vg) {
+                    let cur = load(o);
+                    store(o, _mm256_fmadd_ps(p, load(v), cur));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tiny::{tiny_config, TinySpec};
+    use candle_core::Device;
+
+    /// The portable kernels (the path of CPUs without AVX2/FMA) agree with the AVX2 ones; the
+    /// integration tests check whichever path this CPU takes against candle.
+    #[test]
+    fn portable_kernels_match_simd() {
+        let spec = TinySpec {
+            vocab_size: 77,
+            hidden_size: 32,
+            intermediate_size: 40,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: 2,
+            head_dim: 8,
+            max_position_embeddings: 64,
+        };
+        let model = Model::random(tiny_config(&spec, 77, 0, None), 7, &Device::Cpu).unwrap();
+        let simd = DecodeWeights::new(&model).unwrap();
+        let mut cache = KvCache::default();
+        for p in [&[1u32, 2, 3][..], &[9], &[4, 4, 4, 4, 4, 4, 4]] {
+            cache.rows.push(model.prefill(p).unwrap().0);
+        }
+        let mut portable_cache = cache.clone();
+        let mut portable = DecodeWeights::new(&model).unwrap();
+        portable.avx2_fma = false;
+        for step in 0..4u32 {
+            let tokens = [step, 10 + step, 20 + step];
+            let a = simd.step(&tokens, &mut cache).unwrap();
+            let b = portable.step(&tokens, &mut portable_cache).unwrap();
+            let err = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(err < 1e-4, "step {step}: max |Δlogit| = {err}");
+        }
+    }
+}

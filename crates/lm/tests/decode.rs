@@ -1,0 +1,222 @@
+//! The plain-Rust decoding step against the candle reference `Model::forward_decode`: same
+//! logits and same cache contents over several steps, for every family, biases and LoRA.
+
+use candle_core::{Device, Tensor};
+use llmctrl_lm::config::RopeParameters;
+use llmctrl_lm::weights::load_path;
+use llmctrl_lm::{Config, DecodeWeights, KvCache, LoraConfig, Model};
+use std::path::Path;
+
+fn config(model_type: &str, attention_bias: bool, tie: bool) -> Config {
+    Config {
+        model_type: model_type.into(),
+        vocab_size: 101,
+        hidden_size: 48,
+        intermediate_size: 72,
+        num_hidden_layers: 2,
+        num_attention_heads: 6,
+        num_key_value_heads: Some(2),
+        head_dim: Some(12),
+        rms_norm_eps: 1e-6,
+        rope_theta: None,
+        rope_parameters: Some(RopeParameters {
+            rope_theta: 10_000.0,
+            rope_type: Some("default".into()),
+        }),
+        rope_scaling: None,
+        max_position_embeddings: 256,
+        tie_word_embeddings: tie,
+        attention_bias,
+        hidden_act: "silu".into(),
+        bos_token_id: None,
+        eos_token_id: None,
+        pad_token_id: None,
+        architectures: vec![],
+    }
+}
+
+/// Deterministic values in [−amp, amp].
+fn pseudo_random(n: usize, seed: u64, amp: f32) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * amp
+        })
+        .collect()
+}
+
+/// Give biases and norm weights non-trivial values (`Model::random` sets them to 0 and 1).
+fn perturb(model: &Model) {
+    for (i, (name, p)) in model.params().into_iter().enumerate() {
+        let dims = p.var.dims().to_vec();
+        let n: usize = dims.iter().product();
+        let vals = if name.ends_with(".bias") {
+            pseudo_random(n, i as u64, 0.5)
+        } else if name.ends_with("norm.weight") {
+            pseudo_random(n, i as u64, 0.3)
+                .into_iter()
+                .map(|x| 1.0 + x)
+                .collect()
+        } else {
+            continue;
+        };
+        p.var
+            .set(&Tensor::from_vec(vals, dims, &Device::Cpu).unwrap())
+            .unwrap();
+    }
+}
+
+/// Prefill prompts of different lengths, then decode `steps` tokens on both paths.
+fn assert_step_matches(model: &Model, what: &str, steps: usize) {
+    let v = model.cfg.vocab_size as u32;
+    let prompt_lens = [5usize, 1, 12, 3, 9, 2];
+    let mut reference = KvCache::default();
+    for (i, &n) in prompt_lens.iter().enumerate() {
+        let p: Vec<u32> = (0..n as u32)
+            .map(|t| (t * 7 + i as u32 * 13 + 1) % v)
+            .collect();
+        reference.rows.push(model.prefill(&p).unwrap().0);
+    }
+    let mut fast = reference.clone();
+    let weights = DecodeWeights::new(model).unwrap();
+    let mut tokens: Vec<u32> = (0..prompt_lens.len() as u32)
+        .map(|r| (r * 31 + 5) % v)
+        .collect();
+    for step in 0..steps {
+        let want: Vec<f32> = model
+            .forward_decode(&tokens, &mut reference)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got = weights.step(&tokens, &mut fast).unwrap();
+        assert_eq!(got.len(), want.len());
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(err < 1e-4, "{what}, step {step}: max |Δlogit| = {err}");
+        for (r, (a, b)) in fast.rows.iter().zip(&reference.rows).enumerate() {
+            assert_eq!(a.len, b.len, "{what}: row {r} length");
+            for (l, ((ka, va), (kb, vb))) in a.layers.iter().zip(&b.layers).enumerate() {
+                let err = ka
+                    .iter()
+                    .chain(va)
+                    .zip(kb.iter().chain(vb))
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    err < 1e-5,
+                    "{what}: row {r} layer {l} cache differs by {err}"
+                );
+            }
+        }
+        // Next tokens: the reference argmax of each row, so the rows keep diverging.
+        tokens = want
+            .chunks(v as usize)
+            .map(|row| {
+                (0..row.len())
+                    .max_by(|&a, &b| row[a].total_cmp(&row[b]))
+                    .unwrap() as u32
+            })
+            .collect();
+        // Rows leave the batch as they would on EOS.
+        if step == 2 {
+            fast.retain(&[true, false, true, true, true, true]);
+            reference.retain(&[true, false, true, true, true, true]);
+            tokens.remove(1);
+        }
+    }
+}
+
+#[test]
+fn step_matches_forward_decode_qwen3() {
+    let path = Path::new("/work/shared/peer-bench/assets/model");
+    if path.exists() {
+        let (model, _) = load_path(path, &Device::Cpu).unwrap();
+        assert_step_matches(&model, "peer-bench qwen3", 6);
+    } else {
+        eprintln!(
+            "skipping the peer-bench checkpoint: {} is absent",
+            path.display()
+        );
+    }
+    let model = Model::random(config("qwen3", false, true), 1, &Device::Cpu).unwrap();
+    perturb(&model);
+    assert_step_matches(&model, "random qwen3", 6);
+}
+
+#[test]
+fn step_matches_forward_decode_with_biases() {
+    for (family, bias, tie) in [("llama", true, false), ("qwen2", false, false)] {
+        let model = Model::random(config(family, bias, tie), 2, &Device::Cpu).unwrap();
+        perturb(&model);
+        assert_step_matches(&model, family, 6);
+    }
+}
+
+#[test]
+fn step_matches_forward_decode_with_unmerged_lora() {
+    let mut model = Model::random(config("qwen3", false, false), 3, &Device::Cpu).unwrap();
+    perturb(&model);
+    let lora = LoraConfig {
+        r: 4,
+        alpha: 8.0,
+        dropout: 0.0,
+        target_modules: [
+            "q_proj",
+            "k_proj",
+            "v_proj",
+            "o_proj",
+            "gate_proj",
+            "up_proj",
+            "down_proj",
+        ]
+        .map(String::from)
+        .to_vec(),
+    };
+    model.add_lora(&lora, 4).unwrap();
+    let mut n_b = 0;
+    for (i, (name, var)) in model.trainable_vars().into_iter().enumerate() {
+        if name.contains("lora_B") {
+            let dims = var.dims().to_vec();
+            let n = dims.iter().product();
+            var.set(
+                &Tensor::from_vec(pseudo_random(n, 100 + i as u64, 0.3), dims, &Device::Cpu)
+                    .unwrap(),
+            )
+            .unwrap();
+            n_b += 1;
+        }
+    }
+    assert_eq!(n_b, 2 * 7);
+    // The adapters must move the logits, or the test would not see a missing delta.
+    let base = DecodeWeights::new(&model).unwrap();
+    let mut cache = KvCache::default();
+    cache.rows.push(model.prefill(&[1, 2, 3]).unwrap().0);
+    let with = base.step(&[4], &mut cache.clone()).unwrap();
+    let merged_off = {
+        let mut m = model.clone();
+        for (_, lin) in m.linears_mut() {
+            lin.lora = None;
+        }
+        DecodeWeights::new(&m)
+            .unwrap()
+            .step(&[4], &mut cache)
+            .unwrap()
+    };
+    let moved = with
+        .iter()
+        .zip(&merged_off)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(moved > 1e-3, "LoRA changed the logits by only {moved}");
+    assert_step_matches(&model, "qwen3 + unmerged LoRA", 6);
+}
