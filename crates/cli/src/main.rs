@@ -48,6 +48,7 @@ enum Command {
 }
 
 fn main() {
+    llmctrl_lm::alloc::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Systems(args) => commands::systems::run(args),

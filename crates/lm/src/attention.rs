@@ -130,6 +130,7 @@ fn key_allowed(mask: &Option<AttnKeyMask>, b: usize, t: usize, j: usize) -> bool
 }
 
 /// Forward of one (batch, kv head) block: returns (o as [rep][T][D], p as [rep][T][T]).
+#[allow(clippy::too_many_arguments)]
 fn block_forward(
     dims: Dims,
     blk: usize,
@@ -138,12 +139,14 @@ fn block_forward(
     v: &[f32],
     scale: f32,
     mask: &Option<AttnKeyMask>,
+    keep: bool,
 ) -> (Vec<f32>, Vec<f32>) {
     let Dims { t, h, hkv, d, .. } = dims;
     let rep = dims.rep();
     let (b, g) = (blk / hkv, blk % hkv);
     let mut o = vec![0f32; rep * t * d];
-    let mut p = vec![0f32; rep * t * t];
+    // Without a backward pass one chunk of probabilities at a time is enough.
+    let mut p = vec![0f32; if keep { rep * t * t } else { CHUNK.min(t) * t }];
     let kv_off = (b * t * hkv + g) * d;
     // Keys before the first padded one are all real: those rows take the unmasked path.
     let first_pad = match mask {
@@ -155,7 +158,7 @@ fn block_forward(
         for r0 in (0..t).step_by(CHUNK) {
             let r1 = (r0 + CHUNK).min(t);
             let m = r1 - r0;
-            let p_off = (hl * t + r0) * t;
+            let p_off = if keep { (hl * t + r0) * t } else { 0 };
             // Scores of the chunk's queries against keys 0..r1: S = scale · Q Kᵀ.
             let qv = View::new(q, ((b * t + r0) * h + hh) * d, h * d, 1);
             let kt = View::new(k, kv_off, 1, hkv * d);
@@ -204,6 +207,9 @@ fn block_forward(
             o[o_off..o_off + m * d].copy_from_slice(&oc);
         }
     }
+    if !keep {
+        p = Vec::new();
+    }
     (o, p)
 }
 
@@ -215,12 +221,13 @@ fn forward_all(
     v: &[f32],
     scale: f32,
     mask: &Option<AttnKeyMask>,
+    keep: bool,
 ) -> (Vec<f32>, Vec<Vec<f32>>) {
     let Dims { b, t, h, hkv, d } = dims;
     let rep = dims.rep();
     let blocks: Vec<(Vec<f32>, Vec<f32>)> = (0..b * hkv)
         .into_par_iter()
-        .map(|blk| block_forward(dims, blk, q, k, v, scale, mask))
+        .map(|blk| block_forward(dims, blk, q, k, v, scale, mask, keep))
         .collect();
     let mut out = vec![0f32; b * t * h * d];
     let mut probs = Vec::with_capacity(blocks.len());
@@ -338,7 +345,7 @@ impl CustomOp3 for FusedAttention {
         let k = contiguous(s2, l2, "k")?;
         let v = contiguous(s3, l3, "v")?;
         let Dims { b, t, h, d, .. } = self.dims;
-        let (out, probs) = forward_all(self.dims, q, k, v, self.scale, &self.mask);
+        let (out, probs) = forward_all(self.dims, q, k, v, self.scale, &self.mask, self.keep);
         if self.keep {
             let _ = self.probs.set(probs);
         }
@@ -362,7 +369,7 @@ impl CustomOp3 for FusedAttention {
         let probs = match self.probs.get() {
             Some(p) => p,
             None => {
-                recomputed = forward_all(dims, &qd, &kd, &vd, self.scale, &self.mask).1;
+                recomputed = forward_all(dims, &qd, &kd, &vd, self.scale, &self.mask, true).1;
                 &recomputed
             }
         };

@@ -104,6 +104,25 @@ pub fn exp_sub_sum(xs: &mut [f32], m: f32) -> f32 {
     s
 }
 
+/// Σ aᵢ·bᵢ in eight lanes (see `max_f32`).
+#[inline]
+pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            lanes[i] += x[i] * y[i];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
 // ---------------------------------------------------------------------------------------------
 // RMSNorm: y = x / sqrt(mean(x²) + eps) · w, over the last dimension.
 
@@ -133,7 +152,7 @@ impl CustomOp2 for RmsNorm {
         let eps = self.eps;
         for_rows(&mut out, c, |r, o| {
             let xr = &x[r * c..(r + 1) * c];
-            let ms = xr.iter().map(|v| v * v).sum::<f32>() / c as f32;
+            let ms = dot_f32(xr, xr) / c as f32;
             let inv = 1.0 / (ms + eps).sqrt();
             for i in 0..c {
                 o[i] = xr[i] * inv * w[i];
@@ -151,8 +170,13 @@ impl CustomOp2 for RmsNorm {
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
         let dx = x.apply_op3_no_bwd(w, &g, &RmsNormDx { eps: self.eps })?;
-        let dw = x.apply_op2_no_bwd(&g, &RmsNormDw { eps: self.eps })?;
-        Ok((Some(dx), Some(dw)))
+        // A frozen (detached) weight needs no gradient: skip the reduction over all rows.
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(&g, &RmsNormDw { eps: self.eps })?)
+        } else {
+            None
+        };
+        Ok((Some(dx), dw))
     }
 }
 
@@ -184,13 +208,13 @@ impl CustomOp3 for RmsNormDx {
         for_rows(&mut out, c, |r, o| {
             let xr = &x[r * c..(r + 1) * c];
             let gr = &g[r * c..(r + 1) * c];
-            let ms = xr.iter().map(|v| v * v).sum::<f32>() / c as f32;
+            let ms = dot_f32(xr, xr) / c as f32;
             let inv = 1.0 / (ms + eps).sqrt();
-            let mut dot = 0f32;
+            let mut lanes = [0f32; 8];
             for i in 0..c {
-                dot += gr[i] * w[i] * xr[i] * inv;
+                lanes[i % 8] += gr[i] * w[i] * xr[i];
             }
-            let mean = dot / c as f32;
+            let mean = lanes.iter().sum::<f32>() * inv / c as f32;
             for i in 0..c {
                 o[i] = inv * (gr[i] * w[i] - xr[i] * inv * mean);
             }
@@ -226,7 +250,7 @@ impl CustomOp2 for RmsNormDw {
             for r in range {
                 let xr = &x[r * c..(r + 1) * c];
                 let gr = &g[r * c..(r + 1) * c];
-                let ms = xr.iter().map(|v| v * v).sum::<f32>() / c as f32;
+                let ms = dot_f32(xr, xr) / c as f32;
                 let inv = 1.0 / (ms + eps).sqrt();
                 for i in 0..c {
                     acc[i] += gr[i] * xr[i] * inv;
@@ -253,7 +277,12 @@ impl CustomOp2 for RmsNormDw {
 /// RMSNorm over the last dimension with a backward pass for both `x` and `weight`.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> CResult<Tensor> {
     let x = x.contiguous()?;
-    x.apply_op2(weight, RmsNorm { eps: eps as f32 })
+    let op = RmsNorm { eps: eps as f32 };
+    if x.track_op() || weight.track_op() {
+        x.apply_op2(weight, op)
+    } else {
+        x.apply_op2_no_bwd(weight, &op)
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -16,7 +16,8 @@
 //!   β = 0.05 against a frozen copy of the initial weights, ε = 0.2, per-sequence mean.
 //!
 //! Prints one JSON object: medians after the warm-up steps, with the GRPO step split into
-//! generation, simulation and the rest (reference and policy forward, backward, AdamW).
+//! generation, simulation, the reference model's forward pass, and the policy's forward,
+//! backward and AdamW step.
 
 use candle_core::{Device, Tensor};
 use llmctrl_control::integrators::Tolerances;
@@ -189,7 +190,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         aggregation: Aggregation::Grpo,
         max_completion_len: NEW_TOKENS,
     };
-    let (mut t_step, mut t_gen, mut t_sim, mut t_rest) = (vec![], vec![], vec![], vec![]);
+    let (mut t_step, mut t_gen, mut t_sim) = (vec![], vec![], vec![]);
+    let (mut t_ref, mut t_rest) = (vec![], vec![]);
     for step in 0..grpo_steps {
         let rec = &grpo[step % grpo.len()];
         let t0 = Instant::now();
@@ -232,6 +234,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let old = Tensor::from_vec(old, (G, l), &dev)?;
         let (ref_lp, _) = completion_logprobs(&reference, &prompt, &completions, 1.0, pad, &dev)?;
+        let ref_s = t2.elapsed().as_secs_f64();
         let (lp, mask) = completion_logprobs(&policy.model, &prompt, &completions, 1.0, pad, &dev)?;
         let adv = Tensor::from_vec(adv.iter().map(|&a| a as f32).collect::<Vec<_>>(), G, &dev)?;
         let out = objective.loss(&lp, &old, &ref_lp.detach(), &adv, &mask)?;
@@ -240,7 +243,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         if step >= warmup {
             t_gen.push(gen_s);
             t_sim.push(sim_s);
-            t_rest.push(t2.elapsed().as_secs_f64());
+            t_ref.push(ref_s);
+            t_rest.push(t2.elapsed().as_secs_f64() - ref_s);
             t_step.push(t0.elapsed().as_secs_f64());
         }
     }
@@ -256,7 +260,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "grpo_breakdown_median_seconds": {
                 "generation": median(t_gen),
                 "simulation": median(t_sim),
-                "reference_policy_forward_backward_adamw": median(t_rest),
+                "reference_forward": median(t_ref),
+                "policy_forward_backward_adamw": median(t_rest),
             },
             "grpo_generated_tokens_per_s": (G * NEW_TOKENS) as f64 / grpo_s,
         }))?
