@@ -9,7 +9,8 @@
 //! for the backward pass, which produces dq, dk and dv with four more chunked products.
 //! Blocks run in parallel on rayon; each product is a single-threaded `gemm` call.
 
-use crate::ops::{exp_f32, exp_sub_sum, max_f32};
+use crate::matmul::{mm, View};
+use crate::ops::{exp_f32, exp_sub_sum, f32_data, max_f32};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
@@ -35,88 +36,6 @@ struct Dims {
 impl Dims {
     fn rep(&self) -> usize {
         self.h / self.hkv
-    }
-}
-
-/// A strided view into a slice: element (i, j) is `data[off + i·rs + j·cs]`.
-#[derive(Clone, Copy)]
-struct View<'a> {
-    data: &'a [f32],
-    off: usize,
-    rs: usize,
-    cs: usize,
-}
-
-impl<'a> View<'a> {
-    fn new(data: &'a [f32], off: usize, rs: usize, cs: usize) -> Self {
-        View { data, off, rs, cs }
-    }
-
-    /// Panics unless every element of a rows × cols view lies inside the slice; this is what
-    /// makes the raw-pointer `gemm` call below sound.
-    fn check(&self, rows: usize, cols: usize) {
-        if rows > 0 && cols > 0 {
-            let last = self.off + (rows - 1) * self.rs + (cols - 1) * self.cs;
-            assert!(last < self.data.len(), "attention: view out of bounds");
-        }
-    }
-}
-
-/// dst[m × n] (row stride `dst_rs`, from `dst_off`) = acc·dst + alpha · lhs[m × k] · rhs[k × n].
-#[allow(clippy::too_many_arguments)]
-fn mm(
-    dst: &mut [f32],
-    dst_off: usize,
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: View,
-    rhs: View,
-    m: usize,
-    n: usize,
-    k: usize,
-    alpha: f32,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            for i in 0..m {
-                dst[dst_off + i * dst_rs..dst_off + i * dst_rs + n].fill(0.0);
-            }
-        }
-        return;
-    }
-    lhs.check(m, k);
-    rhs.check(k, n);
-    assert!(
-        dst_off + (m - 1) * dst_rs + n <= dst.len(),
-        "attention: dst out of bounds"
-    );
-    // SAFETY: all three views were bounds-checked above for exactly the extents gemm reads or
-    // writes, `dst` is borrowed mutably and does not alias `lhs`/`rhs` (distinct slices).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(dst_off),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.data.as_ptr().add(lhs.off),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr().add(rhs.off),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            alpha,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
     }
 }
 
@@ -162,7 +81,7 @@ fn block_forward(
             // Scores of the chunk's queries against keys 0..r1: S = scale · Q Kᵀ.
             let qv = View::new(q, ((b * t + r0) * h + hh) * d, h * d, 1);
             let kt = View::new(k, kv_off, 1, hkv * d);
-            mm(&mut p, p_off, t, false, qv, kt, m, r1, d, scale);
+            mm(&mut p, p_off, t, false, qv, kt, m, r1, d, scale, false);
             for i in 0..m {
                 let tq = r0 + i;
                 let row = &mut p[p_off + i * t..p_off + i * t + t];
@@ -203,7 +122,7 @@ fn block_forward(
             let vv = View::new(v, kv_off, hkv * d, 1);
             let o_off = (hl * t + r0) * d;
             let mut oc = vec![0f32; m * d];
-            mm(&mut oc, 0, d, false, pv, vv, m, d, r1, 1.0);
+            mm(&mut oc, 0, d, false, pv, vv, m, d, r1, 1.0, false);
             o[o_off..o_off + m * d].copy_from_slice(&oc);
         }
     }
@@ -277,7 +196,7 @@ fn block_backward(
             let gov = View::new(go, row_off(0), h * d, 1);
             // dP = dO Vᵀ over the visible keys.
             let vt = View::new(v, kv_off, 1, hkv * d);
-            mm(&mut ds, 0, t, false, gov, vt, m, r1, d, 1.0);
+            mm(&mut ds, 0, t, false, gov, vt, m, r1, d, 1.0, false);
             // dS = scale · P ∘ (dP − rowsum(dO ∘ O)); rowsum(P ∘ dP) equals rowsum(dO ∘ O).
             for i in 0..m {
                 let (go_i, o_i) = (
@@ -294,14 +213,26 @@ fn block_backward(
             // dQ = dS K
             let kv = View::new(k, kv_off, hkv * d, 1);
             let dsv = View::new(&ds, 0, t, 1);
-            mm(&mut dq, (hl * t + r0) * d, d, false, dsv, kv, m, d, r1, 1.0);
+            mm(
+                &mut dq,
+                (hl * t + r0) * d,
+                d,
+                false,
+                dsv,
+                kv,
+                m,
+                d,
+                r1,
+                1.0,
+                false,
+            );
             // dK += dSᵀ Q
             let dst_t = View::new(&ds, 0, 1, t);
             let qv = View::new(q, row_off(0), h * d, 1);
-            mm(&mut dk, 0, d, true, dst_t, qv, r1, d, m, 1.0);
+            mm(&mut dk, 0, d, true, dst_t, qv, r1, d, m, 1.0, false);
             // dV += Pᵀ dO
             let pt = View::new(p, p_off, 1, t);
-            mm(&mut dv, 0, d, true, pt, gov, r1, d, m, 1.0);
+            mm(&mut dv, 0, d, true, pt, gov, r1, d, m, 1.0, false);
         }
     }
     (dq, dk, dv)
@@ -314,17 +245,6 @@ struct FusedAttention {
     /// Whether the probabilities are kept for the backward pass (only when grads are tracked).
     keep: bool,
     probs: OnceLock<Vec<Vec<f32>>>,
-}
-
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> CResult<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => bail!("attention: {what} must be f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("attention: {what} must be contiguous"),
-    }
 }
 
 impl CustomOp3 for FusedAttention {
@@ -341,9 +261,9 @@ impl CustomOp3 for FusedAttention {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> CResult<(CpuStorage, Shape)> {
-        let q = contiguous(s1, l1, "q")?;
-        let k = contiguous(s2, l2, "k")?;
-        let v = contiguous(s3, l3, "v")?;
+        let q = f32_data(s1, l1, self.name())?;
+        let k = f32_data(s2, l2, self.name())?;
+        let v = f32_data(s3, l3, self.name())?;
         let Dims { b, t, h, d, .. } = self.dims;
         let (out, probs) = forward_all(self.dims, q, k, v, self.scale, &self.mask, self.keep);
         if self.keep {

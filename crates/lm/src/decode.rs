@@ -13,6 +13,7 @@ use crate::error::{LmError, Result};
 use crate::kv_cache::{KvCache, RowCache};
 use crate::linear::Linear;
 use crate::model::Model;
+use crate::ops::{dot_f32, exp_sub_sum, max_f32, rms_factor};
 use rayon::prelude::*;
 
 /// Output features per weight panel: two AVX2 registers.
@@ -325,32 +326,10 @@ fn avx2_fma_detected() -> bool {
     false
 }
 
-/// Σ a_i·b_i with 8 partial sums, so the loop vectorises (a single f32 sum cannot be reordered).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let (ac, at) = a.as_chunks::<8>();
-    let (bc, bt) = b.as_chunks::<8>();
-    let mut acc = [0f32; 8];
-    for (x, y) in ac.iter().zip(bc) {
-        for j in 0..8 {
-            acc[j] += x[j] * y[j];
-        }
-    }
-    let mut s: f32 = acc.iter().sum();
-    for (x, y) in at.iter().zip(bt) {
-        s += x * y;
-    }
-    s
-}
-
 fn add_assign(x: &mut [f32], y: &[f32]) {
     for (a, b) in x.iter_mut().zip(y) {
         *a += b;
     }
-}
-
-/// 1/sqrt(mean(x²) + eps), the RMSNorm factor.
-fn rms_factor(x: &[f32], eps: f32) -> f32 {
-    1.0 / (dot(x, x) / x.len() as f32 + eps).sqrt()
 }
 
 /// RMSNorm of each row of x (rows of w.len()) into `out`.
@@ -382,13 +361,8 @@ fn rope_in_place(x: &mut [f32], cos: &[f32], sin: &[f32]) {
 }
 
 fn softmax_in_place(s: &mut [f32]) {
-    let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0f32;
-    for x in s.iter_mut() {
-        *x = (*x - max).exp();
-        sum += *x;
-    }
-    let inv = 1.0 / sum;
+    let max = max_f32(s);
+    let inv = 1.0 / exp_sub_sum(s, max);
     for x in s.iter_mut() {
         *x *= inv;
     }
@@ -515,7 +489,7 @@ fn attend_row_portable(
         let qg = &q[g * rep * d..(g + 1) * rep * d];
         for (t, kt) in kc.chunks_exact(d).skip(g).step_by(nkv).enumerate() {
             for (j, qh) in qg.chunks_exact(d).enumerate() {
-                scores[j * len + t] = dot(qh, kt) * scale;
+                scores[j * len + t] = dot_f32(qh, kt) * scale;
             }
         }
         for s in scores.chunks_exact_mut(len) {

@@ -11,6 +11,7 @@ pub mod error;
 pub mod kv_cache;
 pub mod linear;
 pub mod lora;
+mod matmul;
 pub mod model;
 pub mod ops;
 

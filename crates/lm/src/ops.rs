@@ -3,6 +3,7 @@
 //! is a `CustomOp` here: a rayon CPU kernel for the forward pass and an explicit backward.
 //! The backward passes are themselves kernels applied without autograd (no second order).
 
+use crate::matmul::{mm, View};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -10,7 +11,7 @@ use std::sync::Arc;
 type CResult<T> = candle_core::Result<T>;
 
 /// The contiguous f32 data of a CPU storage, or an error naming the op.
-fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> CResult<&'a [f32]> {
+pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> CResult<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
         _ => bail!("{op}: only f32 tensors are supported"),
@@ -123,6 +124,12 @@ pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
+/// 1/sqrt(mean(x²) + eps), the RMSNorm factor of one row.
+#[inline]
+pub(crate) fn rms_factor(x: &[f32], eps: f32) -> f32 {
+    1.0 / (dot_f32(x, x) / x.len() as f32 + eps).sqrt()
+}
+
 // ---------------------------------------------------------------------------------------------
 // RMSNorm: y = x / sqrt(mean(x²) + eps) · w, over the last dimension.
 
@@ -152,8 +159,7 @@ impl CustomOp2 for RmsNorm {
         let eps = self.eps;
         for_rows(&mut out, c, |r, o| {
             let xr = &x[r * c..(r + 1) * c];
-            let ms = dot_f32(xr, xr) / c as f32;
-            let inv = 1.0 / (ms + eps).sqrt();
+            let inv = rms_factor(xr, eps);
             for i in 0..c {
                 o[i] = xr[i] * inv * w[i];
             }
@@ -208,8 +214,7 @@ impl CustomOp3 for RmsNormDx {
         for_rows(&mut out, c, |r, o| {
             let xr = &x[r * c..(r + 1) * c];
             let gr = &g[r * c..(r + 1) * c];
-            let ms = dot_f32(xr, xr) / c as f32;
-            let inv = 1.0 / (ms + eps).sqrt();
+            let inv = rms_factor(xr, eps);
             let mut lanes = [0f32; 8];
             for i in 0..c {
                 lanes[i % 8] += gr[i] * w[i] * xr[i];
@@ -250,8 +255,7 @@ impl CustomOp2 for RmsNormDw {
             for r in range {
                 let xr = &x[r * c..(r + 1) * c];
                 let gr = &g[r * c..(r + 1) * c];
-                let ms = dot_f32(xr, xr) / c as f32;
-                let inv = 1.0 / (ms + eps).sqrt();
+                let inv = rms_factor(xr, eps);
                 for i in 0..c {
                     acc[i] += gr[i] * xr[i] * inv;
                 }
@@ -754,68 +758,6 @@ pub fn swiglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
 // Here the backward pass writes dL/dx = g·W and, only when the weight trains, dL/dW = gᵀ·x
 // straight into contiguous (N, in) and (out, in) buffers.
 
-/// dst (m × n, row-major) = lhs (m × k) · rhs (k × n), with explicit element strides.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(
-    dst: &mut [f32],
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-    m: usize,
-    n: usize,
-    k: usize,
-) {
-    assert_eq!(dst.len(), m * n, "linear: output size");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        dst.fill(0.0);
-        return;
-    }
-    assert!(
-        (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len(),
-        "linear: lhs extent"
-    );
-    assert!(
-        (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(),
-        "linear: rhs extent"
-    );
-    let threads = rayon::current_num_threads();
-    // Below ~a million multiply-adds the thread hand-off costs more than it saves.
-    let par = if m * n * k >= 1 << 20 && threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the extents read from `lhs`/`rhs` and written to `dst` were checked above, and
-    // `dst` is an exclusive borrow distinct from the inputs.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
-}
-
 struct LinearOp {
     /// Compute dL/dW in the backward pass (false for a frozen weight).
     weight_grad: bool,
@@ -842,7 +784,19 @@ impl CustomOp2 for LinearOp {
         }
         let mut y = vec![0f32; rows * out];
         // y = x · Wᵀ: element (depth i, column o) of Wᵀ is W[o, i].
-        gemm_into(&mut y, x, (inp, 1), w, (1, inp), rows, out, inp);
+        mm(
+            &mut y,
+            0,
+            out,
+            false,
+            View::new(x, 0, inp, 1),
+            View::new(w, 0, 1, inp),
+            rows,
+            out,
+            inp,
+            1.0,
+            true,
+        );
         Ok((CpuStorage::F32(y), Shape::from((rows, out))))
     }
 
@@ -884,7 +838,19 @@ impl CustomOp2 for LinearDx {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dx = vec![0f32; rows * inp];
-        gemm_into(&mut dx, g, (out, 1), w, (inp, 1), rows, inp, out);
+        mm(
+            &mut dx,
+            0,
+            inp,
+            false,
+            View::new(g, 0, out, 1),
+            View::new(w, 0, inp, 1),
+            rows,
+            inp,
+            out,
+            1.0,
+            true,
+        );
         Ok((CpuStorage::F32(dx), Shape::from((rows, inp))))
     }
 }
@@ -909,7 +875,19 @@ impl CustomOp2 for LinearDw {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dw = vec![0f32; out * inp];
-        gemm_into(&mut dw, g, (1, out), x, (inp, 1), out, inp, rows);
+        mm(
+            &mut dw,
+            0,
+            inp,
+            false,
+            View::new(g, 0, 1, out),
+            View::new(x, 0, inp, 1),
+            out,
+            inp,
+            rows,
+            1.0,
+            true,
+        );
         Ok((CpuStorage::F32(dw), Shape::from((out, inp))))
     }
 }
