@@ -24,13 +24,14 @@ type CResult<T> = candle_core::Result<T>;
 /// computed-then-discarded triangle inside a chunk stays a few percent of the work.
 const CHUNK: usize = 64;
 
+/// Batch, sequence, query heads, key/value heads, head dimension.
 #[derive(Clone, Copy, Debug)]
-struct Dims {
-    b: usize,
-    t: usize,
-    h: usize,
-    hkv: usize,
-    d: usize,
+pub(crate) struct Dims {
+    pub(crate) b: usize,
+    pub(crate) t: usize,
+    pub(crate) h: usize,
+    pub(crate) hkv: usize,
+    pub(crate) d: usize,
 }
 
 impl Dims {
@@ -132,8 +133,9 @@ fn block_forward(
     (o, p)
 }
 
-/// Forward of every block, in parallel; o scattered to (B, T, H, D).
-fn forward_all(
+/// Forward of every block, in parallel; o scattered to (B, T, H, D), plus each block's
+/// probabilities when `keep`.
+pub(crate) fn forward_all(
     dims: Dims,
     q: &[f32],
     k: &[f32],
@@ -238,6 +240,44 @@ fn block_backward(
     (dq, dk, dv)
 }
 
+/// dq (B, T, H, D), dk and dv (B, T, Hkv, D) for upstream `go` (B, T, H·D), from the
+/// inputs, the output `o` and the probabilities `forward_all` kept.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_all(
+    dims: Dims,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    go: &[f32],
+    probs: &[Vec<f32>],
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Dims { b, t, h, hkv, d } = dims;
+    let rep = dims.rep();
+    let blocks: Vec<_> = (0..b * hkv)
+        .into_par_iter()
+        .map(|blk| block_backward(dims, blk, q, k, v, o, go, &probs[blk], scale))
+        .collect();
+    let mut dq = vec![0f32; b * t * h * d];
+    let mut dk = vec![0f32; b * t * hkv * d];
+    let mut dv = vec![0f32; b * t * hkv * d];
+    for (blk, (bq, bk, bv)) in blocks.into_iter().enumerate() {
+        let (bb, g) = (blk / hkv, blk % hkv);
+        for tq in 0..t {
+            for hl in 0..rep {
+                let dst = ((bb * t + tq) * h + g * rep + hl) * d;
+                let src = (hl * t + tq) * d;
+                dq[dst..dst + d].copy_from_slice(&bq[src..src + d]);
+            }
+            let dst = ((bb * t + tq) * hkv + g) * d;
+            dk[dst..dst + d].copy_from_slice(&bk[tq * d..(tq + 1) * d]);
+            dv[dst..dst + d].copy_from_slice(&bv[tq * d..(tq + 1) * d]);
+        }
+    }
+    (dq, dk, dv)
+}
+
 struct FusedAttention {
     dims: Dims,
     scale: f32,
@@ -281,8 +321,6 @@ impl CustomOp3 for FusedAttention {
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dims = self.dims;
-        let Dims { b, t, h, hkv, d } = dims;
-        let rep = dims.rep();
         let flat = |x: &Tensor| -> CResult<Vec<f32>> { x.contiguous()?.flatten_all()?.to_vec1() };
         let (qd, kd, vd, od, gd) = (flat(q)?, flat(k)?, flat(v)?, flat(res)?, flat(grad)?);
         let recomputed;
@@ -293,26 +331,7 @@ impl CustomOp3 for FusedAttention {
                 &recomputed
             }
         };
-        let blocks: Vec<_> = (0..b * hkv)
-            .into_par_iter()
-            .map(|blk| block_backward(dims, blk, &qd, &kd, &vd, &od, &gd, &probs[blk], self.scale))
-            .collect();
-        let mut dq = vec![0f32; b * t * h * d];
-        let mut dk = vec![0f32; b * t * hkv * d];
-        let mut dv = vec![0f32; b * t * hkv * d];
-        for (blk, (bq, bk, bv)) in blocks.into_iter().enumerate() {
-            let (bb, g) = (blk / hkv, blk % hkv);
-            for tq in 0..t {
-                for hl in 0..rep {
-                    let dst = ((bb * t + tq) * h + g * rep + hl) * d;
-                    let src = (hl * t + tq) * d;
-                    dq[dst..dst + d].copy_from_slice(&bq[src..src + d]);
-                }
-                let dst = ((bb * t + tq) * hkv + g) * d;
-                dk[dst..dst + d].copy_from_slice(&bk[tq * d..(tq + 1) * d]);
-                dv[dst..dst + d].copy_from_slice(&bv[tq * d..(tq + 1) * d]);
-            }
-        }
+        let (dq, dk, dv) = backward_all(dims, &qd, &kd, &vd, &od, &gd, probs, self.scale);
         let dev = q.device();
         Ok((
             Some(Tensor::from_vec(dq, q.shape(), dev)?),

@@ -14,6 +14,7 @@ pub mod lora;
 mod matmul;
 pub mod model;
 pub mod ops;
+pub mod train_pass;
 
 pub use config::{Config, Family};
 pub use decode::DecodeWeights;
@@ -21,6 +22,7 @@ pub use error::{LmError, Result};
 pub use kv_cache::{KvCache, RowCache};
 pub use lora::{LoraConfig, LoraLayer};
 pub use model::{causal_lm_loss, next_token_logprobs, Model};
+pub use train_pass::{Tape, TokenBatch};
 pub mod generation;
 pub mod optim;
 pub mod tokenizer;

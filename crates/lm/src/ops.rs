@@ -25,7 +25,7 @@ pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> CResult<&
 /// Parallelise over rows only when there is enough work to pay for the rayon dispatch.
 const PAR_MIN_ELEMS: usize = 1 << 14;
 
-fn for_rows<F>(out: &mut [f32], row_len: usize, f: F)
+pub(crate) fn for_rows<F>(out: &mut [f32], row_len: usize, f: F)
 where
     F: Fn(usize, &mut [f32]) + Sync + Send,
 {
@@ -156,14 +156,7 @@ impl CustomOp2 for RmsNorm {
             bail!("rms_norm: last dim of {:?} != weight len {c}", l1.dims());
         }
         let mut out = vec![0f32; x.len()];
-        let eps = self.eps;
-        for_rows(&mut out, c, |r, o| {
-            let xr = &x[r * c..(r + 1) * c];
-            let inv = rms_factor(xr, eps);
-            for i in 0..c {
-                o[i] = xr[i] * inv * w[i];
-            }
-        });
+        rms_norm_rows(x, w, self.eps, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -208,22 +201,8 @@ impl CustomOp3 for RmsNormDx {
         let x = f32_data(s1, l1, self.name())?;
         let w = f32_data(s2, l2, self.name())?;
         let g = f32_data(s3, l3, self.name())?;
-        let c = w.len();
         let mut out = vec![0f32; x.len()];
-        let eps = self.eps;
-        for_rows(&mut out, c, |r, o| {
-            let xr = &x[r * c..(r + 1) * c];
-            let gr = &g[r * c..(r + 1) * c];
-            let inv = rms_factor(xr, eps);
-            let mut lanes = [0f32; 8];
-            for i in 0..c {
-                lanes[i % 8] += gr[i] * w[i] * xr[i];
-            }
-            let mean = lanes.iter().sum::<f32>() * inv / c as f32;
-            for i in 0..c {
-                o[i] = inv * (gr[i] * w[i] - xr[i] * inv * mean);
-            }
-        });
+        rms_norm_dx_rows(x, w, g, self.eps, &mut out, false);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -248,8 +227,59 @@ impl CustomOp2 for RmsNormDw {
         let x = f32_data(s1, l1, self.name())?;
         let g = f32_data(s2, l2, self.name())?;
         let c = *l1.dims().last().unwrap_or(&1);
-        let rows = x.len() / c.max(1);
-        let eps = self.eps;
+        let out = rms_norm_dw_rows(x, g, self.eps, c);
+        Ok((CpuStorage::F32(out), Shape::from(c)))
+    }
+}
+
+/// Rows of `out` (the length of `w` each) ← x / sqrt(mean(x²) + eps) ∘ w.
+pub(crate) fn rms_norm_rows(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
+    let c = w.len();
+    for_rows(out, c, |r, o| {
+        let xr = &x[r * c..(r + 1) * c];
+        let inv = rms_factor(xr, eps);
+        for i in 0..c {
+            o[i] = xr[i] * inv * w[i];
+        }
+    });
+}
+
+/// dL/dx of RMSNorm for upstream `g`, row by row: r·(g∘w − n·mean(g∘w∘n)), n = x·r. Added into
+/// `out` when `accumulate` (a residual branch), else written.
+pub(crate) fn rms_norm_dx_rows(
+    x: &[f32],
+    w: &[f32],
+    g: &[f32],
+    eps: f32,
+    out: &mut [f32],
+    accumulate: bool,
+) {
+    let c = w.len();
+    for_rows(out, c, |r, o| {
+        let xr = &x[r * c..(r + 1) * c];
+        let gr = &g[r * c..(r + 1) * c];
+        let inv = rms_factor(xr, eps);
+        let mut lanes = [0f32; 8];
+        for i in 0..c {
+            lanes[i % 8] += gr[i] * w[i] * xr[i];
+        }
+        let mean = lanes.iter().sum::<f32>() * inv / c as f32;
+        if accumulate {
+            for i in 0..c {
+                o[i] += inv * (gr[i] * w[i] - xr[i] * inv * mean);
+            }
+        } else {
+            for i in 0..c {
+                o[i] = inv * (gr[i] * w[i] - xr[i] * inv * mean);
+            }
+        }
+    });
+}
+
+/// dL/dw of RMSNorm: Σ over rows of g ∘ x · r, for rows of length `c`.
+pub(crate) fn rms_norm_dw_rows(x: &[f32], g: &[f32], eps: f32, c: usize) -> Vec<f32> {
+    let rows = x.len() / c.max(1);
+    {
         let partial = |range: std::ops::Range<usize>| {
             let mut acc = vec![0f32; c];
             for r in range {
@@ -264,7 +294,7 @@ impl CustomOp2 for RmsNormDw {
         };
         let chunk = 64usize;
         let n_chunks = rows.div_ceil(chunk);
-        let out = (0..n_chunks)
+        (0..n_chunks)
             .into_par_iter()
             .map(|k| partial(k * chunk..((k + 1) * chunk).min(rows)))
             .reduce(
@@ -273,8 +303,7 @@ impl CustomOp2 for RmsNormDw {
                     a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
                     a
                 },
-            );
-        Ok((CpuStorage::F32(out), Shape::from(c)))
+            )
     }
 }
 
@@ -328,6 +357,27 @@ impl RopeTable {
         }
     }
 
+    /// out ← x rotated (by −θ when `inverse`, the backward pass) for x laid out as
+    /// (positions, heads, D).
+    pub(crate) fn rotate(&self, x: &[f32], heads: usize, inverse: bool, out: &mut [f32]) {
+        let half = self.half;
+        let d = 2 * half;
+        let sign = if inverse { -1.0f32 } else { 1.0 };
+        let (cos, sin) = (&self.cos, &self.sin);
+        for_rows(out, d, |r, o| {
+            let slot = r / heads;
+            let c = &cos[slot * half..(slot + 1) * half];
+            let sn = &sin[slot * half..(slot + 1) * half];
+            let xr = &x[r * d..(r + 1) * d];
+            for i in 0..half {
+                let (a, b) = (xr[i], xr[i + half]);
+                let s = sign * sn[i];
+                o[i] = a * c[i] - b * s;
+                o[i + half] = b * c[i] + a * s;
+            }
+        });
+    }
+
     /// Rotate `x` of shape (B, T, H, D), B·T equal to the number of positions of the table.
     pub fn apply(&self, x: &Tensor) -> CResult<Tensor> {
         let x = x.contiguous()?;
@@ -362,24 +412,8 @@ impl CustomOp1 for RopeOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> CResult<(CpuStorage, Shape)> {
         let x = f32_data(s, l, self.name())?;
-        let half = self.table.half;
-        let d = 2 * half;
-        let heads = self.heads;
-        let sign = if self.inverse { -1.0f32 } else { 1.0 };
-        let (cos, sin) = (&self.table.cos, &self.table.sin);
         let mut out = vec![0f32; x.len()];
-        for_rows(&mut out, d, |r, o| {
-            let slot = r / heads;
-            let c = &cos[slot * half..(slot + 1) * half];
-            let sn = &sin[slot * half..(slot + 1) * half];
-            let xr = &x[r * d..(r + 1) * d];
-            for i in 0..half {
-                let (a, b) = (xr[i], xr[i + half]);
-                let s = sign * sn[i];
-                o[i] = a * c[i] - b * s;
-                o[i + half] = b * c[i] + a * s;
-            }
-        });
+        self.table.rotate(x, self.heads, self.inverse, &mut out);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -667,12 +701,7 @@ impl CustomOp2 for SwiGlu {
         }
         let mut out = vec![0f32; g.len()];
         let row = *l1.dims().last().unwrap_or(&1);
-        for_rows(&mut out, row, |r, o| {
-            let (gr, ur) = (&g[r * row..(r + 1) * row], &u[r * row..(r + 1) * row]);
-            for ((y, &a), &b) in o.iter_mut().zip(gr).zip(ur) {
-                *y = a * sigmoid(a) * b;
-            }
-        });
+        swiglu_rows(g, u, row, &mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -714,6 +743,34 @@ impl CustomOp3 for SwiGluBwd {
         let mut out = vec![0f32; 2 * n];
         let (dg, du) = out.split_at_mut(n);
         let row = *l1.dims().last().unwrap_or(&1);
+        swiglu_bwd_rows(g, u, dy, row, dg, du);
+        let mut dims = vec![2];
+        dims.extend_from_slice(l1.dims());
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+}
+
+/// out ← silu(g) ∘ u for rows of length `row`.
+pub(crate) fn swiglu_rows(g: &[f32], u: &[f32], row: usize, out: &mut [f32]) {
+    for_rows(out, row, |r, o| {
+        let (gr, ur) = (&g[r * row..(r + 1) * row], &u[r * row..(r + 1) * row]);
+        for ((y, &a), &b) in o.iter_mut().zip(gr).zip(ur) {
+            *y = a * sigmoid(a) * b;
+        }
+    });
+}
+
+/// dg ← dy ∘ u ∘ σ(g)(1 + g(1 − σ(g))), du ← dy ∘ silu(g).
+pub(crate) fn swiglu_bwd_rows(
+    g: &[f32],
+    u: &[f32],
+    dy: &[f32],
+    row: usize,
+    dg: &mut [f32],
+    du: &mut [f32],
+) {
+    let n = g.len();
+    {
         let kernel = |(r, (dgr, dur)): (usize, (&mut [f32], &mut [f32]))| {
             let span = r * row..(r + 1) * row;
             let (gr, ur, yr) = (&g[span.clone()], &u[span.clone()], &dy[span]);
@@ -735,9 +792,6 @@ impl CustomOp3 for SwiGluBwd {
                 .enumerate()
                 .for_each(kernel);
         }
-        let mut dims = vec![2];
-        dims.extend_from_slice(l1.dims());
-        Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
 }
 

@@ -27,7 +27,7 @@ use llmctrl_lm::optim::AdamWConfig;
 use llmctrl_lm::{causal_lm_loss, AdamW, SamplingConfig};
 use llmctrl_train::grpo::completion_logprobs;
 use llmctrl_train::grpo_loss::{group_advantages, Aggregation, GrpoObjective};
-use llmctrl_train::sft::{collate, Example};
+use llmctrl_train::sft::{collate, completion_nll_grads, Example};
 use llmctrl_train::step::clip_and_step;
 use llmctrl_train::Policy;
 use serde_json::{json, Value};
@@ -118,6 +118,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let sft_steps = arg(&args, "--sft-steps", 30)?;
     let grpo_steps = arg(&args, "--grpo-steps", 12)?;
     let warmup = arg(&args, "--warmup", 3)?;
+    // The autograd path (candle's backprop through the model's ops), for comparison.
+    let autograd = args.iter().any(|a| a == "--autograd");
     let dev = Device::Cpu;
     let model_dir = dir.join("assets/model");
     let adam = AdamWConfig {
@@ -155,12 +157,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .map(|i| &examples[(step * 4 + i) % examples.len()])
             .collect();
         let t0 = Instant::now();
-        let (ids, attn, loss_mask) = collate(&batch, pad, &dev)?;
-        let logits = policy
-            .model
-            .forward_train(&ids, Some(&attn), &mut rand_rng(step))?;
-        let (loss, _) = causal_lm_loss(&logits, &ids, &loss_mask)?;
-        let mut grads = loss.backward()?;
+        let mut grads = if autograd {
+            let (ids, attn, loss_mask) = collate(&batch, pad, &dev)?;
+            let logits = policy
+                .model
+                .forward_train(&ids, Some(&attn), &mut rand_rng(step))?;
+            let (loss, _) = causal_lm_loss(&logits, &ids, &loss_mask)?;
+            loss.backward()?
+        } else {
+            completion_nll_grads(&policy.model, &batch, pad, Some(&mut rand_rng(step)), 1.0)?.2
+        };
         clip_and_step(&mut opt, &vars, &mut grads, 1.0)?;
         if step >= warmup {
             sft_times.push(t0.elapsed().as_secs_f64());
@@ -233,12 +239,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             old[row * l..row * l + c.logprobs.len()].copy_from_slice(&c.logprobs);
         }
         let old = Tensor::from_vec(old, (G, l), &dev)?;
-        let (ref_lp, _) = completion_logprobs(&reference, &prompt, &completions, 1.0, pad, &dev)?;
-        let ref_s = t2.elapsed().as_secs_f64();
-        let (lp, mask) = completion_logprobs(&policy.model, &prompt, &completions, 1.0, pad, &dev)?;
         let adv = Tensor::from_vec(adv.iter().map(|&a| a as f32).collect::<Vec<_>>(), G, &dev)?;
-        let out = objective.loss(&lp, &old, &ref_lp.detach(), &adv, &mask)?;
-        let mut grads = out.loss.backward()?;
+        let (ref_s, mut grads) = if autograd {
+            let (ref_lp, _) = autograd_logprobs(&reference, &prompt, &completions, pad, &dev)?;
+            let ref_s = t2.elapsed().as_secs_f64();
+            let (lp, mask) = autograd_logprobs(&policy.model, &prompt, &completions, pad, &dev)?;
+            let out = objective.loss(&lp, &old, &ref_lp.detach(), &adv, &mask)?;
+            (ref_s, out.loss.backward()?)
+        } else {
+            let ref_lp =
+                completion_logprobs(&reference, &prompt, &completions, 1.0, pad, false, &dev)?;
+            let ref_s = t2.elapsed().as_secs_f64();
+            let lp =
+                completion_logprobs(&policy.model, &prompt, &completions, 1.0, pad, true, &dev)?;
+            let out = objective.loss(&lp.logprobs, &old, &ref_lp.logprobs, &adv, &lp.mask)?;
+            (ref_s, lp.backward(&out.loss.backward()?)?)
+        };
         clip_and_step(&mut opt, &vars, &mut grads, 1.0)?;
         if step >= warmup {
             t_gen.push(gen_s);
@@ -253,6 +269,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{}",
         serde_json::to_string_pretty(&json!({
+            "path": if autograd { "autograd" } else { "training pass" },
             "sft_seconds_per_step": sft_s,
             "sft_tokens_per_s": median(sft_tokens) / sft_s,
             "sft_steps_timed": sft_times.len(),
@@ -267,6 +284,38 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }))?
     );
     Ok(())
+}
+
+/// Completion log-probabilities (G, L) and mask through candle's autograd (`--autograd`).
+fn autograd_logprobs(
+    model: &llmctrl_lm::Model,
+    prompt: &[u32],
+    completions: &[llmctrl_lm::Completion],
+    pad: u32,
+    dev: &Device,
+) -> Result<(Tensor, Tensor), Box<dyn std::error::Error>> {
+    let (g, p) = (completions.len(), prompt.len());
+    let l = completions
+        .iter()
+        .map(|c| c.tokens.len())
+        .max()
+        .unwrap_or(1);
+    let t = p + l;
+    let mut ids = vec![pad; g * t];
+    let mut attn = vec![0u32; g * t];
+    let mut mask = vec![0f32; g * l];
+    for (row, c) in completions.iter().enumerate() {
+        for (j, &id) in prompt.iter().chain(&c.tokens).enumerate() {
+            ids[row * t + j] = id;
+            attn[row * t + j] = 1;
+        }
+        mask[row * l..row * l + c.tokens.len()].fill(1.0);
+    }
+    let ids = Tensor::from_vec(ids, (g, t), dev)?;
+    let attn = Tensor::from_vec(attn, (g, t), dev)?;
+    let logits = model.forward(&ids, Some(&attn))?;
+    let lp = llmctrl_lm::next_token_logprobs(&logits, &ids)?.narrow(1, p - 1, l)?;
+    Ok((lp, Tensor::from_vec(mask, (g, l), dev)?))
 }
 
 /// The dropout RNG of the training forward (no LoRA here, so it draws nothing).

@@ -9,8 +9,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use llmctrl_lm::{next_token_logprobs, Completion, FinishReason, Model, SamplingConfig};
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Tensor, Var};
+use llmctrl_lm::{Completion, FinishReason, Model, SamplingConfig, Tape, TokenBatch};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -71,18 +72,51 @@ pub fn sample_group(
     ))
 }
 
+/// Per-token log-probabilities of a group's completions, from the hand-written training pass
+/// (`Model::token_logprobs`), with what their backward needs.
+pub struct CompletionLogprobs {
+    /// (G, L); a tracked leaf when the pass kept its tape, so a loss built on it has a
+    /// gradient here for [`CompletionLogprobs::backward`].
+    pub logprobs: Tensor,
+    /// (G, L): 1 for a real completion token, 0 for padding.
+    pub mask: Tensor,
+    tape: Option<Tape>,
+    /// Flat (G·L) index of each scored token, in the pass's order.
+    slots: Vec<usize>,
+}
+
+impl CompletionLogprobs {
+    /// Gradients of the weights from `grads`, the store of a loss built on `logprobs`.
+    pub fn backward(self, grads: &GradStore) -> Result<GradStore, TrainError> {
+        let tape = self.tape.ok_or_else(|| {
+            TrainError::Invalid("log-probabilities computed without a tape".into())
+        })?;
+        let d: Vec<f32> = match grads.get(&self.logprobs) {
+            Some(g) => g.flatten_all()?.to_vec1()?,
+            None => vec![0.0; self.logprobs.elem_count()],
+        };
+        let upstream: Vec<f32> = self.slots.iter().map(|&i| d[i]).collect();
+        Ok(tape.backward(&upstream)?)
+    }
+}
+
 /// Per-token log-probabilities of each completion under `model` (G, L) with the mask of
-/// valid tokens (G, L); `temperature` scales the logits as the sampler did.
+/// valid tokens (G, L); `temperature` scales the logits as the sampler did. With `keep`, the
+/// result can be differentiated ([`CompletionLogprobs::backward`]).
 pub fn completion_logprobs(
     model: &Model,
     prompt: &[u32],
     completions: &[Completion],
     temperature: f64,
     pad: u32,
+    keep: bool,
     device: &Device,
-) -> Result<(Tensor, Tensor), TrainError> {
+) -> Result<CompletionLogprobs, TrainError> {
     let g = completions.len();
     let p = prompt.len();
+    if p == 0 {
+        return Err(TrainError::Invalid("empty prompt".into()));
+    }
     let l = completions
         .iter()
         .map(|c| c.tokens.len())
@@ -91,26 +125,45 @@ pub fn completion_logprobs(
         .max(1);
     let t = p + l;
     let mut ids = vec![pad; g * t];
-    let mut attn = vec![0u32; g * t];
+    let mut attn = vec![0u8; g * t];
     let mut mask = vec![0f32; g * l];
+    let mut positions = Vec::new();
+    let mut slots = Vec::new();
     for (row, c) in completions.iter().enumerate() {
         for (j, &id) in prompt.iter().chain(&c.tokens).enumerate() {
             ids[row * t + j] = id;
             attn[row * t + j] = 1;
         }
-        for j in 0..c.tokens.len() {
-            mask[row * l + j] = 1.0;
+        for k in 0..c.tokens.len() {
+            mask[row * l + k] = 1.0;
+            // Completion token k sits at p + k and is scored from position p + k − 1.
+            positions.push(row * t + p - 1 + k);
+            slots.push(row * l + k);
         }
     }
-    let ids = Tensor::from_vec(ids, (g, t), device)?;
-    let attn = Tensor::from_vec(attn, (g, t), device)?;
-    let mut logits = model.forward(&ids, Some(&attn))?;
-    if (temperature - 1.0).abs() > 1e-12 {
-        logits = (logits / temperature)?;
+    let batch = TokenBatch {
+        ids: &ids,
+        batch: g,
+        seq: t,
+        attention_mask: Some(&attn),
+    };
+    let (lp, tape) = model.token_logprobs(&batch, &positions, temperature, None, keep)?;
+    let mut full = vec![0f32; g * l];
+    for (&s, &v) in slots.iter().zip(&lp) {
+        full[s] = v;
     }
-    // next_token_logprobs[:, j] scores token j + 1: completion token k sits at p + k.
-    let lp = next_token_logprobs(&logits, &ids)?.narrow(1, p - 1, l)?;
-    Ok((lp, Tensor::from_vec(mask, (g, l), device)?))
+    let lp = Tensor::from_vec(full, (g, l), device)?;
+    let logprobs = if keep {
+        Var::from_tensor(&lp)?.as_tensor().clone()
+    } else {
+        lp
+    };
+    Ok(CompletionLogprobs {
+        logprobs,
+        mask: Tensor::from_vec(mask, (g, l), device)?,
+        tape,
+        slots,
+    })
 }
 
 /// The outcome of a GRPO run.
@@ -311,14 +364,16 @@ pub fn run_grpo(
             }
             let old = Tensor::from_vec(old, (group.completions.len(), l), &device)?;
             let trunc = Tensor::from_vec(trunc, (group.completions.len(), l), &device)?;
-            let (ref_lp, _) = completion_logprobs(
+            let ref_lp = completion_logprobs(
                 reference,
                 &group.prompt,
                 &group.completions,
                 cfg.temperature,
                 pad,
+                false,
                 &device,
-            )?;
+            )?
+            .logprobs;
             let adv = Tensor::from_vec(
                 adv.iter().map(|&a| a as f32).collect::<Vec<_>>(),
                 group.completions.len(),
@@ -333,18 +388,19 @@ pub fn run_grpo(
                 if trunc.sum_all()?.to_scalar::<f32>()? == 0.0 {
                     continue;
                 }
-                let (lp, mask) = completion_logprobs(
+                let clp = completion_logprobs(
                     &policy.model,
                     &group.prompt,
                     &group.completions,
                     cfg.temperature,
                     pad,
+                    true,
                     &device,
                 )?;
-                let mask = (mask * trunc)?;
-                let out = objective.loss(&lp, old, ref_lp, adv, &mask)?;
+                let mask = (&clp.mask * trunc)?;
+                let out = objective.loss(&clp.logprobs, old, ref_lp, adv, &mask)?;
                 let loss = (&out.loss / cfg.states_per_step as f64)?;
-                let mut grads = loss.backward()?;
+                let mut grads = clp.backward(&loss.backward()?)?;
                 let gn = clip_and_step(&mut opt, &vars, &mut grads, cfg.grad_clip)?;
                 kl_sum += out.kl;
                 clip_sum += out.clip_fraction;

@@ -6,8 +6,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
-use llmctrl_lm::{causal_lm_loss, SamplingConfig};
+use llmctrl_lm::{Model, SamplingConfig, TokenBatch};
 use llmctrl_tasks::{Record, Task};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -59,6 +60,61 @@ pub fn tokenize(
         });
     }
     Ok((out, skipped))
+}
+
+/// A padded micro-batch as the training pass takes it: ids (B·T), attention mask (B·T), and
+/// the flat positions whose next token is a completion token (the loss targets).
+pub fn pack(examples: &[&Example], pad: u32) -> (Vec<u32>, Vec<u8>, Vec<usize>) {
+    let t = examples
+        .iter()
+        .map(|e| e.ids.len())
+        .max()
+        .unwrap_or(1)
+        .max(2);
+    let mut ids = vec![pad; examples.len() * t];
+    let mut attn = vec![0u8; examples.len() * t];
+    let mut positions = Vec::new();
+    for (row, e) in examples.iter().enumerate() {
+        for (j, &id) in e.ids.iter().enumerate() {
+            ids[row * t + j] = id;
+            attn[row * t + j] = 1;
+            // Token j is a target when it lies in the completion (EOS included); it is scored
+            // from position j − 1.
+            if j >= e.prompt_len.max(1) {
+                positions.push(row * t + j - 1);
+            }
+        }
+    }
+    (ids, attn, positions)
+}
+
+/// Mean completion-token NLL of a micro-batch, its token count, and the gradients of
+/// `scale` × that mean (the training pass, LoRA dropout drawn from `dropout`).
+pub fn completion_nll_grads(
+    model: &Model,
+    examples: &[&Example],
+    pad: u32,
+    dropout: Option<&mut StdRng>,
+    scale: f64,
+) -> Result<(f64, usize, GradStore), TrainError> {
+    let (ids, attn, positions) = pack(examples, pad);
+    if positions.is_empty() {
+        return Err(TrainError::Invalid(
+            "a micro-batch has no completion tokens".into(),
+        ));
+    }
+    let batch = TokenBatch {
+        ids: &ids,
+        batch: examples.len(),
+        seq: ids.len() / examples.len(),
+        attention_mask: Some(&attn),
+    };
+    let (lp, tape) = model.token_logprobs(&batch, &positions, 1.0, dropout, true)?;
+    let n = lp.len();
+    let loss = -lp.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+    let upstream = vec![(-scale / n as f64) as f32; n];
+    let tape = tape.ok_or_else(|| TrainError::Invalid("training pass kept no tape".into()))?;
+    Ok((loss, n, tape.backward(&upstream)?))
 }
 
 /// A padded micro-batch: ids (B, T), attention mask (B, T), loss mask (B, T) on the targets.
@@ -133,16 +189,22 @@ pub struct SftReport {
 
 /// Mean completion NLL over `examples` (no gradient).
 pub fn eval_loss(policy: &Policy, examples: &[Example], batch: usize) -> Result<f64, TrainError> {
-    let device = policy.model.device().clone();
     let pad = policy.tok.pad_id.unwrap_or(policy.eos());
     let (mut total, mut tokens) = (0.0, 0usize);
     for chunk in examples.chunks(batch.max(1)) {
         let refs: Vec<&Example> = chunk.iter().collect();
-        let (ids, attn, lmask) = collate(&refs, pad, &device)?;
-        let logits = policy.model.forward(&ids, Some(&attn))?;
-        let (loss, n) = causal_lm_loss(&logits, &ids, &lmask)?;
-        total += loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()? * n as f64;
-        tokens += n;
+        let (ids, attn, positions) = pack(&refs, pad);
+        let batch = TokenBatch {
+            ids: &ids,
+            batch: refs.len(),
+            seq: ids.len() / refs.len(),
+            attention_mask: Some(&attn),
+        };
+        let (lp, _) = policy
+            .model
+            .token_logprobs(&batch, &positions, 1.0, None, false)?;
+        total -= lp.iter().map(|&x| x as f64).sum::<f64>();
+        tokens += lp.len();
     }
     Ok(total / tokens.max(1) as f64)
 }
@@ -319,12 +381,14 @@ pub fn run_sft(
                         .unwrap_or(0)]
                 })
                 .collect();
-            let (ids, attn, lmask) = collate(&batch, pad, &device)?;
-            let logits = policy.model.forward_train(&ids, Some(&attn), &mut rng)?;
-            let (loss, n) = causal_lm_loss(&logits, &ids, &lmask)?;
-            let scaled = (&loss / cfg.grad_accumulation as f64)?;
-            let g = scaled.backward()?;
-            loss_sum += loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            let (loss, n, g) = completion_nll_grads(
+                &policy.model,
+                &batch,
+                pad,
+                Some(&mut rng),
+                1.0 / cfg.grad_accumulation as f64,
+            )?;
+            loss_sum += loss;
             tokens += n;
             grads = Some(match grads {
                 None => g,

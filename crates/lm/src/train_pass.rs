@@ -1,0 +1,970 @@
+//! The decoder's training pass without candle's autograd: a forward that keeps exactly the
+//! activations its backward needs, and a hand-written backward that writes each trainable
+//! weight's gradient once, into one buffer.
+//!
+//! Through candle's backprop every node of the graph costs a zero-filled accumulator, an add
+//! and a fresh allocation for its gradient, on top of the op's own backward; on the small
+//! models llmctrl trains that bookkeeping was a third of a training step. Every op here is one
+//! of the kernels the autograd ops use (`ops`, `attention`, `matmul::mm`), so the two paths
+//! compute the same function; `tests/train_pass.rs` checks values and gradients against the
+//! autograd path, which is itself checked against finite differences.
+//!
+//! The pass scores chosen next tokens: for a padded batch of token ids (B, T) and a list of
+//! positions, it returns log p(ids[pos + 1] | ids[..=pos]) for each, with the logits divided
+//! by a temperature as the sampler divides them. The LM head runs on those positions only
+//! (SFT's prompt tokens and GRPO's prompt never reach it). The backward takes dL/dlogp for the
+//! same positions, so any loss built on the log-probabilities (SFT's mean NLL, the GRPO
+//! surrogate) can sit on top, computed by candle on the small (G, L) tensor.
+
+use crate::attention::{backward_all, forward_all, Dims};
+use crate::error::{LmError, Result};
+use crate::linear::{Linear, Param};
+use crate::matmul::{mm, View};
+use crate::model::Model;
+use crate::ops::{
+    exp_f32, for_rows, log_sum_exp, rms_norm_dw_rows, rms_norm_dx_rows, rms_norm_rows, RopeTable,
+};
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, DType, Layout, Storage, Tensor};
+use rand::rngs::StdRng;
+use rand::RngExt;
+use std::sync::Arc;
+
+/// Index of a weight in `Plan::tensors`, and whether it receives a gradient.
+#[derive(Clone, Copy)]
+struct Slot {
+    idx: usize,
+    train: bool,
+}
+
+#[derive(Clone, Copy)]
+struct LoraRef {
+    a: usize,
+    b: usize,
+    r: usize,
+    scale: f32,
+    dropout: f32,
+}
+
+/// One linear layer y = x·Wᵀ (+ b) (+ s·(drop(x)·Aᵀ)·Bᵀ).
+#[derive(Clone, Copy)]
+struct LinRef {
+    w: Slot,
+    bias: Option<Slot>,
+    lora: Option<LoraRef>,
+    out: usize,
+    inp: usize,
+}
+
+#[derive(Clone)]
+struct LayerRef {
+    ln1: Slot,
+    q: LinRef,
+    k: LinRef,
+    v: LinRef,
+    o: LinRef,
+    q_norm: Option<Slot>,
+    k_norm: Option<Slot>,
+    ln2: Slot,
+    gate: LinRef,
+    up: LinRef,
+    down: LinRef,
+}
+
+/// Which tensor is which: the model's weights in a flat list, read-locked during each pass.
+#[derive(Clone)]
+struct Plan {
+    tensors: Vec<Tensor>,
+    embed: Slot,
+    layers: Vec<LayerRef>,
+    norm: Slot,
+    head: LinRef,
+}
+
+impl Plan {
+    fn new(model: &Model) -> Plan {
+        let mut tensors = Vec::new();
+        let mut push = |t: &Tensor| {
+            tensors.push(t.clone());
+            tensors.len() - 1
+        };
+        let param = |p: &Param, push: &mut dyn FnMut(&Tensor) -> usize| Slot {
+            idx: push(p.var.as_tensor()),
+            train: p.trainable,
+        };
+        let lin = |l: &Linear, push: &mut dyn FnMut(&Tensor) -> usize| {
+            let w = param(&l.weight, push);
+            let bias = l.bias.as_ref().map(|b| param(b, push));
+            let lora = l.lora.as_ref().filter(|a| !a.merged).map(|a| LoraRef {
+                a: push(a.a.as_tensor()),
+                b: push(a.b.as_tensor()),
+                r: a.a.dims()[0],
+                scale: a.scale as f32,
+                dropout: a.dropout,
+            });
+            LinRef {
+                w,
+                bias,
+                lora,
+                out: l.out_features(),
+                inp: l.in_features(),
+            }
+        };
+        let embed = param(&model.embed_tokens, &mut push);
+        let mut layers = Vec::with_capacity(model.layers.len());
+        for layer in &model.layers {
+            let a = &layer.self_attn;
+            let m = &layer.mlp;
+            layers.push(LayerRef {
+                ln1: param(&layer.input_layernorm, &mut push),
+                q: lin(&a.q_proj, &mut push),
+                k: lin(&a.k_proj, &mut push),
+                v: lin(&a.v_proj, &mut push),
+                o: lin(&a.o_proj, &mut push),
+                q_norm: a.q_norm.as_ref().map(|p| param(p, &mut push)),
+                k_norm: a.k_norm.as_ref().map(|p| param(p, &mut push)),
+                ln2: param(&layer.post_attention_layernorm, &mut push),
+                gate: lin(&m.gate_proj, &mut push),
+                up: lin(&m.up_proj, &mut push),
+                down: lin(&m.down_proj, &mut push),
+            });
+        }
+        let norm = param(&model.norm, &mut push);
+        let head = match &model.lm_head {
+            Some(l) => lin(l, &mut push),
+            // Tied: the head is the embedding matrix (V, C), trained when the embedding is.
+            None => LinRef {
+                w: embed,
+                bias: None,
+                lora: None,
+                out: model.cfg.vocab_size,
+                inp: model.cfg.hidden_size,
+            },
+        };
+        Plan {
+            tensors,
+            embed,
+            layers,
+            norm,
+            head,
+        }
+    }
+
+    /// Whether `slot`-like index `i` is trainable anywhere in the plan (LoRA tensors always).
+    fn trainable(&self) -> Vec<bool> {
+        let mut t = vec![false; self.tensors.len()];
+        let mut mark = |s: Slot| {
+            if s.train {
+                t[s.idx] = true;
+            }
+        };
+        let lin = |l: &LinRef, mark: &mut dyn FnMut(Slot), t: &mut Vec<bool>| {
+            mark(l.w);
+            if let Some(b) = l.bias {
+                mark(b);
+            }
+            if let Some(a) = l.lora {
+                t[a.a] = true;
+                t[a.b] = true;
+            }
+        };
+        let mut lora_marks = vec![false; self.tensors.len()];
+        mark(self.embed);
+        mark(self.norm);
+        for l in &self.layers {
+            mark(l.ln1);
+            mark(l.ln2);
+            if let Some(s) = l.q_norm {
+                mark(s);
+            }
+            if let Some(s) = l.k_norm {
+                mark(s);
+            }
+            for li in [&l.q, &l.k, &l.v, &l.o, &l.gate, &l.up, &l.down] {
+                lin(li, &mut mark, &mut lora_marks);
+            }
+        }
+        lin(&self.head, &mut mark, &mut lora_marks);
+        t.iter_mut().zip(lora_marks).for_each(|(a, b)| *a |= b);
+        t
+    }
+}
+
+/// The f32 data of every weight behind its read guard (the storage cannot change while a
+/// pass reads it).
+fn weight_slices<'a, G: std::ops::Deref<Target = Storage>>(
+    guards: &'a [(G, &Layout)],
+) -> Result<Vec<&'a [f32]>> {
+    guards
+        .iter()
+        .map(|(g, l)| match &**g {
+            Storage::Cpu(CpuStorage::F32(v)) => match l.contiguous_offsets() {
+                Some((a, b)) => Ok(&v[a..b]),
+                None => Err(LmError::Generation(
+                    "training pass: a weight is not contiguous".into(),
+                )),
+            },
+            _ => Err(LmError::Generation(
+                "training pass: weights must be f32 on the CPU".into(),
+            )),
+        })
+        .collect()
+}
+
+/// What a LoRA adapter's backward needs: its dropout mask (None without dropout) and
+/// h = drop(x)·Aᵀ (N, r).
+struct LoraActs {
+    mask: Option<Vec<f32>>,
+    h: Vec<f32>,
+}
+
+/// y (N, out) = x·Wᵀ + b + s·(drop(x)·Aᵀ)·Bᵀ.
+fn lin_fwd(
+    w: &[&[f32]],
+    l: &LinRef,
+    x: &[f32],
+    n: usize,
+    rng: &mut Option<&mut StdRng>,
+) -> (Vec<f32>, Option<LoraActs>) {
+    let (o, i) = (l.out, l.inp);
+    let mut y = vec![0f32; n * o];
+    let wt = w[l.w.idx];
+    mm(
+        &mut y,
+        0,
+        o,
+        false,
+        View::new(x, 0, i, 1),
+        View::new(wt, 0, 1, i),
+        n,
+        o,
+        i,
+        1.0,
+        true,
+    );
+    if let Some(b) = l.bias {
+        let bias = w[b.idx];
+        for_rows(&mut y, o, |_, row| {
+            row.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
+        });
+    }
+    let acts = l.lora.map(|a| {
+        // Dropout draws one uniform per input element in row-major order, as LoraLayer::delta.
+        let mask = match rng.as_deref_mut() {
+            Some(rng) if a.dropout > 0.0 => {
+                let keep = 1.0 - a.dropout;
+                Some(
+                    (0..n * i)
+                        .map(|_| {
+                            if rng.random::<f32>() < keep {
+                                1.0 / keep
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect::<Vec<f32>>(),
+                )
+            }
+            _ => None,
+        };
+        let dropped: Vec<f32>;
+        let xd = match &mask {
+            Some(m) => {
+                dropped = x.iter().zip(m).map(|(x, m)| x * m).collect();
+                &dropped[..]
+            }
+            None => x,
+        };
+        let mut h = vec![0f32; n * a.r];
+        mm(
+            &mut h,
+            0,
+            a.r,
+            false,
+            View::new(xd, 0, i, 1),
+            View::new(w[a.a], 0, 1, i),
+            n,
+            a.r,
+            i,
+            1.0,
+            true,
+        );
+        mm(
+            &mut y,
+            0,
+            o,
+            true,
+            View::new(&h, 0, a.r, 1),
+            View::new(w[a.b], 0, 1, a.r),
+            n,
+            o,
+            a.r,
+            a.scale,
+            true,
+        );
+        LoraActs { mask, h }
+    });
+    (y, acts)
+}
+
+/// Gradient buffers, one per tensor of the plan, allocated on first use.
+struct Grads {
+    bufs: Vec<Option<Vec<f32>>>,
+    sizes: Vec<usize>,
+}
+
+impl Grads {
+    fn new(plan: &Plan) -> Grads {
+        Grads {
+            bufs: vec![None; plan.tensors.len()],
+            sizes: plan.tensors.iter().map(|t| t.elem_count()).collect(),
+        }
+    }
+
+    fn buf(&mut self, i: usize) -> &mut Vec<f32> {
+        let n = self.sizes[i];
+        self.bufs[i].get_or_insert_with(|| vec![0f32; n])
+    }
+}
+
+/// Backward of `lin_fwd`: dx (+)= gy·W (+ the adapter's path), and the gradients of the
+/// trainable weight, bias and adapter added into `grads`.
+#[allow(clippy::too_many_arguments)]
+fn lin_bwd(
+    w: &[&[f32]],
+    l: &LinRef,
+    x: &[f32],
+    acts: Option<&LoraActs>,
+    gy: &[f32],
+    n: usize,
+    dx: &mut [f32],
+    accumulate: bool,
+    grads: &mut Grads,
+) {
+    let (o, i) = (l.out, l.inp);
+    mm(
+        dx,
+        0,
+        i,
+        accumulate,
+        View::new(gy, 0, o, 1),
+        View::new(w[l.w.idx], 0, i, 1),
+        n,
+        i,
+        o,
+        1.0,
+        true,
+    );
+    if l.w.train {
+        // dW (out, in) += gyᵀ·x
+        mm(
+            grads.buf(l.w.idx),
+            0,
+            i,
+            true,
+            View::new(gy, 0, 1, o),
+            View::new(x, 0, i, 1),
+            o,
+            i,
+            n,
+            1.0,
+            true,
+        );
+    }
+    if let Some(b) = l.bias.filter(|b| b.train) {
+        let db = grads.buf(b.idx);
+        for row in gy.chunks_exact(o) {
+            db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
+        }
+    }
+    if let (Some(a), Some(acts)) = (l.lora, acts) {
+        let r = a.r;
+        // gh = s·gy·B (N, r), the gradient at h.
+        let mut gh = vec![0f32; n * r];
+        mm(
+            &mut gh,
+            0,
+            r,
+            false,
+            View::new(gy, 0, o, 1),
+            View::new(w[a.b], 0, r, 1),
+            n,
+            r,
+            o,
+            a.scale,
+            true,
+        );
+        // dB (out, r) += s·gyᵀ·h
+        mm(
+            grads.buf(a.b),
+            0,
+            r,
+            true,
+            View::new(gy, 0, 1, o),
+            View::new(&acts.h, 0, r, 1),
+            o,
+            r,
+            n,
+            a.scale,
+            true,
+        );
+        let dropped: Vec<f32>;
+        let xd = match &acts.mask {
+            Some(m) => {
+                dropped = x.iter().zip(m).map(|(x, m)| x * m).collect();
+                &dropped[..]
+            }
+            None => x,
+        };
+        // dA (r, in) += ghᵀ·drop(x)
+        mm(
+            grads.buf(a.a),
+            0,
+            i,
+            true,
+            View::new(&gh, 0, 1, r),
+            View::new(xd, 0, i, 1),
+            r,
+            i,
+            n,
+            1.0,
+            true,
+        );
+        // dx += (gh·A) ∘ mask
+        match &acts.mask {
+            None => mm(
+                dx,
+                0,
+                i,
+                true,
+                View::new(&gh, 0, r, 1),
+                View::new(w[a.a], 0, i, 1),
+                n,
+                i,
+                r,
+                1.0,
+                true,
+            ),
+            Some(m) => {
+                let mut t = vec![0f32; n * i];
+                mm(
+                    &mut t,
+                    0,
+                    i,
+                    false,
+                    View::new(&gh, 0, r, 1),
+                    View::new(w[a.a], 0, i, 1),
+                    n,
+                    i,
+                    r,
+                    1.0,
+                    true,
+                );
+                dx.iter_mut()
+                    .zip(t.iter().zip(m))
+                    .for_each(|(d, (t, m))| *d += t * m);
+            }
+        }
+    }
+}
+
+fn add_into(dst: &mut [f32], src: &[f32]) {
+    if dst.len() >= 1 << 14 {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(4096)
+            .zip(src.par_chunks(4096))
+            .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d += s));
+    } else {
+        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+    }
+}
+
+/// The activations of one decoder layer that its backward reads.
+struct LayerActs {
+    x_in: Vec<f32>,
+    hn1: Vec<f32>,
+    q_pre: Vec<f32>,
+    k_pre: Vec<f32>,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    attn: Vec<f32>,
+    probs: Vec<Vec<f32>>,
+    x_mid: Vec<f32>,
+    hn2: Vec<f32>,
+    g: Vec<f32>,
+    u: Vec<f32>,
+    act: Vec<f32>,
+    /// q, k, v, o, gate, up, down
+    lora: [Option<LoraActs>; 7],
+}
+
+/// Everything the backward of one pass needs; returned by [`Model::token_logprobs`] when asked
+/// to keep activations.
+pub struct Tape {
+    plan: Plan,
+    dims: Dims,
+    ids: Vec<u32>,
+    rope: RopeTable,
+    layers: Vec<LayerActs>,
+    /// Input of the final norm at the scored positions (S, C) and its output.
+    x_sel: Vec<f32>,
+    h_sel: Vec<f32>,
+    head_lora: Option<LoraActs>,
+    positions: Vec<usize>,
+    /// Softmax of the scaled logits at the scored positions (S, V).
+    probs: Vec<f32>,
+    temperature: f32,
+    /// RMSNorm epsilon of the model.
+    eps: f32,
+}
+
+/// A padded batch of token ids for [`Model::token_logprobs`].
+pub struct TokenBatch<'a> {
+    /// (B, T) row-major.
+    pub ids: &'a [u32],
+    pub batch: usize,
+    pub seq: usize,
+    /// (B, T), 1 for a real token and 0 for padding (pad on the right).
+    pub attention_mask: Option<&'a [u8]>,
+}
+
+impl Model {
+    /// log p(ids[pos + 1] | ids[..=pos]) under softmax(logits / `temperature`) for each flat
+    /// position `pos` (row · T + t, t < T − 1) of `positions`. With `keep`, also the tape for
+    /// [`Tape::backward`]; `dropout` draws LoRA dropout as `forward_train` does.
+    pub fn token_logprobs(
+        &self,
+        batch: &TokenBatch,
+        positions: &[usize],
+        temperature: f64,
+        mut dropout: Option<&mut StdRng>,
+        keep: bool,
+    ) -> Result<(Vec<f32>, Option<Tape>)> {
+        let (b, t) = (batch.batch, batch.seq);
+        let n = b * t;
+        let cfg = &self.cfg;
+        let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
+        let (c, vocab) = (cfg.hidden_size, cfg.vocab_size);
+        if batch.ids.len() != n || batch.attention_mask.is_some_and(|m| m.len() != n) {
+            return Err(LmError::Generation(format!(
+                "training pass: {} ids / mask for a ({b}, {t}) batch",
+                batch.ids.len()
+            )));
+        }
+        if let Some(&bad) = batch.ids.iter().find(|&&i| i as usize >= vocab) {
+            return Err(LmError::Generation(format!(
+                "token id {bad} outside the vocabulary of {vocab}"
+            )));
+        }
+        if let Some(&p) = positions.iter().find(|&&p| p >= n || p % t == t - 1) {
+            return Err(LmError::Generation(format!(
+                "position {p} has no next token in a ({b}, {t}) batch"
+            )));
+        }
+        if !(temperature > 0.0 && temperature.is_finite()) {
+            return Err(LmError::Generation(format!(
+                "temperature must be positive, got {temperature}"
+            )));
+        }
+        let plan = Plan::new(self);
+        let guards: Vec<_> = plan
+            .tensors
+            .iter()
+            .map(|t| t.storage_and_layout())
+            .collect();
+        let w = weight_slices(&guards)?;
+        let dims = Dims {
+            b,
+            t,
+            h: nh,
+            hkv: nkv,
+            d,
+        };
+        let mask = batch
+            .attention_mask
+            .map(|m| Arc::new(m.iter().map(|&x| (x != 0) as u8).collect::<Vec<u8>>()));
+        let pos: Vec<usize> = (0..b).flat_map(|_| 0..t).collect();
+        let rope = RopeTable::new(&pos, d, cfg.rope_theta());
+        let scale = 1.0 / (d as f32).sqrt();
+        let eps = cfg.rms_norm_eps as f32;
+
+        // Embedding (N, C).
+        let emb = w[plan.embed.idx];
+        let mut x = vec![0f32; n * c];
+        for (row, &id) in x.chunks_exact_mut(c).zip(batch.ids) {
+            row.copy_from_slice(&emb[id as usize * c..(id as usize + 1) * c]);
+        }
+        let mut layers = Vec::with_capacity(if keep { plan.layers.len() } else { 0 });
+        for l in &plan.layers {
+            let mut hn1 = vec![0f32; n * c];
+            rms_norm_rows(&x, w[l.ln1.idx], eps, &mut hn1);
+            let (q_pre, lq) = lin_fwd(&w, &l.q, &hn1, n, &mut dropout);
+            let (k_pre, lk) = lin_fwd(&w, &l.k, &hn1, n, &mut dropout);
+            let (v, lv) = lin_fwd(&w, &l.v, &hn1, n, &mut dropout);
+            let normed = |pre: &[f32], s: Option<Slot>| match s {
+                Some(s) => {
+                    let mut o = vec![0f32; pre.len()];
+                    rms_norm_rows(pre, w[s.idx], eps, &mut o);
+                    o
+                }
+                None => pre.to_vec(),
+            };
+            let (qn, kn) = (normed(&q_pre, l.q_norm), normed(&k_pre, l.k_norm));
+            let mut q = vec![0f32; qn.len()];
+            let mut k = vec![0f32; kn.len()];
+            rope.rotate(&qn, nh, false, &mut q);
+            rope.rotate(&kn, nkv, false, &mut k);
+            let (attn, probs) = forward_all(dims, &q, &k, &v, scale, &mask, keep);
+            let (ao, lo) = lin_fwd(&w, &l.o, &attn, n, &mut dropout);
+            let mut x_mid = ao;
+            add_into(&mut x_mid, &x);
+            let mut hn2 = vec![0f32; n * c];
+            rms_norm_rows(&x_mid, w[l.ln2.idx], eps, &mut hn2);
+            let (g, lg) = lin_fwd(&w, &l.gate, &hn2, n, &mut dropout);
+            let (u, lu) = lin_fwd(&w, &l.up, &hn2, n, &mut dropout);
+            let mut act = vec![0f32; g.len()];
+            crate::ops::swiglu_rows(&g, &u, l.gate.out, &mut act);
+            let (dn, ld) = lin_fwd(&w, &l.down, &act, n, &mut dropout);
+            let mut x_out = dn;
+            add_into(&mut x_out, &x_mid);
+            let x_in = std::mem::replace(&mut x, x_out);
+            if keep {
+                layers.push(LayerActs {
+                    x_in,
+                    hn1,
+                    q_pre,
+                    k_pre,
+                    q,
+                    k,
+                    v,
+                    attn,
+                    probs,
+                    x_mid,
+                    hn2,
+                    g,
+                    u,
+                    act,
+                    lora: [lq, lk, lv, lo, lg, lu, ld],
+                });
+            }
+        }
+        // Final norm and head at the scored positions only: (S, C) → (S, V).
+        let s = positions.len();
+        let mut x_sel = vec![0f32; s * c];
+        for (row, &p) in x_sel.chunks_exact_mut(c).zip(positions) {
+            row.copy_from_slice(&x[p * c..(p + 1) * c]);
+        }
+        drop(x);
+        let mut h_sel = vec![0f32; s * c];
+        rms_norm_rows(&x_sel, w[plan.norm.idx], eps, &mut h_sel);
+        let (mut z, head_lora) = lin_fwd(&w, &plan.head, &h_sel, s, &mut None);
+        let inv_t = 1.0 / temperature as f32;
+        let targets: Vec<u32> = positions.iter().map(|&p| batch.ids[p + 1]).collect();
+        let mut logp = vec![0f32; s];
+        {
+            use rayon::prelude::*;
+            logp.par_iter_mut()
+                .zip(z.par_chunks_mut(vocab))
+                .zip(&targets)
+                .for_each(|((lp, zr), &tg)| {
+                    if inv_t != 1.0 {
+                        zr.iter_mut().for_each(|v| *v *= inv_t);
+                    }
+                    let lse = log_sum_exp(zr);
+                    *lp = zr[tg as usize] - lse;
+                    if keep {
+                        // The backward needs softmax(z/τ): keep it in place of the logits.
+                        zr.iter_mut().for_each(|v| *v = exp_f32(*v - lse));
+                    }
+                });
+        }
+        if logp.iter().any(|v| !v.is_finite()) {
+            return Err(LmError::Generation(
+                "training pass: a log-probability is not finite (diverged weights?)".into(),
+            ));
+        }
+        drop(w);
+        drop(guards);
+        let tape = keep.then(|| Tape {
+            plan,
+            dims,
+            ids: batch.ids.to_vec(),
+            rope,
+            layers,
+            x_sel,
+            h_sel,
+            head_lora,
+            positions: positions.to_vec(),
+            probs: z,
+            temperature: temperature as f32,
+            eps,
+        });
+        Ok((logp, tape))
+    }
+}
+
+impl Tape {
+    /// Gradients of a loss L with respect to every trainable weight, given dL/dlogp for the
+    /// positions of the forward pass, as a candle `GradStore` keyed by the model's variables.
+    pub fn backward(self, dlogp: &[f32]) -> Result<GradStore> {
+        let Tape {
+            plan,
+            dims,
+            ids,
+            rope,
+            mut layers,
+            x_sel,
+            h_sel,
+            head_lora,
+            positions,
+            mut probs,
+            temperature,
+            eps,
+        } = self;
+        if dlogp.len() != positions.len() {
+            return Err(LmError::Generation(format!(
+                "backward: {} upstream gradients for {} positions",
+                dlogp.len(),
+                positions.len()
+            )));
+        }
+        let guards: Vec<_> = plan
+            .tensors
+            .iter()
+            .map(|t| t.storage_and_layout())
+            .collect();
+        let w = weight_slices(&guards)?;
+        let Dims {
+            b,
+            t,
+            h: nh,
+            hkv: nkv,
+            d,
+        } = dims;
+        let n = b * t;
+        let c = plan
+            .layers
+            .first()
+            .map(|l| l.q.inp)
+            .unwrap_or(plan.head.inp);
+        let vocab = plan.head.out;
+        let s = positions.len();
+        let mut grads = Grads::new(&plan);
+        let inv_t = 1.0 / temperature;
+        // Head: logp = z[t]/τ − lse(z/τ) ⇒ dz = dlogp · (onehot − p) / τ, in place of p.
+        {
+            use rayon::prelude::*;
+            probs
+                .par_chunks_mut(vocab)
+                .zip(dlogp)
+                .zip(&positions)
+                .for_each(|((pr, &g), &p)| {
+                    let k = -g * inv_t;
+                    pr.iter_mut().for_each(|v| *v *= k);
+                    pr[ids[p + 1] as usize] += g * inv_t;
+                });
+        }
+        let dz = probs;
+        let mut dh_sel = vec![0f32; s * c];
+        lin_bwd(
+            &w,
+            &plan.head,
+            &h_sel,
+            head_lora.as_ref(),
+            &dz,
+            s,
+            &mut dh_sel,
+            false,
+            &mut grads,
+        );
+        drop(dz);
+        // Final norm at the scored rows, scattered back into the residual gradient (N, C).
+        let mut dxs = vec![0f32; s * c];
+        rms_norm_dx_rows(&x_sel, w[plan.norm.idx], &dh_sel, eps, &mut dxs, false);
+        if plan.norm.train {
+            let dw = rms_norm_dw_rows(&x_sel, &dh_sel, eps, c);
+            add_into(grads.buf(plan.norm.idx), &dw);
+        }
+        let mut dx = vec![0f32; n * c];
+        for (row, &p) in dxs.chunks_exact(c).zip(&positions) {
+            dx[p * c..(p + 1) * c]
+                .iter_mut()
+                .zip(row)
+                .for_each(|(d, g)| *d += g);
+        }
+        let scale = 1.0 / (d as f32).sqrt();
+        for (l, a) in plan.layers.iter().zip(layers.iter_mut()).rev() {
+            let [lq, lk, lv, lo, lg, lu, ld] = std::mem::take(&mut a.lora);
+            // MLP: x_out = x_mid + down(swiglu(gate(hn2), up(hn2))).
+            let inter = l.gate.out;
+            let mut d_act = vec![0f32; n * inter];
+            lin_bwd(
+                &w,
+                &l.down,
+                &a.act,
+                ld.as_ref(),
+                &dx,
+                n,
+                &mut d_act,
+                false,
+                &mut grads,
+            );
+            let mut dg = vec![0f32; n * inter];
+            let mut du = vec![0f32; n * inter];
+            crate::ops::swiglu_bwd_rows(&a.g, &a.u, &d_act, inter, &mut dg, &mut du);
+            drop(d_act);
+            let mut dhn2 = vec![0f32; n * c];
+            lin_bwd(
+                &w,
+                &l.gate,
+                &a.hn2,
+                lg.as_ref(),
+                &dg,
+                n,
+                &mut dhn2,
+                false,
+                &mut grads,
+            );
+            lin_bwd(
+                &w,
+                &l.up,
+                &a.hn2,
+                lu.as_ref(),
+                &du,
+                n,
+                &mut dhn2,
+                true,
+                &mut grads,
+            );
+            drop((dg, du));
+            // dx (now dL/dx_mid) += RMSNorm backward of hn2.
+            rms_norm_dx_rows(&a.x_mid, w[l.ln2.idx], &dhn2, eps, &mut dx, true);
+            if l.ln2.train {
+                let dw = rms_norm_dw_rows(&a.x_mid, &dhn2, eps, c);
+                add_into(grads.buf(l.ln2.idx), &dw);
+            }
+            drop(dhn2);
+            // Attention: x_mid = x_in + o(attn(rope(norm(q(hn1))), rope(norm(k(hn1))), v(hn1))).
+            let mut d_attn = vec![0f32; n * nh * d];
+            lin_bwd(
+                &w,
+                &l.o,
+                &a.attn,
+                lo.as_ref(),
+                &dx,
+                n,
+                &mut d_attn,
+                false,
+                &mut grads,
+            );
+            let (dq, dk, dv) =
+                backward_all(dims, &a.q, &a.k, &a.v, &a.attn, &d_attn, &a.probs, scale);
+            drop(d_attn);
+            a.probs = Vec::new();
+            let mut dqn = vec![0f32; dq.len()];
+            let mut dkn = vec![0f32; dk.len()];
+            rope.rotate(&dq, nh, true, &mut dqn);
+            rope.rotate(&dk, nkv, true, &mut dkn);
+            let unnorm = |pre: &[f32], gn: Vec<f32>, s: Option<Slot>, grads: &mut Grads| match s {
+                Some(s) => {
+                    let mut o = vec![0f32; gn.len()];
+                    rms_norm_dx_rows(pre, w[s.idx], &gn, eps, &mut o, false);
+                    if s.train {
+                        let dw = rms_norm_dw_rows(pre, &gn, eps, d);
+                        add_into(grads.buf(s.idx), &dw);
+                    }
+                    o
+                }
+                None => gn,
+            };
+            let dq_pre = unnorm(&a.q_pre, dqn, l.q_norm, &mut grads);
+            let dk_pre = unnorm(&a.k_pre, dkn, l.k_norm, &mut grads);
+            let mut dhn1 = vec![0f32; n * c];
+            lin_bwd(
+                &w,
+                &l.q,
+                &a.hn1,
+                lq.as_ref(),
+                &dq_pre,
+                n,
+                &mut dhn1,
+                false,
+                &mut grads,
+            );
+            lin_bwd(
+                &w,
+                &l.k,
+                &a.hn1,
+                lk.as_ref(),
+                &dk_pre,
+                n,
+                &mut dhn1,
+                true,
+                &mut grads,
+            );
+            lin_bwd(
+                &w,
+                &l.v,
+                &a.hn1,
+                lv.as_ref(),
+                &dv,
+                n,
+                &mut dhn1,
+                true,
+                &mut grads,
+            );
+            rms_norm_dx_rows(&a.x_in, w[l.ln1.idx], &dhn1, eps, &mut dx, true);
+            if l.ln1.train {
+                let dw = rms_norm_dw_rows(&a.x_in, &dhn1, eps, c);
+                add_into(grads.buf(l.ln1.idx), &dw);
+            }
+            // This layer's activations are no longer needed.
+            *a = LayerActs::empty();
+        }
+        if plan.embed.train {
+            let de = grads.buf(plan.embed.idx);
+            for (row, &id) in dx.chunks_exact(c).zip(&ids) {
+                de[id as usize * c..(id as usize + 1) * c]
+                    .iter_mut()
+                    .zip(row)
+                    .for_each(|(d, g)| *d += g);
+            }
+        }
+        drop(w);
+        drop(guards);
+        // candle's GradStore has no public constructor: take the (empty) one of a constant.
+        let dev = plan.tensors[0].device().clone();
+        let mut store = Tensor::zeros((), DType::F32, &dev)?.backward()?;
+        let trainable = plan.trainable();
+        for (i, buf) in grads.bufs.into_iter().enumerate() {
+            if let (true, Some(g)) = (trainable[i], buf) {
+                let tensor = &plan.tensors[i];
+                store.insert(tensor, Tensor::from_vec(g, tensor.shape(), &dev)?);
+            }
+        }
+        Ok(store)
+    }
+}
+
+impl LayerActs {
+    fn empty() -> LayerActs {
+        LayerActs {
+            x_in: Vec::new(),
+            hn1: Vec::new(),
+            q_pre: Vec::new(),
+            k_pre: Vec::new(),
+            q: Vec::new(),
+            k: Vec::new(),
+            v: Vec::new(),
+            attn: Vec::new(),
+            probs: Vec::new(),
+            x_mid: Vec::new(),
+            hn2: Vec::new(),
+            g: Vec::new(),
+            u: Vec::new(),
+            act: Vec::new(),
+            lora: [None, None, None, None, None, None, None],
+        }
+    }
+}
