@@ -40,55 +40,72 @@ impl Dims {
     }
 }
 
-/// Whether batch row `b` (of sequence length `t`) has a real token at key `j`; causality
-/// (j ≤ query position) is the caller's.
-fn key_allowed(mask: &Option<AttnKeyMask>, b: usize, t: usize, j: usize) -> bool {
-    match mask {
-        Some(m) => m[b * t + j] != 0,
-        None => true,
-    }
+/// One attention block: the `rep` query heads of one kv head over one sequence. Query i sits
+/// at key position `off + i` and sees keys 0..=off + i (a shared prefix of `off` keys, then
+/// its own causal keys); `tk = off + tq`.
+#[derive(Clone, Copy)]
+struct Block<'a> {
+    /// Query row i of head hh starts at q[q_base + i·q_rs + hh·d].
+    q: &'a [f32],
+    q_base: usize,
+    q_rs: usize,
+    /// Key (value) j starts at k[kv_base + j·kv_rs].
+    k: &'a [f32],
+    v: &'a [f32],
+    kv_base: usize,
+    kv_rs: usize,
+    tq: usize,
+    tk: usize,
+    off: usize,
+    /// First query head of the block and the number of heads sharing its keys.
+    hh0: usize,
+    rep: usize,
+    d: usize,
+    /// Optional flags for the tk keys, 0 = padding.
+    mask: Option<&'a [u8]>,
 }
 
-/// Forward of one (batch, kv head) block: returns (o as [rep][T][D], p as [rep][T][T]).
-#[allow(clippy::too_many_arguments)]
-fn block_forward(
-    dims: Dims,
-    blk: usize,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    scale: f32,
-    mask: &Option<AttnKeyMask>,
-    keep: bool,
-) -> (Vec<f32>, Vec<f32>) {
-    let Dims { t, h, hkv, d, .. } = dims;
-    let rep = dims.rep();
-    let (b, g) = (blk / hkv, blk % hkv);
-    let mut o = vec![0f32; rep * t * d];
+/// Forward of one block: returns (o as [rep][tq][d], p as [rep][tq][tk]); p is one chunk of
+/// scratch unless `keep`.
+fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
+    let Block {
+        q,
+        k,
+        v,
+        tq,
+        tk,
+        off,
+        rep,
+        d,
+        ..
+    } = bl;
+    let mut o = vec![0f32; rep * tq * d];
     // Without a backward pass one chunk of probabilities at a time is enough.
-    let mut p = vec![0f32; if keep { rep * t * t } else { CHUNK.min(t) * t }];
-    let kv_off = (b * t * hkv + g) * d;
+    let mut p = vec![0f32; if keep { rep * tq * tk } else { CHUNK.min(tq) * tk }];
     // Keys before the first padded one are all real: those rows take the unmasked path.
-    let first_pad = match mask {
-        Some(m) => (0..t).find(|&j| m[b * t + j] == 0).unwrap_or(t),
-        None => t,
+    let first_pad = match bl.mask {
+        Some(m) => (0..tk).find(|&j| m[j] == 0).unwrap_or(tk),
+        None => tk,
     };
+    let allowed = |j: usize| bl.mask.is_none_or(|m| m[j] != 0);
+    let mut oc = vec![0f32; CHUNK.min(tq) * d];
     for hl in 0..rep {
-        let hh = g * rep + hl;
-        for r0 in (0..t).step_by(CHUNK) {
-            let r1 = (r0 + CHUNK).min(t);
+        let hh = bl.hh0 + hl;
+        for r0 in (0..tq).step_by(CHUNK) {
+            let r1 = (r0 + CHUNK).min(tq);
             let m = r1 - r0;
-            let p_off = if keep { (hl * t + r0) * t } else { 0 };
-            // Scores of the chunk's queries against keys 0..r1: S = scale · Q Kᵀ.
-            let qv = View::new(q, ((b * t + r0) * h + hh) * d, h * d, 1);
-            let kt = View::new(k, kv_off, 1, hkv * d);
-            mm(&mut p, p_off, t, false, qv, kt, m, r1, d, scale, false);
+            let kv_end = off + r1;
+            let p_off = if keep { (hl * tq + r0) * tk } else { 0 };
+            // Scores of the chunk's queries against the keys they can see: S = scale · Q Kᵀ.
+            let qv = View::new(q, bl.q_base + r0 * bl.q_rs + hh * d, bl.q_rs, 1);
+            let kt = View::new(k, bl.kv_base, 1, bl.kv_rs);
+            mm(&mut p, p_off, tk, false, qv, kt, m, kv_end, d, scale, false);
             for i in 0..m {
-                let tq = r0 + i;
-                let row = &mut p[p_off + i * t..p_off + i * t + t];
-                row[tq + 1..].fill(0.0);
-                let visible = &mut row[..=tq];
-                if tq < first_pad {
+                let pos = off + r0 + i;
+                let row = &mut p[p_off + i * tk..p_off + i * tk + tk];
+                row[pos + 1..].fill(0.0);
+                let visible = &mut row[..=pos];
+                if pos < first_pad {
                     // Every key up to the query is a real token (right padding).
                     let max = max_f32(visible);
                     let inv = 1.0 / exp_sub_sum(visible, max);
@@ -97,7 +114,7 @@ fn block_forward(
                 }
                 let mut max = f32::NEG_INFINITY;
                 for (j, &s) in visible.iter().enumerate() {
-                    if key_allowed(mask, b, t, j) {
+                    if allowed(j) {
                         max = max.max(s);
                     }
                 }
@@ -108,7 +125,7 @@ fn block_forward(
                 }
                 let mut sum = 0f32;
                 for (j, s) in visible.iter_mut().enumerate() {
-                    if key_allowed(mask, b, t, j) {
+                    if allowed(j) {
                         *s = exp_f32(*s - max);
                         sum += *s;
                     } else {
@@ -119,18 +136,112 @@ fn block_forward(
                 visible.iter_mut().for_each(|s| *s *= inv);
             }
             // O = P V over the visible keys.
-            let pv = View::new(&p, p_off, t, 1);
-            let vv = View::new(v, kv_off, hkv * d, 1);
-            let o_off = (hl * t + r0) * d;
-            let mut oc = vec![0f32; m * d];
-            mm(&mut oc, 0, d, false, pv, vv, m, d, r1, 1.0, false);
-            o[o_off..o_off + m * d].copy_from_slice(&oc);
+            let pv = View::new(&p, p_off, tk, 1);
+            let vv = View::new(v, bl.kv_base, bl.kv_rs, 1);
+            let o_off = (hl * tq + r0) * d;
+            mm(&mut oc, 0, d, false, pv, vv, m, d, kv_end, 1.0, false);
+            o[o_off..o_off + m * d].copy_from_slice(&oc[..m * d]);
         }
     }
     if !keep {
         p = Vec::new();
     }
     (o, p)
+}
+
+/// Backward of one block for upstream `go` (laid out as q), given its output `o` (as q) and
+/// kept probabilities `p`: returns (dq as [rep][tq][d], dk as [tk][d], dv as [tk][d]).
+fn block_backward(
+    bl: Block,
+    o: &[f32],
+    go: &[f32],
+    p: &[f32],
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Block {
+        q,
+        k,
+        v,
+        tq,
+        tk,
+        off,
+        rep,
+        d,
+        ..
+    } = bl;
+    let mut dq = vec![0f32; rep * tq * d];
+    let mut dk = vec![0f32; tk * d];
+    let mut dv = vec![0f32; tk * d];
+    let mut ds = vec![0f32; CHUNK * tk];
+    for hl in 0..rep {
+        let hh = bl.hh0 + hl;
+        for r0 in (0..tq).step_by(CHUNK) {
+            let r1 = (r0 + CHUNK).min(tq);
+            let m = r1 - r0;
+            let kv_end = off + r1;
+            let p_off = (hl * tq + r0) * tk;
+            let row_off = |i: usize| bl.q_base + (r0 + i) * bl.q_rs + hh * d;
+            let gov = View::new(go, row_off(0), bl.q_rs, 1);
+            // dP = dO Vᵀ over the visible keys.
+            let vt = View::new(v, bl.kv_base, 1, bl.kv_rs);
+            mm(&mut ds, 0, tk, false, gov, vt, m, kv_end, d, 1.0, false);
+            // dS = scale · P ∘ (dP − rowsum(dO ∘ O)); rowsum(P ∘ dP) equals rowsum(dO ∘ O).
+            for i in 0..m {
+                let (go_i, o_i) = (
+                    &go[row_off(i)..row_off(i) + d],
+                    &o[row_off(i)..row_off(i) + d],
+                );
+                let delta: f32 = go_i.iter().zip(o_i).map(|(a, b)| a * b).sum();
+                let pr = &p[p_off + i * tk..p_off + i * tk + kv_end];
+                let dr = &mut ds[i * tk..i * tk + kv_end];
+                for (x, &pp) in dr.iter_mut().zip(pr) {
+                    *x = scale * pp * (*x - delta);
+                }
+            }
+            // dQ = dS K
+            let kv = View::new(k, bl.kv_base, bl.kv_rs, 1);
+            let dsv = View::new(&ds, 0, tk, 1);
+            let dq_off = (hl * tq + r0) * d;
+            mm(&mut dq, dq_off, d, false, dsv, kv, m, d, kv_end, 1.0, false);
+            // dK += dSᵀ Q
+            let dst_t = View::new(&ds, 0, 1, tk);
+            let qv = View::new(q, row_off(0), bl.q_rs, 1);
+            mm(&mut dk, 0, d, true, dst_t, qv, kv_end, d, m, 1.0, false);
+            // dV += Pᵀ dO
+            let pt = View::new(p, p_off, 1, tk);
+            mm(&mut dv, 0, d, true, pt, gov, kv_end, d, m, 1.0, false);
+        }
+    }
+    (dq, dk, dv)
+}
+
+/// The block of (batch row, kv head) `blk` of a padded (B, T) batch.
+fn padded_block<'a>(
+    dims: Dims,
+    blk: usize,
+    q: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    mask: &'a Option<AttnKeyMask>,
+) -> Block<'a> {
+    let Dims { t, h, hkv, d, .. } = dims;
+    let (b, g) = (blk / hkv, blk % hkv);
+    Block {
+        q,
+        q_base: b * t * h * d,
+        q_rs: h * d,
+        k,
+        v,
+        kv_base: (b * t * hkv + g) * d,
+        kv_rs: hkv * d,
+        tq: t,
+        tk: t,
+        off: 0,
+        hh0: g * dims.rep(),
+        rep: dims.rep(),
+        d,
+        mask: mask.as_ref().map(|m| &m[b * t..(b + 1) * t]),
+    }
 }
 
 /// Forward of every block, in parallel; o scattered to (B, T, H, D), plus each block's
@@ -148,7 +259,7 @@ pub(crate) fn forward_all(
     let rep = dims.rep();
     let blocks: Vec<(Vec<f32>, Vec<f32>)> = (0..b * hkv)
         .into_par_iter()
-        .map(|blk| block_forward(dims, blk, q, k, v, scale, mask, keep))
+        .map(|blk| block_forward(padded_block(dims, blk, q, k, v, mask), scale, keep))
         .collect();
     let mut out = vec![0f32; b * t * h * d];
     let mut probs = Vec::with_capacity(blocks.len());
@@ -167,79 +278,6 @@ pub(crate) fn forward_all(
     (out, probs)
 }
 
-/// Backward of one block: returns (dq as [rep][T][D], dk as [T][D], dv as [T][D]).
-#[allow(clippy::too_many_arguments)]
-fn block_backward(
-    dims: Dims,
-    blk: usize,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    o: &[f32],
-    go: &[f32],
-    p: &[f32],
-    scale: f32,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let Dims { t, h, hkv, d, .. } = dims;
-    let rep = dims.rep();
-    let (b, g) = (blk / hkv, blk % hkv);
-    let kv_off = (b * t * hkv + g) * d;
-    let mut dq = vec![0f32; rep * t * d];
-    let mut dk = vec![0f32; t * d];
-    let mut dv = vec![0f32; t * d];
-    let mut ds = vec![0f32; CHUNK * t];
-    for hl in 0..rep {
-        let hh = g * rep + hl;
-        for r0 in (0..t).step_by(CHUNK) {
-            let r1 = (r0 + CHUNK).min(t);
-            let m = r1 - r0;
-            let p_off = (hl * t + r0) * t;
-            let row_off = |i: usize| ((b * t + r0 + i) * h + hh) * d;
-            let gov = View::new(go, row_off(0), h * d, 1);
-            // dP = dO Vᵀ over the visible keys.
-            let vt = View::new(v, kv_off, 1, hkv * d);
-            mm(&mut ds, 0, t, false, gov, vt, m, r1, d, 1.0, false);
-            // dS = scale · P ∘ (dP − rowsum(dO ∘ O)); rowsum(P ∘ dP) equals rowsum(dO ∘ O).
-            for i in 0..m {
-                let (go_i, o_i) = (
-                    &go[row_off(i)..row_off(i) + d],
-                    &o[row_off(i)..row_off(i) + d],
-                );
-                let delta: f32 = go_i.iter().zip(o_i).map(|(a, b)| a * b).sum();
-                let pr = &p[p_off + i * t..p_off + i * t + r1];
-                let dr = &mut ds[i * t..i * t + r1];
-                for (x, &pp) in dr.iter_mut().zip(pr) {
-                    *x = scale * pp * (*x - delta);
-                }
-            }
-            // dQ = dS K
-            let kv = View::new(k, kv_off, hkv * d, 1);
-            let dsv = View::new(&ds, 0, t, 1);
-            mm(
-                &mut dq,
-                (hl * t + r0) * d,
-                d,
-                false,
-                dsv,
-                kv,
-                m,
-                d,
-                r1,
-                1.0,
-                false,
-            );
-            // dK += dSᵀ Q
-            let dst_t = View::new(&ds, 0, 1, t);
-            let qv = View::new(q, row_off(0), h * d, 1);
-            mm(&mut dk, 0, d, true, dst_t, qv, r1, d, m, 1.0, false);
-            // dV += Pᵀ dO
-            let pt = View::new(p, p_off, 1, t);
-            mm(&mut dv, 0, d, true, pt, gov, r1, d, m, 1.0, false);
-        }
-    }
-    (dq, dk, dv)
-}
-
 /// dq (B, T, H, D), dk and dv (B, T, Hkv, D) for upstream `go` (B, T, H·D), from the
 /// inputs, the output `o` and the probabilities `forward_all` kept.
 #[allow(clippy::too_many_arguments)]
@@ -255,9 +293,13 @@ pub(crate) fn backward_all(
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let Dims { b, t, h, hkv, d } = dims;
     let rep = dims.rep();
+    let none = None;
     let blocks: Vec<_> = (0..b * hkv)
         .into_par_iter()
-        .map(|blk| block_backward(dims, blk, q, k, v, o, go, &probs[blk], scale))
+        .map(|blk| {
+            let bl = padded_block(dims, blk, q, k, v, &none);
+            block_backward(bl, o, go, &probs[blk], scale)
+        })
         .collect();
     let mut dq = vec![0f32; b * t * h * d];
     let mut dk = vec![0f32; b * t * hkv * d];
@@ -273,6 +315,151 @@ pub(crate) fn backward_all(
             let dst = ((bb * t + tq) * hkv + g) * d;
             dk[dst..dst + d].copy_from_slice(&bk[tq * d..(tq + 1) * d]);
             dv[dst..dst + d].copy_from_slice(&bv[tq * d..(tq + 1) * d]);
+        }
+    }
+    (dq, dk, dv)
+}
+
+/// A sequence of a packed batch (no padding): `len` token rows from `start` of the packed
+/// (N, ·) arrays, continuing `prefix_len` rows from `prefix_start` (a prompt shared by a
+/// GRPO group, computed once) that its queries see as earlier positions.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PackedSeq {
+    pub(crate) start: usize,
+    pub(crate) len: usize,
+    pub(crate) prefix_start: usize,
+    pub(crate) prefix_len: usize,
+}
+
+/// The keys (or values) one packed block sees, contiguous: its prefix rows then its own,
+/// (tk, d) for kv head `g`.
+fn gather_kv(x: &[f32], sq: PackedSeq, g: usize, hkv: usize, d: usize) -> Vec<f32> {
+    let rows = (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
+    let mut out = Vec::with_capacity((sq.prefix_len + sq.len) * d);
+    for r in rows {
+        let o = (r * hkv + g) * d;
+        out.extend_from_slice(&x[o..o + d]);
+    }
+    out
+}
+
+/// Causal attention over packed sequences: q (N, H, D), k and v (N, Hkv, D) → o (N, H·D),
+/// plus each (sequence, kv head) block's probabilities when `keep`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn packed_forward(
+    seqs: &[PackedSeq],
+    h: usize,
+    hkv: usize,
+    d: usize,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    scale: f32,
+    keep: bool,
+) -> (Vec<f32>, Vec<Vec<f32>>) {
+    let n = q.len() / (h * d);
+    let rep = h / hkv;
+    let blocks: Vec<(Vec<f32>, Vec<f32>)> = (0..seqs.len() * hkv)
+        .into_par_iter()
+        .map(|blk| {
+            let (sq, g) = (seqs[blk / hkv], blk % hkv);
+            let (kb, vb) = (gather_kv(k, sq, g, hkv, d), gather_kv(v, sq, g, hkv, d));
+            let bl = packed_block(sq, g, (h, rep, d), q, &kb, &vb);
+            block_forward(bl, scale, keep)
+        })
+        .collect();
+    let mut out = vec![0f32; n * h * d];
+    let mut probs = Vec::with_capacity(blocks.len());
+    for (blk, (o, p)) in blocks.into_iter().enumerate() {
+        let (sq, g) = (seqs[blk / hkv], blk % hkv);
+        for hl in 0..rep {
+            for i in 0..sq.len {
+                let dst = ((sq.start + i) * h + g * rep + hl) * d;
+                let src = (hl * sq.len + i) * d;
+                out[dst..dst + d].copy_from_slice(&o[src..src + d]);
+            }
+        }
+        probs.push(p);
+    }
+    (out, probs)
+}
+
+/// The block of kv head `g` over packed sequence `sq`, its keys gathered into `kb`, `vb`.
+fn packed_block<'a>(
+    sq: PackedSeq,
+    g: usize,
+    (h, rep, d): (usize, usize, usize),
+    q: &'a [f32],
+    kb: &'a [f32],
+    vb: &'a [f32],
+) -> Block<'a> {
+    Block {
+        q,
+        q_base: sq.start * h * d,
+        q_rs: h * d,
+        k: kb,
+        v: vb,
+        kv_base: 0,
+        kv_rs: d,
+        tq: sq.len,
+        tk: sq.prefix_len + sq.len,
+        off: sq.prefix_len,
+        hh0: g * rep,
+        rep,
+        d,
+        mask: None,
+    }
+}
+
+/// Backward of `packed_forward`: dq (N, H, D), dk and dv (N, Hkv, D) for upstream `go`
+/// (N, H·D), from the inputs, the output `o` and the kept probabilities. A prefix shared by
+/// several sequences collects the key and value gradients of all of them.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn packed_backward(
+    seqs: &[PackedSeq],
+    h: usize,
+    hkv: usize,
+    d: usize,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    go: &[f32],
+    probs: &[Vec<f32>],
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let n = q.len() / (h * d);
+    let rep = h / hkv;
+    let blocks: Vec<_> = (0..seqs.len() * hkv)
+        .into_par_iter()
+        .map(|blk| {
+            let (sq, g) = (seqs[blk / hkv], blk % hkv);
+            let (kb, vb) = (gather_kv(k, sq, g, hkv, d), gather_kv(v, sq, g, hkv, d));
+            let bl = packed_block(sq, g, (h, rep, d), q, &kb, &vb);
+            block_backward(bl, o, go, &probs[blk], scale)
+        })
+        .collect();
+    let mut dq = vec![0f32; n * h * d];
+    let mut dk = vec![0f32; n * hkv * d];
+    let mut dv = vec![0f32; n * hkv * d];
+    for (blk, (bq, bk, bv)) in blocks.into_iter().enumerate() {
+        let (sq, g) = (seqs[blk / hkv], blk % hkv);
+        for hl in 0..rep {
+            for i in 0..sq.len {
+                let dst = ((sq.start + i) * h + g * rep + hl) * d;
+                let src = (hl * sq.len + i) * d;
+                dq[dst..dst + d].copy_from_slice(&bq[src..src + d]);
+            }
+        }
+        let rows = (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
+        for (j, r) in rows.enumerate() {
+            let dst = (r * hkv + g) * d;
+            for (a, b) in dk[dst..dst + d].iter_mut().zip(&bk[j * d..(j + 1) * d]) {
+                *a += b;
+            }
+            for (a, b) in dv[dst..dst + d].iter_mut().zip(&bv[j * d..(j + 1) * d]) {
+                *a += b;
+            }
         }
     }
     (dq, dk, dv)

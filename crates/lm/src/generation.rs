@@ -85,6 +85,31 @@ pub fn sample_token(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (
         }
         return (best as u32, logp(best));
     }
+    if cfg.top_k == 0 && cfg.top_p >= 1.0 {
+        // Only min-p (or nothing) truncates: the kept set does not depend on the order, so
+        // draw from it in token-id order without sorting.
+        let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) / t;
+        let floor = if cfg.min_p > 0.0 {
+            top + (cfg.min_p as f32).ln()
+        } else {
+            f32::NEG_INFINITY
+        };
+        let probs: Vec<(usize, f32)> = (0..logits.len())
+            .filter(|&i| logits[i] / t >= floor || logits[i] / t == top)
+            .map(|i| (i, crate::ops::exp_f32(logp(i))))
+            .collect();
+        let total: f32 = probs.iter().map(|p| p.1).sum();
+        let mut u = rng.random::<f32>() * total;
+        let mut pick = probs[probs.len() - 1].0;
+        for &(i, p) in &probs {
+            if u < p {
+                pick = i;
+                break;
+            }
+            u -= p;
+        }
+        return (pick as u32, logp(pick));
+    }
     // Candidates sorted by probability (ties by id, so the order is total), then truncated by
     // top-k, min-p and top-p. Tokens that can pass min-p lie within ln(min_p) of the top logit
     // and form a prefix of that order, so only they need sorting (a full sort of the vocabulary

@@ -22,7 +22,7 @@ pub use error::{LmError, Result};
 pub use kv_cache::{KvCache, RowCache};
 pub use lora::{LoraConfig, LoraLayer};
 pub use model::{causal_lm_loss, next_token_logprobs, Model};
-pub use train_pass::{Tape, TokenBatch};
+pub use train_pass::{PackedBatch, Tape};
 pub mod generation;
 pub mod optim;
 pub mod tokenizer;

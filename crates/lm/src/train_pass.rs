@@ -9,14 +9,15 @@
 //! compute the same function; `tests/train_pass.rs` checks values and gradients against the
 //! autograd path, which is itself checked against finite differences.
 //!
-//! The pass scores chosen next tokens: for a padded batch of token ids (B, T) and a list of
-//! positions, it returns log p(ids[pos + 1] | ids[..=pos]) for each, with the logits divided
-//! by a temperature as the sampler divides them. The LM head runs on those positions only
-//! (SFT's prompt tokens and GRPO's prompt never reach it). The backward takes dL/dlogp for the
-//! same positions, so any loss built on the log-probabilities (SFT's mean NLL, the GRPO
+//! The pass runs on sequences packed without padding (`PackedBatch`); a GRPO group's
+//! completions continue their shared prompt, which is computed once for the group. It scores
+//! chosen tokens: for a list of (row, target) pairs it returns log p(target | tokens up to the
+//! row), with the logits divided by a temperature as the sampler divides them. The LM head
+//! runs on those rows only (SFT's prompt tokens never reach it). The backward takes dL/dlogp
+//! for the same rows, so any loss built on the log-probabilities (SFT's mean NLL, the GRPO
 //! surrogate) can sit on top, computed by candle on the small (G, L) tensor.
 
-use crate::attention::{backward_all, forward_all, Dims};
+use crate::attention::{packed_backward, packed_forward, PackedSeq};
 use crate::error::{LmError, Result};
 use crate::linear::{Linear, Param};
 use crate::matmul::{mm, View};
@@ -28,7 +29,6 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, Layout, Storage, Tensor};
 use rand::rngs::StdRng;
 use rand::RngExt;
-use std::sync::Arc;
 
 /// Index of a weight in `Plan::tensors`, and whether it receives a gradient.
 #[derive(Clone, Copy)]
@@ -503,8 +503,10 @@ struct LayerActs {
 /// to keep activations.
 pub struct Tape {
     plan: Plan,
-    dims: Dims,
+    seqs: Vec<PackedSeq>,
+    heads: (usize, usize, usize),
     ids: Vec<u32>,
+    targets: Vec<u32>,
     rope: RopeTable,
     layers: Vec<LayerActs>,
     /// Input of the final norm at the scored positions (S, C) and its output.
@@ -519,47 +521,120 @@ pub struct Tape {
     eps: f32,
 }
 
-/// A padded batch of token ids for [`Model::token_logprobs`].
-pub struct TokenBatch<'a> {
-    /// (B, T) row-major.
-    pub ids: &'a [u32],
-    pub batch: usize,
-    pub seq: usize,
-    /// (B, T), 1 for a real token and 0 for padding (pad on the right).
-    pub attention_mask: Option<&'a [u8]>,
+/// Token sequences for [`Model::token_logprobs`], packed one after another without padding.
+/// A sequence may continue an earlier one (a GRPO group's completions continue their shared
+/// prompt): its tokens see the earlier one's as preceding positions, and the shared tokens
+/// are computed once for the whole group.
+#[derive(Debug, Clone, Default)]
+pub struct PackedBatch {
+    ids: Vec<u32>,
+    seqs: Vec<PackedSeq>,
+}
+
+impl PackedBatch {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Append an independent sequence; returns the row of its first token.
+    pub fn push(&mut self, tokens: &[u32]) -> usize {
+        let start = self.ids.len();
+        if !tokens.is_empty() {
+            self.ids.extend_from_slice(tokens);
+            self.seqs.push(PackedSeq {
+                start,
+                len: tokens.len(),
+                prefix_start: start,
+                prefix_len: 0,
+            });
+        }
+        start
+    }
+
+    /// Append `tokens` as the continuation of the independent sequence that starts at row
+    /// `prefix`; returns the row of its first token.
+    pub fn push_continuation(&mut self, prefix: usize, tokens: &[u32]) -> Result<usize> {
+        let base = self
+            .seqs
+            .iter()
+            .find(|s| s.start == prefix && s.prefix_len == 0)
+            .copied()
+            .ok_or_else(|| {
+                LmError::Generation(format!(
+                    "no independent sequence starts at row {prefix} to continue"
+                ))
+            })?;
+        let start = self.ids.len();
+        if !tokens.is_empty() {
+            self.ids.extend_from_slice(tokens);
+            self.seqs.push(PackedSeq {
+                start,
+                len: tokens.len(),
+                prefix_start: base.start,
+                prefix_len: base.len,
+            });
+        }
+        Ok(start)
+    }
+
+    /// The packed token ids, one row each.
+    pub fn ids(&self) -> &[u32] {
+        &self.ids
+    }
+
+    /// Number of token rows.
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    /// Position of each row in its sequence (a continuation starts after its prefix).
+    fn positions(&self) -> Vec<usize> {
+        let mut pos = vec![0usize; self.ids.len()];
+        for s in &self.seqs {
+            for i in 0..s.len {
+                pos[s.start + i] = s.prefix_len + i;
+            }
+        }
+        pos
+    }
 }
 
 impl Model {
-    /// log p(ids[pos + 1] | ids[..=pos]) under softmax(logits / `temperature`) for each flat
-    /// position `pos` (row · T + t, t < T − 1) of `positions`. With `keep`, also the tape for
+    /// For each (row, target) of `scored`: log p(target | the row's token and those before
+    /// it) under softmax(logits / `temperature`). With `keep`, also the tape for
     /// [`Tape::backward`]; `dropout` draws LoRA dropout as `forward_train` does.
     pub fn token_logprobs(
         &self,
-        batch: &TokenBatch,
-        positions: &[usize],
+        batch: &PackedBatch,
+        scored: &[(usize, u32)],
         temperature: f64,
         mut dropout: Option<&mut StdRng>,
         keep: bool,
     ) -> Result<(Vec<f32>, Option<Tape>)> {
-        let (b, t) = (batch.batch, batch.seq);
-        let n = b * t;
+        let n = batch.len();
         let cfg = &self.cfg;
         let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
         let (c, vocab) = (cfg.hidden_size, cfg.vocab_size);
-        if batch.ids.len() != n || batch.attention_mask.is_some_and(|m| m.len() != n) {
-            return Err(LmError::Generation(format!(
-                "training pass: {} ids / mask for a ({b}, {t}) batch",
-                batch.ids.len()
-            )));
+        if n == 0 {
+            return Err(LmError::Generation("training pass: empty batch".into()));
         }
-        if let Some(&bad) = batch.ids.iter().find(|&&i| i as usize >= vocab) {
+        if let Some(&bad) = batch
+            .ids
+            .iter()
+            .chain(scored.iter().map(|(_, t)| t))
+            .find(|&&i| i as usize >= vocab)
+        {
             return Err(LmError::Generation(format!(
                 "token id {bad} outside the vocabulary of {vocab}"
             )));
         }
-        if let Some(&p) = positions.iter().find(|&&p| p >= n || p % t == t - 1) {
+        if let Some(&(p, _)) = scored.iter().find(|(p, _)| *p >= n) {
             return Err(LmError::Generation(format!(
-                "position {p} has no next token in a ({b}, {t}) batch"
+                "scored row {p} outside a batch of {n} tokens"
             )));
         }
         if !(temperature > 0.0 && temperature.is_finite()) {
@@ -574,25 +649,15 @@ impl Model {
             .map(|t| t.storage_and_layout())
             .collect();
         let w = weight_slices(&guards)?;
-        let dims = Dims {
-            b,
-            t,
-            h: nh,
-            hkv: nkv,
-            d,
-        };
-        let mask = batch
-            .attention_mask
-            .map(|m| Arc::new(m.iter().map(|&x| (x != 0) as u8).collect::<Vec<u8>>()));
-        let pos: Vec<usize> = (0..b).flat_map(|_| 0..t).collect();
-        let rope = RopeTable::new(&pos, d, cfg.rope_theta());
+        let seqs = batch.seqs.clone();
+        let rope = RopeTable::new(&batch.positions(), d, cfg.rope_theta());
         let scale = 1.0 / (d as f32).sqrt();
         let eps = cfg.rms_norm_eps as f32;
 
         // Embedding (N, C).
         let emb = w[plan.embed.idx];
         let mut x = vec![0f32; n * c];
-        for (row, &id) in x.chunks_exact_mut(c).zip(batch.ids) {
+        for (row, &id) in x.chunks_exact_mut(c).zip(&batch.ids) {
             row.copy_from_slice(&emb[id as usize * c..(id as usize + 1) * c]);
         }
         let mut layers = Vec::with_capacity(if keep { plan.layers.len() } else { 0 });
@@ -615,7 +680,7 @@ impl Model {
             let mut k = vec![0f32; kn.len()];
             rope.rotate(&qn, nh, false, &mut q);
             rope.rotate(&kn, nkv, false, &mut k);
-            let (attn, probs) = forward_all(dims, &q, &k, &v, scale, &mask, keep);
+            let (attn, probs) = packed_forward(&seqs, nh, nkv, d, &q, &k, &v, scale, keep);
             let (ao, lo) = lin_fwd(&w, &l.o, &attn, n, &mut dropout);
             let mut x_mid = ao;
             add_into(&mut x_mid, &x);
@@ -650,9 +715,11 @@ impl Model {
             }
         }
         // Final norm and head at the scored positions only: (S, C) → (S, V).
-        let s = positions.len();
+        let s = scored.len();
+        let positions: Vec<usize> = scored.iter().map(|p| p.0).collect();
+        let targets: Vec<u32> = scored.iter().map(|p| p.1).collect();
         let mut x_sel = vec![0f32; s * c];
-        for (row, &p) in x_sel.chunks_exact_mut(c).zip(positions) {
+        for (row, &p) in x_sel.chunks_exact_mut(c).zip(&positions) {
             row.copy_from_slice(&x[p * c..(p + 1) * c]);
         }
         drop(x);
@@ -660,7 +727,6 @@ impl Model {
         rms_norm_rows(&x_sel, w[plan.norm.idx], eps, &mut h_sel);
         let (mut z, head_lora) = lin_fwd(&w, &plan.head, &h_sel, s, &mut None);
         let inv_t = 1.0 / temperature as f32;
-        let targets: Vec<u32> = positions.iter().map(|&p| batch.ids[p + 1]).collect();
         let mut logp = vec![0f32; s];
         {
             use rayon::prelude::*;
@@ -688,14 +754,16 @@ impl Model {
         drop(guards);
         let tape = keep.then(|| Tape {
             plan,
-            dims,
+            seqs,
+            heads: (nh, nkv, d),
             ids: batch.ids.to_vec(),
+            targets,
             rope,
             layers,
             x_sel,
             h_sel,
             head_lora,
-            positions: positions.to_vec(),
+            positions,
             probs: z,
             temperature: temperature as f32,
             eps,
@@ -710,8 +778,10 @@ impl Tape {
     pub fn backward(self, dlogp: &[f32]) -> Result<GradStore> {
         let Tape {
             plan,
-            dims,
+            seqs,
+            heads: (nh, nkv, d),
             ids,
+            targets,
             rope,
             mut layers,
             x_sel,
@@ -735,14 +805,7 @@ impl Tape {
             .map(|t| t.storage_and_layout())
             .collect();
         let w = weight_slices(&guards)?;
-        let Dims {
-            b,
-            t,
-            h: nh,
-            hkv: nkv,
-            d,
-        } = dims;
-        let n = b * t;
+        let n = ids.len();
         let c = plan
             .layers
             .first()
@@ -758,11 +821,11 @@ impl Tape {
             probs
                 .par_chunks_mut(vocab)
                 .zip(dlogp)
-                .zip(&positions)
-                .for_each(|((pr, &g), &p)| {
+                .zip(&targets)
+                .for_each(|((pr, &g), &tg)| {
                     let k = -g * inv_t;
                     pr.iter_mut().for_each(|v| *v *= k);
-                    pr[ids[p + 1] as usize] += g * inv_t;
+                    pr[tg as usize] += g * inv_t;
                 });
         }
         let dz = probs;
@@ -858,8 +921,9 @@ impl Tape {
                 false,
                 &mut grads,
             );
-            let (dq, dk, dv) =
-                backward_all(dims, &a.q, &a.k, &a.v, &a.attn, &d_attn, &a.probs, scale);
+            let (dq, dk, dv) = packed_backward(
+                &seqs, nh, nkv, d, &a.q, &a.k, &a.v, &a.attn, &d_attn, &a.probs, scale,
+            );
             drop(d_attn);
             a.probs = Vec::new();
             let mut dqn = vec![0f32; dq.len()];

@@ -170,3 +170,46 @@ fn tiny_model_tokenizer_and_hf_layout() {
     assert!(out[0].tokens.len() <= 5);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Min-p keeps the tokens with p ≥ min_p · p_max and draws from them in proportion to p, on
+/// the unsorted path (min-p only) and the sorted one (with top-p); frequencies within 5σ.
+#[test]
+fn min_p_sampling_draws_the_renormalised_distribution() {
+    use rand::SeedableRng;
+    let logits = [0.0f32, 2.0, -1.0, 1.5, 0.9, -3.0];
+    let p: Vec<f64> = {
+        let e: Vec<f64> = logits.iter().map(|&z| (z as f64).exp()).collect();
+        let s: f64 = e.iter().sum();
+        e.iter().map(|x| x / s).collect()
+    };
+    let pmax = p.iter().cloned().fold(0.0, f64::max);
+    let min_p = 0.3;
+    let kept: Vec<bool> = p.iter().map(|&x| x >= min_p * pmax).collect();
+    let z: f64 = p.iter().zip(&kept).filter(|(_, &k)| k).map(|(x, _)| x).sum();
+    for top_p in [1.0, 0.9999] {
+        let cfg = SamplingConfig {
+            min_p,
+            top_p,
+            temperature: 1.0,
+            ..Default::default()
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let n = 20_000;
+        let mut counts = [0usize; 6];
+        for _ in 0..n {
+            let (tok, lp) = llmctrl_lm::generation::sample_token(&logits, &cfg, &mut rng);
+            assert!((lp as f64 - p[tok as usize].ln()).abs() < 1e-5);
+            counts[tok as usize] += 1;
+        }
+        for i in 0..6 {
+            if !kept[i] {
+                assert_eq!(counts[i], 0, "top_p {top_p}: token {i} is below min-p");
+                continue;
+            }
+            let q = p[i] / z;
+            let sd = (n as f64 * q * (1.0 - q)).sqrt();
+            let dev = (counts[i] as f64 - n as f64 * q).abs();
+            assert!(dev < 5.0 * sd, "top_p {top_p}: token {i}: {} vs {}", counts[i], n as f64 * q);
+        }
+    }
+}

@@ -2,11 +2,13 @@
 //! autograd path (`Model::forward_train` + `next_token_logprobs` + candle's backprop), which
 //! `gradients.rs` checks against finite differences: same log-probabilities, same gradient for
 //! every trainable variable, for the Qwen3, Qwen2 (biases) and Llama fixtures, full-parameter
-//! and LoRA (every target module, with dropout), with padding and a temperature.
+//! and LoRA (every target module, with dropout), with rows of different lengths (padded for
+//! autograd, packed for the pass), a temperature, and rows sharing a prompt (computed once
+//! in the packed batch).
 
 use candle_core::{Device, Tensor};
 use llmctrl_lm::weights::load_hf_model;
-use llmctrl_lm::{next_token_logprobs, LoraConfig, Model, TokenBatch};
+use llmctrl_lm::{next_token_logprobs, LoraConfig, Model, PackedBatch};
 use rand::SeedableRng;
 use std::path::PathBuf;
 
@@ -16,58 +18,84 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-const B: usize = 2;
-const T: usize = 11;
-/// Row 1 holds 7 real tokens, then padding.
-const LEN1: usize = 7;
-
-fn batch(vocab: usize) -> (Vec<u32>, Vec<u8>) {
-    let mut ids = Vec::new();
-    let mut mask = Vec::new();
-    for r in 0..B {
-        for j in 0..T {
-            let real = r == 0 || j < LEN1;
-            ids.push(if real {
-                ((r * 31 + j * 17 + 3) % vocab) as u32
-            } else {
-                0
-            });
-            mask.push(real as u8);
-        }
-    }
-    (ids, mask)
-}
-
-/// Scored positions (their next token is real) and a weight for each.
-fn positions() -> (Vec<usize>, Vec<f32>) {
-    let mut pos: Vec<usize> = (0..T - 1).collect();
-    pos.extend((2..LEN1 - 1).map(|j| T + j));
-    let w = (0..pos.len())
-        .map(|i| ((i * 7 % 5) as f32 - 2.0) * 0.3 + 0.1)
-        .collect();
-    (pos, w)
+/// Token rows of different lengths (equal ones with `equal`); with `shared` > 0 they all
+/// start with the same `shared` tokens (a GRPO group's prompt).
+fn rows(vocab: usize, shared: usize, equal: bool) -> Vec<Vec<u32>> {
+    let lens = if equal { [11usize; 3] } else { [11, 7, 9] };
+    lens.iter()
+        .enumerate()
+        .map(|(r, &len)| {
+            (0..len)
+                .map(|j| {
+                    let r = if j < shared { 0 } else { r };
+                    ((r * 31 + j * 17 + 3) % vocab) as u32
+                })
+                .collect()
+        })
+        .collect()
 }
 
 fn max_abs(v: &[f32]) -> f32 {
     v.iter().fold(0f32, |m, x| m.max(x.abs()))
 }
 
-/// Compare both paths on `model` for the loss Σ wᵢ·logpᵢ.
-fn compare(model: &Model, temperature: f64, seed: Option<u64>, what: &str) {
+/// Compare both paths on `model` for the loss Σ wᵢ·logpᵢ over the next-token log-probs of
+/// each row (from position `shared − 1` on when the rows share a prefix, else all but the
+/// first two of row 1): autograd on the padded batch, the training pass on the packed one.
+fn compare(model: &Model, temperature: f64, seed: Option<u64>, shared: usize, what: &str) {
     let dev = Device::Cpu;
-    let (ids, mask) = batch(model.cfg.vocab_size);
-    let (pos, w) = positions();
+    // Dropout draws one number per input element, so both paths draw the same masks only
+    // when the padded and the packed batch hold the same tokens: no padding, no sharing.
+    assert!(seed.is_none() || shared == 0);
+    let rows = rows(model.cfg.vocab_size, shared, seed.is_some());
+    let (b, t) = (rows.len(), rows.iter().map(|r| r.len()).max().unwrap());
+    let mut ids = vec![0u32; b * t];
+    let mut mask = vec![0u32; b * t];
+    for (r, row) in rows.iter().enumerate() {
+        ids[r * t..r * t + row.len()].copy_from_slice(row);
+        mask[r * t..r * t + row.len()].fill(1);
+    }
+    // (row, position) pairs scored, the packed batch and its (row, target) list.
+    let mut pairs = Vec::new();
+    let mut packed = PackedBatch::new();
+    let mut scored = Vec::new();
+    let prompt_row = if shared > 0 {
+        Some(packed.push(&rows[0][..shared]))
+    } else {
+        None
+    };
+    for (r, row) in rows.iter().enumerate() {
+        let from = if shared > 0 {
+            shared - 1
+        } else if r == 1 {
+            2
+        } else {
+            0
+        };
+        let start = match prompt_row {
+            Some(p) => packed.push_continuation(p, &row[shared..]).unwrap(),
+            None => packed.push(row),
+        };
+        for j in from..row.len() - 1 {
+            pairs.push((r, j));
+            let at = match prompt_row {
+                Some(p) if j < shared => p + j,
+                Some(_) => start + j - shared,
+                None => start + j,
+            };
+            scored.push((at, row[j + 1]));
+        }
+    }
+    let w: Vec<f32> = (0..pairs.len())
+        .map(|i| ((i * 7 % 5) as f32 - 2.0) * 0.3 + 0.1)
+        .collect();
 
-    // Autograd path.
-    let ids_t = Tensor::from_vec(ids.clone(), (B, T), &dev).unwrap();
-    let mask_t = Tensor::from_vec(mask.iter().map(|&m| m as u32).collect(), (B, T), &dev).unwrap();
+    // Autograd path on the padded batch.
+    let ids_t = Tensor::from_vec(ids.clone(), (b, t), &dev).unwrap();
+    let mask_t = Tensor::from_vec(mask, (b, t), &dev).unwrap();
     let logits = match seed {
         Some(s) => model
-            .forward_train(
-                &ids_t,
-                Some(&mask_t),
-                &mut rand::rngs::StdRng::seed_from_u64(s),
-            )
+            .forward_train(&ids_t, Some(&mask_t), &mut rand::rngs::StdRng::seed_from_u64(s))
             .unwrap(),
         None => model.forward(&ids_t, Some(&mask_t)).unwrap(),
     };
@@ -76,36 +104,24 @@ fn compare(model: &Model, temperature: f64, seed: Option<u64>, what: &str) {
         .unwrap()
         .flatten_all()
         .unwrap();
-    let idx: Vec<u32> = pos
-        .iter()
-        .map(|&p| ((p / T) * (T - 1) + p % T) as u32)
-        .collect();
+    let idx: Vec<u32> = pairs.iter().map(|&(r, j)| (r * (t - 1) + j) as u32).collect();
     let lp_sel = lp_all
-        .index_select(&Tensor::from_vec(idx, pos.len(), &dev).unwrap(), 0)
+        .index_select(&Tensor::from_vec(idx, pairs.len(), &dev).unwrap(), 0)
         .unwrap();
     let want: Vec<f32> = lp_sel.to_vec1().unwrap();
-    let loss = (lp_sel * Tensor::from_vec(w.clone(), pos.len(), &dev).unwrap())
+    let loss = (lp_sel * Tensor::from_vec(w.clone(), pairs.len(), &dev).unwrap())
         .unwrap()
         .sum_all()
         .unwrap();
     let reference = loss.backward().unwrap();
 
-    // Hand-written pass.
-    let tb = TokenBatch {
-        ids: &ids,
-        batch: B,
-        seq: T,
-        attention_mask: Some(&mask),
-    };
+    // Hand-written pass on the packed batch.
     let mut rng = seed.map(rand::rngs::StdRng::seed_from_u64);
     let (got, tape) = model
-        .token_logprobs(&tb, &pos, temperature, rng.as_mut(), true)
+        .token_logprobs(&packed, &scored, temperature, rng.as_mut(), true)
         .unwrap();
     for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-        assert!(
-            (a - b).abs() < 1e-5,
-            "{what}: logp[{i}] {a} vs autograd {b}"
-        );
+        assert!((a - b).abs() < 1e-5, "{what}: logp[{i}] {a} vs autograd {b}");
     }
     let grads = tape.unwrap().backward(&w).unwrap();
     let vars = model.trainable_vars();
@@ -146,8 +162,9 @@ fn full_parameter_pass_matches_autograd() {
     for fx in ["qwen3", "qwen2", "llama"] {
         let mut model = load_hf_model(&fixture(fx), &Device::Cpu).unwrap();
         model.set_all_trainable(true);
-        compare(&model, 1.0, None, fx);
-        compare(&model, 0.7, None, &format!("{fx} at temperature 0.7"));
+        compare(&model, 1.0, None, 0, fx);
+        compare(&model, 0.7, None, 0, &format!("{fx} at temperature 0.7"));
+        compare(&model, 1.0, None, 5, &format!("{fx} with a shared prompt"));
     }
 }
 
@@ -184,36 +201,24 @@ fn lora_pass_with_dropout_matches_autograd() {
                     .unwrap();
             }
         }
-        compare(&model, 1.0, Some(11), &format!("{fx} LoRA"));
-        compare(&model, 1.0, None, &format!("{fx} LoRA without dropout"));
+        compare(&model, 1.0, Some(11), 0, &format!("{fx} LoRA"));
+        compare(&model, 1.0, None, 4, &format!("{fx} LoRA, shared prompt"));
     }
 }
 
 #[test]
-fn bad_positions_and_temperature_are_errors() {
+fn bad_rows_targets_and_temperature_are_errors() {
     let model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
-    let (ids, mask) = batch(model.cfg.vocab_size);
-    let tb = TokenBatch {
-        ids: &ids,
-        batch: B,
-        seq: T,
-        attention_mask: Some(&mask),
-    };
-    // The last position of a row has no next token.
+    let v = model.cfg.vocab_size as u32;
+    let mut packed = PackedBatch::new();
+    let p = packed.push(&[1, 2, 3]);
+    assert!(packed.push_continuation(p + 1, &[4]).is_err());
+    packed.push_continuation(p, &[4, 5]).unwrap();
+    assert!(model.token_logprobs(&packed, &[(0, 2)], 1.0, None, false).is_ok());
+    assert!(model.token_logprobs(&packed, &[(5, 2)], 1.0, None, false).is_err());
+    assert!(model.token_logprobs(&packed, &[(0, v)], 1.0, None, false).is_err());
+    assert!(model.token_logprobs(&packed, &[(0, 2)], 0.0, None, false).is_err());
     assert!(model
-        .token_logprobs(&tb, &[T - 1], 1.0, None, false)
-        .is_err());
-    assert!(model
-        .token_logprobs(&tb, &[B * T], 1.0, None, false)
-        .is_err());
-    assert!(model.token_logprobs(&tb, &[0], 0.0, None, false).is_err());
-    let short = TokenBatch {
-        ids: &ids[..5],
-        batch: B,
-        seq: T,
-        attention_mask: None,
-    };
-    assert!(model
-        .token_logprobs(&short, &[0], 1.0, None, false)
+        .token_logprobs(&PackedBatch::new(), &[], 1.0, None, false)
         .is_err());
 }

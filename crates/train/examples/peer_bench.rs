@@ -165,7 +165,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let (loss, _) = causal_lm_loss(&logits, &ids, &loss_mask)?;
             loss.backward()?
         } else {
-            completion_nll_grads(&policy.model, &batch, pad, Some(&mut rand_rng(step)), 1.0)?.2
+            completion_nll_grads(&policy.model, &batch, Some(&mut rand_rng(step)), 1.0)?.2
         };
         clip_and_step(&mut opt, &vars, &mut grads, 1.0)?;
         if step >= warmup {
@@ -248,10 +248,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             (ref_s, out.loss.backward()?)
         } else {
             let ref_lp =
-                completion_logprobs(&reference, &prompt, &completions, 1.0, pad, false, &dev)?;
+                completion_logprobs(&reference, &prompt, &completions, 1.0, false, &dev)?;
             let ref_s = t2.elapsed().as_secs_f64();
             let lp =
-                completion_logprobs(&policy.model, &prompt, &completions, 1.0, pad, true, &dev)?;
+                completion_logprobs(&policy.model, &prompt, &completions, 1.0, true, &dev)?;
             let out = objective.loss(&lp.logprobs, &old, &ref_lp.logprobs, &adv, &lp.mask)?;
             (ref_s, lp.backward(&out.loss.backward()?)?)
         };

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
-use llmctrl_lm::{Completion, FinishReason, Model, SamplingConfig, Tape, TokenBatch};
+use llmctrl_lm::{Completion, FinishReason, Model, PackedBatch, SamplingConfig, Tape};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -108,7 +108,6 @@ pub fn completion_logprobs(
     prompt: &[u32],
     completions: &[Completion],
     temperature: f64,
-    pad: u32,
     keep: bool,
     device: &Device,
 ) -> Result<CompletionLogprobs, TrainError> {
@@ -123,31 +122,24 @@ pub fn completion_logprobs(
         .max()
         .unwrap_or(0)
         .max(1);
-    let t = p + l;
-    let mut ids = vec![pad; g * t];
-    let mut attn = vec![0u8; g * t];
+    // The prompt once, each completion continuing it: the group's shared prompt is computed
+    // once (as the sampler's shared cache), and no row is padded.
+    let mut batch = PackedBatch::new();
+    let prompt_row = batch.push(prompt);
     let mut mask = vec![0f32; g * l];
-    let mut positions = Vec::new();
+    let mut scored = Vec::new();
     let mut slots = Vec::new();
     for (row, c) in completions.iter().enumerate() {
-        for (j, &id) in prompt.iter().chain(&c.tokens).enumerate() {
-            ids[row * t + j] = id;
-            attn[row * t + j] = 1;
-        }
-        for k in 0..c.tokens.len() {
+        let start = batch.push_continuation(prompt_row, &c.tokens)?;
+        for (k, &tok) in c.tokens.iter().enumerate() {
             mask[row * l + k] = 1.0;
-            // Completion token k sits at p + k and is scored from position p + k − 1.
-            positions.push(row * t + p - 1 + k);
+            // Token k is scored from the row before it: the prompt's last token for k = 0.
+            let at = if k == 0 { prompt_row + p - 1 } else { start + k - 1 };
+            scored.push((at, tok));
             slots.push(row * l + k);
         }
     }
-    let batch = TokenBatch {
-        ids: &ids,
-        batch: g,
-        seq: t,
-        attention_mask: Some(&attn),
-    };
-    let (lp, tape) = model.token_logprobs(&batch, &positions, temperature, None, keep)?;
+    let (lp, tape) = model.token_logprobs(&batch, &scored, temperature, None, keep)?;
     let mut full = vec![0f32; g * l];
     for (&s, &v) in slots.iter().zip(&lp) {
         full[s] = v;
@@ -308,7 +300,6 @@ pub fn run_grpo(
     extra.insert("eval_final_error_before".to_string(), before.1);
     extra.insert("eval_format_before".to_string(), before.2);
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
-    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
     let bar = progress_bar(show_progress, cfg.steps, start_step, "grpo");
     for step in start_step..cfg.steps {
         let lr = schedule.lr(step);
@@ -369,7 +360,6 @@ pub fn run_grpo(
                 &group.prompt,
                 &group.completions,
                 cfg.temperature,
-                pad,
                 false,
                 &device,
             )?
@@ -393,7 +383,6 @@ pub fn run_grpo(
                     &group.prompt,
                     &group.completions,
                     cfg.temperature,
-                    pad,
                     true,
                     &device,
                 )?;

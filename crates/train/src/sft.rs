@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
-use llmctrl_lm::{Model, SamplingConfig, TokenBatch};
+use llmctrl_lm::{Model, PackedBatch, SamplingConfig};
 use llmctrl_tasks::{Record, Task};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -62,30 +62,19 @@ pub fn tokenize(
     Ok((out, skipped))
 }
 
-/// A padded micro-batch as the training pass takes it: ids (B·T), attention mask (B·T), and
-/// the flat positions whose next token is a completion token (the loss targets).
-pub fn pack(examples: &[&Example], pad: u32) -> (Vec<u32>, Vec<u8>, Vec<usize>) {
-    let t = examples
-        .iter()
-        .map(|e| e.ids.len())
-        .max()
-        .unwrap_or(1)
-        .max(2);
-    let mut ids = vec![pad; examples.len() * t];
-    let mut attn = vec![0u8; examples.len() * t];
-    let mut positions = Vec::new();
-    for (row, e) in examples.iter().enumerate() {
-        for (j, &id) in e.ids.iter().enumerate() {
-            ids[row * t + j] = id;
-            attn[row * t + j] = 1;
-            // Token j is a target when it lies in the completion (EOS included); it is scored
-            // from position j − 1.
-            if j >= e.prompt_len.max(1) {
-                positions.push(row * t + j - 1);
-            }
+/// A micro-batch as the training pass takes it: the examples packed without padding, and
+/// the (row, target) pairs of the loss, one per completion token (EOS included), each scored
+/// from the row of the token before it.
+pub fn pack(examples: &[&Example]) -> (PackedBatch, Vec<(usize, u32)>) {
+    let mut batch = PackedBatch::new();
+    let mut scored = Vec::new();
+    for e in examples {
+        let start = batch.push(&e.ids);
+        for j in e.prompt_len.max(1)..e.ids.len() {
+            scored.push((start + j - 1, e.ids[j]));
         }
     }
-    (ids, attn, positions)
+    (batch, scored)
 }
 
 /// Mean completion-token NLL of a micro-batch, its token count, and the gradients of
@@ -93,23 +82,16 @@ pub fn pack(examples: &[&Example], pad: u32) -> (Vec<u32>, Vec<u8>, Vec<usize>) 
 pub fn completion_nll_grads(
     model: &Model,
     examples: &[&Example],
-    pad: u32,
     dropout: Option<&mut StdRng>,
     scale: f64,
 ) -> Result<(f64, usize, GradStore), TrainError> {
-    let (ids, attn, positions) = pack(examples, pad);
-    if positions.is_empty() {
+    let (batch, scored) = pack(examples);
+    if scored.is_empty() {
         return Err(TrainError::Invalid(
             "a micro-batch has no completion tokens".into(),
         ));
     }
-    let batch = TokenBatch {
-        ids: &ids,
-        batch: examples.len(),
-        seq: ids.len() / examples.len(),
-        attention_mask: Some(&attn),
-    };
-    let (lp, tape) = model.token_logprobs(&batch, &positions, 1.0, dropout, true)?;
+    let (lp, tape) = model.token_logprobs(&batch, &scored, 1.0, dropout, true)?;
     let n = lp.len();
     let loss = -lp.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
     let upstream = vec![(-scale / n as f64) as f32; n];
@@ -189,20 +171,16 @@ pub struct SftReport {
 
 /// Mean completion NLL over `examples` (no gradient).
 pub fn eval_loss(policy: &Policy, examples: &[Example], batch: usize) -> Result<f64, TrainError> {
-    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
     let (mut total, mut tokens) = (0.0, 0usize);
     for chunk in examples.chunks(batch.max(1)) {
         let refs: Vec<&Example> = chunk.iter().collect();
-        let (ids, attn, positions) = pack(&refs, pad);
-        let batch = TokenBatch {
-            ids: &ids,
-            batch: refs.len(),
-            seq: ids.len() / refs.len(),
-            attention_mask: Some(&attn),
-        };
+        let (batch, scored) = pack(&refs);
+        if scored.is_empty() {
+            continue;
+        }
         let (lp, _) = policy
             .model
-            .token_logprobs(&batch, &positions, 1.0, None, false)?;
+            .token_logprobs(&batch, &scored, 1.0, None, false)?;
         total -= lp.iter().map(|&x| x as f64).sum::<f64>();
         tokens += lp.len();
     }
@@ -350,7 +328,6 @@ pub fn run_sft(
         eprintln!("sft: resuming at step {start_step}");
     }
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
-    let pad = policy.tok.pad_id.unwrap_or(policy.eos());
     let per_step = cfg.batch_size * cfg.grad_accumulation;
     let bar = progress_bar(show_progress, cfg.steps, start_step, "sft");
     let mut last_loss = f64::NAN;
@@ -384,7 +361,6 @@ pub fn run_sft(
             let (loss, n, g) = completion_nll_grads(
                 &policy.model,
                 &batch,
-                pad,
                 Some(&mut rng),
                 1.0 / cfg.grad_accumulation as f64,
             )?;
