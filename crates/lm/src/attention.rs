@@ -81,7 +81,14 @@ fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
     } = bl;
     let mut o = vec![0f32; rep * tq * d];
     // Without a backward pass one chunk of probabilities at a time is enough.
-    let mut p = vec![0f32; if keep { rep * tq * tk } else { CHUNK.min(tq) * tk }];
+    let mut p = vec![
+        0f32;
+        if keep {
+            rep * tq * tk
+        } else {
+            CHUNK.min(tq) * tk
+        }
+    ];
     // Keys before the first padded one are all real: those rows take the unmasked path.
     let first_pad = match bl.mask {
         Some(m) => (0..tk).find(|&j| m[j] == 0).unwrap_or(tk),
@@ -334,7 +341,8 @@ pub(crate) struct PackedSeq {
 /// The keys (or values) one packed block sees, contiguous: its prefix rows then its own,
 /// (tk, d) for kv head `g`.
 fn gather_kv(x: &[f32], sq: PackedSeq, g: usize, hkv: usize, d: usize) -> Vec<f32> {
-    let rows = (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
+    let rows =
+        (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
     let mut out = Vec::with_capacity((sq.prefix_len + sq.len) * d);
     for r in rows {
         let o = (r * hkv + g) * d;
@@ -451,7 +459,8 @@ pub(crate) fn packed_backward(
                 dq[dst..dst + d].copy_from_slice(&bq[src..src + d]);
             }
         }
-        let rows = (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
+        let rows =
+            (sq.prefix_start..sq.prefix_start + sq.prefix_len).chain(sq.start..sq.start + sq.len);
         for (j, r) in rows.enumerate() {
             let dst = (r * hkv + g) * d;
             for (a, b) in dk[dst..dst + d].iter_mut().zip(&bk[j * d..(j + 1) * d]) {

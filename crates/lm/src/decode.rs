@@ -514,6 +514,7 @@ fn attend_row_portable(
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{store_tile, transpose_tiles, PANEL, TILE_ROWS};
+    use crate::ops::simd::{exp, hsum};
     use std::arch::x86_64::*;
 
     #[inline]
@@ -528,14 +529,6 @@ mod avx2 {
     fn store(a: &mut [f32; 8], v: __m256) {
         // SAFETY: `a` is 8 writable floats and the store is unaligned.
         unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn hsum(v: __m256) -> f32 {
-        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)))
     }
 
     /// As `super::product_portable`.
@@ -564,40 +557,6 @@ mod avx2 {
                 store_tile(&out, t, rows, p * PANEL, y);
             }
         }
-    }
-
-    /// e^x for each lane, Cephes' `expf` (Moshier, Cephes Math Library, 1984): x = n·ln2 + r,
-    /// |r| ≤ ln2/2, e^r by a degree-6 polynomial, 2^n through the exponent bits; ≈1 ulp,
-    /// well inside the 1e-4 the decoder is checked to.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn exp(x: __m256) -> __m256 {
-        let x = _mm256_min_ps(
-            _mm256_max_ps(x, _mm256_set1_ps(-87.336_55)),
-            _mm256_set1_ps(88.376_26),
-        );
-        let n = _mm256_floor_ps(_mm256_fmadd_ps(
-            x,
-            _mm256_set1_ps(std::f32::consts::LOG2_E),
-            _mm256_set1_ps(0.5),
-        ));
-        // ln2 in two parts so that n·ln2 is exact in its high part.
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
-        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
-        let mut y = _mm256_set1_ps(1.987_569_1e-4);
-        for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
-            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
-        }
-        let y = _mm256_fmadd_ps(
-            y,
-            _mm256_mul_ps(r, r),
-            _mm256_add_ps(r, _mm256_set1_ps(1.0)),
-        );
-        let pow2n = _mm256_slli_epi32::<23>(_mm256_add_epi32(
-            _mm256_cvtps_epi32(n),
-            _mm256_set1_epi32(127),
-        ));
-        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2n))
     }
 
     /// As `super::softmax_in_place`.

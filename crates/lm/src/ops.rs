@@ -22,6 +22,20 @@ pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> CResult<&
     }
 }
 
+/// Whether this CPU has AVX2 and FMA (checked once).
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Parallelise over rows only when there is enough work to pay for the rayon dispatch.
 const PAR_MIN_ELEMS: usize = 1 << 14;
 
@@ -71,6 +85,16 @@ pub fn exp_f32(x: f32) -> f32 {
 /// dependency chain the compiler may not reorder.
 #[inline]
 pub fn max_f32(xs: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::max_f32(xs) };
+    }
+    max_f32_portable(xs)
+}
+
+#[inline(always)]
+fn max_f32_portable(xs: &[f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 8];
     let chunks = xs.chunks_exact(8);
     let tail = chunks.remainder();
@@ -89,6 +113,16 @@ pub fn max_f32(xs: &[f32]) -> f32 {
 /// xs ← e^(xs − m) in place; returns the sum of the new values (eight lanes, as `max_f32`).
 #[inline]
 pub fn exp_sub_sum(xs: &mut [f32], m: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::exp_sub_sum(xs, m) };
+    }
+    exp_sub_sum_portable(xs, m)
+}
+
+#[inline(always)]
+fn exp_sub_sum_portable(xs: &mut [f32], m: f32) -> f32 {
     let mut lanes = [0f32; 8];
     let mut chunks = xs.chunks_exact_mut(8);
     for c in &mut chunks {
@@ -108,6 +142,16 @@ pub fn exp_sub_sum(xs: &mut [f32], m: f32) -> f32 {
 /// Σ aᵢ·bᵢ in eight lanes (see `max_f32`).
 #[inline]
 pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::dot_f32(a, b) };
+    }
+    dot_f32_portable(a, b)
+}
+
+#[inline(always)]
+fn dot_f32_portable(a: &[f32], b: &[f32]) -> f32 {
     let mut lanes = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ca
@@ -610,7 +654,18 @@ impl CustomOp1 for CrossEntropy {
     }
 }
 
+#[inline]
 pub(crate) fn log_sum_exp(z: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::log_sum_exp(z) };
+    }
+    log_sum_exp_portable(z)
+}
+
+#[inline(always)]
+fn log_sum_exp_portable(z: &[f32]) -> f32 {
     let max = max_f32(z);
     let mut lanes = [0f32; 8];
     let chunks = z.chunks_exact(8);
@@ -676,6 +731,7 @@ pub fn cross_entropy_rows(logits: &Tensor, targets: &[u32], weights: &[f32]) -> 
 // SwiGLU: y = silu(g) ∘ u, one pass forward and one backward (candle composes SiLU's backward
 // from eight elementwise passes over the (B, T, intermediate) tensors).
 
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp_f32(-x))
 }
@@ -753,11 +809,52 @@ impl CustomOp3 for SwiGluBwd {
 /// out ← silu(g) ∘ u for rows of length `row`.
 pub(crate) fn swiglu_rows(g: &[f32], u: &[f32], row: usize, out: &mut [f32]) {
     for_rows(out, row, |r, o| {
-        let (gr, ur) = (&g[r * row..(r + 1) * row], &u[r * row..(r + 1) * row]);
-        for ((y, &a), &b) in o.iter_mut().zip(gr).zip(ur) {
-            *y = a * sigmoid(a) * b;
-        }
+        let span = r * row..(r + 1) * row;
+        swiglu_row(&g[span.clone()], &u[span], o);
     });
+}
+
+#[inline]
+fn swiglu_row(g: &[f32], u: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::swiglu_row(g, u, out) };
+    }
+    swiglu_row_portable(g, u, out)
+}
+
+#[inline(always)]
+fn swiglu_row_portable(g: &[f32], u: &[f32], out: &mut [f32]) {
+    for ((y, &a), &b) in out.iter_mut().zip(g).zip(u) {
+        *y = a * sigmoid(a) * b;
+    }
+}
+
+#[inline]
+fn swiglu_bwd_row(g: &[f32], u: &[f32], dy: &[f32], dg: &mut [f32], du: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected on this CPU at run time.
+        return unsafe { simd::swiglu_bwd_row(g, u, dy, dg, du) };
+    }
+    swiglu_bwd_row_portable(g, u, dy, dg, du)
+}
+
+#[inline(always)]
+fn swiglu_bwd_row_portable(g: &[f32], u: &[f32], dy: &[f32], dg: &mut [f32], du: &mut [f32]) {
+    let n = g
+        .len()
+        .min(u.len())
+        .min(dy.len())
+        .min(dg.len())
+        .min(du.len());
+    for j in 0..n {
+        let sg = sigmoid(g[j]);
+        let silu = g[j] * sg;
+        du[j] = dy[j] * silu;
+        dg[j] = dy[j] * u[j] * (sg + silu * (1.0 - sg));
+    }
 }
 
 /// dg ← dy ∘ u ∘ σ(g)(1 + g(1 − σ(g))), du ← dy ∘ silu(g).
@@ -773,13 +870,7 @@ pub(crate) fn swiglu_bwd_rows(
     {
         let kernel = |(r, (dgr, dur)): (usize, (&mut [f32], &mut [f32]))| {
             let span = r * row..(r + 1) * row;
-            let (gr, ur, yr) = (&g[span.clone()], &u[span.clone()], &dy[span]);
-            for j in 0..row {
-                let sg = sigmoid(gr[j]);
-                let silu = gr[j] * sg;
-                dur[j] = yr[j] * silu;
-                dgr[j] = yr[j] * ur[j] * (sg + silu * (1.0 - sg));
-            }
+            swiglu_bwd_row(&g[span.clone()], &u[span.clone()], &dy[span], dgr, dur);
         };
         if n >= PAR_MIN_ELEMS {
             dg.par_chunks_mut(row)
@@ -978,7 +1069,84 @@ pub fn plain_matmul(x: &Tensor, weight: &Tensor) -> CResult<Tensor> {
 
 #[cfg(test)]
 mod exp_tests {
-    use super::exp_f32;
+    use super::{dot_f32, exp_f32, exp_sub_sum, log_sum_exp, max_f32};
+
+    /// The AVX2 kernels against the portable ones, on lengths that leave a scalar tail.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn simd_kernels_match_portable() {
+        use super::*;
+        if !has_avx2_fma() {
+            eprintln!("no AVX2/FMA on this CPU: nothing to compare");
+            return;
+        }
+        for n in [1usize, 7, 8, 9, 100, 1027] {
+            let g: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.21)
+                .collect();
+            let u: Vec<f32> = (0..n).map(|i| ((i * 11 % 17) as f32 - 8.0) * 0.3).collect();
+            let y: Vec<f32> = (0..n).map(|i| ((i * 5 % 13) as f32 - 6.0) * 0.1).collect();
+            let close = |a: &[f32], b: &[f32], what: &str| {
+                for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                        "{what}[{i}] n={n}: {x} vs {y}"
+                    );
+                }
+            };
+            // SAFETY (all calls below): AVX2 and FMA were detected above.
+            unsafe {
+                assert_eq!(simd::max_f32(&g), max_f32_portable(&g));
+                let (mut a, mut b) = (g.clone(), g.clone());
+                let m = max_f32_portable(&g);
+                let (sa, sb) = (
+                    simd::exp_sub_sum(&mut a, m),
+                    exp_sub_sum_portable(&mut b, m),
+                );
+                close(&a, &b, "exp_sub_sum");
+                close(&[sa], &[sb], "exp_sub_sum total");
+                close(&[simd::dot_f32(&g, &u)], &[dot_f32_portable(&g, &u)], "dot");
+                close(
+                    &[simd::log_sum_exp(&g)],
+                    &[log_sum_exp_portable(&g)],
+                    "log_sum_exp",
+                );
+                let (mut a, mut b) = (vec![0f32; n], vec![0f32; n]);
+                simd::swiglu_row(&g, &u, &mut a);
+                swiglu_row_portable(&g, &u, &mut b);
+                close(&a, &b, "swiglu");
+                let (mut ga, mut ua, mut gb, mut ub) =
+                    (vec![0f32; n], vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+                simd::swiglu_bwd_row(&g, &u, &y, &mut ga, &mut ua);
+                swiglu_bwd_row_portable(&g, &u, &y, &mut gb, &mut ub);
+                close(&ga, &gb, "swiglu dg");
+                close(&ua, &ub, "swiglu du");
+            }
+        }
+    }
+
+    /// The dispatched reductions (AVX2 where the CPU has it) against f64 arithmetic, on a
+    /// length that leaves a scalar tail.
+    #[test]
+    fn reductions_match_f64() {
+        let xs: Vec<f32> = (0..1003)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.13)
+            .collect();
+        let ys: Vec<f32> = (0..1003)
+            .map(|i| ((i * 11 % 17) as f32 - 8.0) * 0.2)
+            .collect();
+        let max = xs.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!(max_f32(&xs), max);
+        let want: f64 = xs.iter().map(|&x| ((x - max) as f64).exp()).sum();
+        let mut e = xs.clone();
+        let got = exp_sub_sum(&mut e, max) as f64;
+        assert!((got - want).abs() < 1e-5 * want, "{got} vs {want}");
+        assert!((e[7] as f64 - ((xs[7] - max) as f64).exp()).abs() < 1e-6);
+        let lse = max as f64 + want.ln();
+        assert!((log_sum_exp(&xs) as f64 - lse).abs() < 1e-5 * lse.abs().max(1.0));
+        let dot: f64 = xs.iter().zip(&ys).map(|(&a, &b)| a as f64 * b as f64).sum();
+        assert!((dot_f32(&xs, &ys) as f64 - dot).abs() < 1e-4 * dot.abs().max(1.0));
+    }
 
     #[test]
     fn exp_matches_f64_exp_to_float_precision() {
@@ -994,5 +1162,194 @@ mod exp_tests {
         assert_eq!(exp_f32(0.0), 1.0);
         assert_eq!(exp_f32(-100.0), 0.0);
         assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+    }
+}
+
+/// The elementwise kernels with AVX2 and FMA intrinsics. The crate is built for baseline
+/// x86-64, and even with AVX2 enabled LLVM keeps `exp_f32` scalar (its saturating float→int
+/// cast and the clamp defeat the vectoriser), which made the attention softmax a tenth of a
+/// training step.
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod simd {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn load(a: &[f32; 8]) -> __m256 {
+        // SAFETY: `a` is 8 initialised floats and the load is unaligned.
+        unsafe { _mm256_loadu_ps(a.as_ptr()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn store(a: &mut [f32; 8], v: __m256) {
+        // SAFETY: `a` is 8 writable floats and the store is unaligned.
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn hmax(v: __m256) -> f32 {
+        let s = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_max_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_max_ss(s, _mm_movehdup_ps(s)))
+    }
+
+    /// e^x for each lane, Cephes' `expf` (Moshier, Cephes Math Library, 1984): x = n·ln2 + r,
+    /// |r| ≤ ln2/2, e^r by a degree-6 polynomial, 2^n through the exponent bits; ≈1 ulp.
+    /// Lanes below −87.3 give (nearly) 0 rather than a denormal.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn exp(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(-87.336_55)),
+            _mm256_set1_ps(88.376_26),
+        );
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(
+            x,
+            _mm256_set1_ps(std::f32::consts::LOG2_E),
+            _mm256_set1_ps(0.5),
+        ));
+        // ln2 in two parts so that n·ln2 is exact in its high part.
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut y = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        }
+        let y = _mm256_fmadd_ps(
+            y,
+            _mm256_mul_ps(r, r),
+            _mm256_add_ps(r, _mm256_set1_ps(1.0)),
+        );
+        let pow2n = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_cvtps_epi32(n),
+            _mm256_set1_epi32(127),
+        ));
+        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2n))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn max_f32(xs: &[f32]) -> f32 {
+        let (c, tail) = xs.as_chunks::<8>();
+        let mut m = _mm256_set1_ps(f32::NEG_INFINITY);
+        for x in c {
+            m = _mm256_max_ps(m, load(x));
+        }
+        tail.iter().fold(hmax(m), |a, &b| a.max(b))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn exp_sub_sum(xs: &mut [f32], m: f32) -> f32 {
+        let (c, tail) = xs.as_chunks_mut::<8>();
+        let mv = _mm256_set1_ps(m);
+        let mut sum = _mm256_setzero_ps();
+        for x in c.iter_mut() {
+            let e = exp(_mm256_sub_ps(load(x), mv));
+            store(x, e);
+            sum = _mm256_add_ps(sum, e);
+        }
+        let mut s = hsum(sum);
+        for x in tail {
+            *x = super::exp_f32(*x - m);
+            s += *x;
+        }
+        s
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len().min(b.len());
+        let (ca, ta) = a[..n].as_chunks::<8>();
+        let (cb, tb) = b[..n].as_chunks::<8>();
+        let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+        let mut pairs = ca.chunks_exact(2).zip(cb.chunks_exact(2));
+        for (x, y) in &mut pairs {
+            s0 = _mm256_fmadd_ps(load(&x[0]), load(&y[0]), s0);
+            s1 = _mm256_fmadd_ps(load(&x[1]), load(&y[1]), s1);
+        }
+        if ca.len() % 2 == 1 {
+            let k = ca.len() - 1;
+            s0 = _mm256_fmadd_ps(load(&ca[k]), load(&cb[k]), s0);
+        }
+        hsum(_mm256_add_ps(s0, s1)) + ta.iter().zip(tb).map(|(x, y)| x * y).sum::<f32>()
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn log_sum_exp(z: &[f32]) -> f32 {
+        let max = max_f32(z);
+        let (c, tail) = z.as_chunks::<8>();
+        let mv = _mm256_set1_ps(max);
+        let mut sum = _mm256_setzero_ps();
+        for x in c {
+            sum = _mm256_add_ps(sum, exp(_mm256_sub_ps(load(x), mv)));
+        }
+        let s = hsum(sum) + tail.iter().map(|&x| super::exp_f32(x - max)).sum::<f32>();
+        max + s.ln()
+    }
+
+    /// σ(g) per lane, as 1 / (1 + e^(−g)).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn sigmoid(g: __m256) -> __m256 {
+        let one = _mm256_set1_ps(1.0);
+        _mm256_div_ps(
+            one,
+            _mm256_add_ps(one, exp(_mm256_sub_ps(_mm256_setzero_ps(), g))),
+        )
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn swiglu_row(g: &[f32], u: &[f32], out: &mut [f32]) {
+        let n = g.len().min(u.len()).min(out.len());
+        let (gc, gt) = g[..n].as_chunks::<8>();
+        let (uc, ut) = u[..n].as_chunks::<8>();
+        let (oc, ot) = out[..n].as_chunks_mut::<8>();
+        for ((o, g), u) in oc.iter_mut().zip(gc).zip(uc) {
+            let g = load(g);
+            store(o, _mm256_mul_ps(_mm256_mul_ps(g, sigmoid(g)), load(u)));
+        }
+        for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
+            *o = g * super::sigmoid(g) * u;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn swiglu_bwd_row(g: &[f32], u: &[f32], dy: &[f32], dg: &mut [f32], du: &mut [f32]) {
+        let n = g
+            .len()
+            .min(u.len())
+            .min(dy.len())
+            .min(dg.len())
+            .min(du.len());
+        let (gc, _) = g[..n].as_chunks::<8>();
+        let (uc, _) = u[..n].as_chunks::<8>();
+        let (yc, _) = dy[..n].as_chunks::<8>();
+        let (dgc, _) = dg[..n].as_chunks_mut::<8>();
+        let (duc, _) = du[..n].as_chunks_mut::<8>();
+        let one = _mm256_set1_ps(1.0);
+        for ((((g, u), y), dgv), duv) in gc.iter().zip(uc).zip(yc).zip(dgc).zip(duc) {
+            let (g, u, y) = (load(g), load(u), load(y));
+            let sg = sigmoid(g);
+            let silu = _mm256_mul_ps(g, sg);
+            store(duv, _mm256_mul_ps(y, silu));
+            // dg = dy·u·(σ + silu·(1 − σ))
+            let t = _mm256_fmadd_ps(silu, _mm256_sub_ps(one, sg), sg);
+            store(dgv, _mm256_mul_ps(_mm256_mul_ps(y, u), t));
+        }
+        for j in gc.len() * 8..n {
+            let sg = super::sigmoid(g[j]);
+            let silu = g[j] * sg;
+            du[j] = dy[j] * silu;
+            dg[j] = dy[j] * u[j] * (sg + silu * (1.0 - sg));
+        }
     }
 }

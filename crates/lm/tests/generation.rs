@@ -185,7 +185,12 @@ fn min_p_sampling_draws_the_renormalised_distribution() {
     let pmax = p.iter().cloned().fold(0.0, f64::max);
     let min_p = 0.3;
     let kept: Vec<bool> = p.iter().map(|&x| x >= min_p * pmax).collect();
-    let z: f64 = p.iter().zip(&kept).filter(|(_, &k)| k).map(|(x, _)| x).sum();
+    let z: f64 = p
+        .iter()
+        .zip(&kept)
+        .filter(|(_, &k)| k)
+        .map(|(x, _)| x)
+        .sum();
     for top_p in [1.0, 0.9999] {
         let cfg = SamplingConfig {
             min_p,
@@ -209,7 +214,12 @@ fn min_p_sampling_draws_the_renormalised_distribution() {
             let q = p[i] / z;
             let sd = (n as f64 * q * (1.0 - q)).sqrt();
             let dev = (counts[i] as f64 - n as f64 * q).abs();
-            assert!(dev < 5.0 * sd, "top_p {top_p}: token {i}: {} vs {}", counts[i], n as f64 * q);
+            assert!(
+                dev < 5.0 * sd,
+                "top_p {top_p}: token {i}: {} vs {}",
+                counts[i],
+                n as f64 * q
+            );
         }
     }
 }

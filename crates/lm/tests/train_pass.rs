@@ -95,7 +95,11 @@ fn compare(model: &Model, temperature: f64, seed: Option<u64>, shared: usize, wh
     let mask_t = Tensor::from_vec(mask, (b, t), &dev).unwrap();
     let logits = match seed {
         Some(s) => model
-            .forward_train(&ids_t, Some(&mask_t), &mut rand::rngs::StdRng::seed_from_u64(s))
+            .forward_train(
+                &ids_t,
+                Some(&mask_t),
+                &mut rand::rngs::StdRng::seed_from_u64(s),
+            )
             .unwrap(),
         None => model.forward(&ids_t, Some(&mask_t)).unwrap(),
     };
@@ -104,7 +108,10 @@ fn compare(model: &Model, temperature: f64, seed: Option<u64>, shared: usize, wh
         .unwrap()
         .flatten_all()
         .unwrap();
-    let idx: Vec<u32> = pairs.iter().map(|&(r, j)| (r * (t - 1) + j) as u32).collect();
+    let idx: Vec<u32> = pairs
+        .iter()
+        .map(|&(r, j)| (r * (t - 1) + j) as u32)
+        .collect();
     let lp_sel = lp_all
         .index_select(&Tensor::from_vec(idx, pairs.len(), &dev).unwrap(), 0)
         .unwrap();
@@ -121,7 +128,10 @@ fn compare(model: &Model, temperature: f64, seed: Option<u64>, shared: usize, wh
         .token_logprobs(&packed, &scored, temperature, rng.as_mut(), true)
         .unwrap();
     for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-        assert!((a - b).abs() < 1e-5, "{what}: logp[{i}] {a} vs autograd {b}");
+        assert!(
+            (a - b).abs() < 1e-5,
+            "{what}: logp[{i}] {a} vs autograd {b}"
+        );
     }
     let grads = tape.unwrap().backward(&w).unwrap();
     let vars = model.trainable_vars();
@@ -214,10 +224,18 @@ fn bad_rows_targets_and_temperature_are_errors() {
     let p = packed.push(&[1, 2, 3]);
     assert!(packed.push_continuation(p + 1, &[4]).is_err());
     packed.push_continuation(p, &[4, 5]).unwrap();
-    assert!(model.token_logprobs(&packed, &[(0, 2)], 1.0, None, false).is_ok());
-    assert!(model.token_logprobs(&packed, &[(5, 2)], 1.0, None, false).is_err());
-    assert!(model.token_logprobs(&packed, &[(0, v)], 1.0, None, false).is_err());
-    assert!(model.token_logprobs(&packed, &[(0, 2)], 0.0, None, false).is_err());
+    assert!(model
+        .token_logprobs(&packed, &[(0, 2)], 1.0, None, false)
+        .is_ok());
+    assert!(model
+        .token_logprobs(&packed, &[(5, 2)], 1.0, None, false)
+        .is_err());
+    assert!(model
+        .token_logprobs(&packed, &[(0, v)], 1.0, None, false)
+        .is_err());
+    assert!(model
+        .token_logprobs(&packed, &[(0, 2)], 0.0, None, false)
+        .is_err());
     assert!(model
         .token_logprobs(&PackedBatch::new(), &[], 1.0, None, false)
         .is_err());

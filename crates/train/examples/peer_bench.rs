@@ -247,11 +247,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let out = objective.loss(&lp, &old, &ref_lp.detach(), &adv, &mask)?;
             (ref_s, out.loss.backward()?)
         } else {
-            let ref_lp =
-                completion_logprobs(&reference, &prompt, &completions, 1.0, false, &dev)?;
+            let ref_lp = completion_logprobs(&reference, &prompt, &completions, 1.0, false, &dev)?;
             let ref_s = t2.elapsed().as_secs_f64();
-            let lp =
-                completion_logprobs(&policy.model, &prompt, &completions, 1.0, true, &dev)?;
+            let lp = completion_logprobs(&policy.model, &prompt, &completions, 1.0, true, &dev)?;
             let out = objective.loss(&lp.logprobs, &old, &ref_lp.logprobs, &adv, &lp.mask)?;
             (ref_s, lp.backward(&out.loss.backward()?)?)
         };

@@ -134,7 +134,11 @@ pub fn completion_logprobs(
         for (k, &tok) in c.tokens.iter().enumerate() {
             mask[row * l + k] = 1.0;
             // Token k is scored from the row before it: the prompt's last token for k = 0.
-            let at = if k == 0 { prompt_row + p - 1 } else { start + k - 1 };
+            let at = if k == 0 {
+                prompt_row + p - 1
+            } else {
+                start + k - 1
+            };
             scored.push((at, tok));
             slots.push(row * l + k);
         }
