@@ -602,8 +602,60 @@ mod avx2 {
         }
     }
 
-    /// As `super::attend_row_portable`, for D a multiple of 8, in one pass over the keys and
-    /// one over the values for all heads (a (Hkv, D) cache row is contiguous).
+    /// out (C registers) = Σ_t s[t] · v[t] for the values of kv head `g`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn weighted_sum<const C: usize>(
+        s: &[f32],
+        vv: &[[f32; 8]],
+        nkv: usize,
+        g: usize,
+        out: &mut [[f32; 8]],
+    ) {
+        // Two sets of accumulators for alternate keys: with one, each FMA waits for the
+        // previous key's (latency 4, C chains), which leaves the FMA units half idle.
+        let mut acc = [[_mm256_setzero_ps(); C]; 2];
+        let row = |t: usize| &vv[(t * nkv + g) * C..(t * nkv + g + 1) * C];
+        let pairs = s.len() / 2;
+        for t in 0..pairs {
+            let (p0, p1) = (_mm256_set1_ps(s[2 * t]), _mm256_set1_ps(s[2 * t + 1]));
+            let (v0, v1) = (row(2 * t), row(2 * t + 1));
+            for i in 0..C {
+                acc[0][i] = _mm256_fmadd_ps(p0, load(&v0[i]), acc[0][i]);
+                acc[1][i] = _mm256_fmadd_ps(p1, load(&v1[i]), acc[1][i]);
+            }
+        }
+        if s.len() % 2 == 1 {
+            let t = s.len() - 1;
+            let p = _mm256_set1_ps(s[t]);
+            for (a, v) in acc[0].iter_mut().zip(row(t)) {
+                *a = _mm256_fmadd_ps(p, load(v), *a);
+            }
+        }
+        for (i, o) in out.iter_mut().enumerate().take(C) {
+            store(o, _mm256_add_ps(acc[0][i], acc[1][i]));
+        }
+    }
+
+    /// Eight horizontal sums at once: lane j of the result is the sum of the lanes of a[j].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum8(a: &[__m256; 8]) -> __m256 {
+        let t0 = _mm256_hadd_ps(a[0], a[1]);
+        let t1 = _mm256_hadd_ps(a[2], a[3]);
+        let t2 = _mm256_hadd_ps(a[4], a[5]);
+        let t3 = _mm256_hadd_ps(a[6], a[7]);
+        // Per 128-bit half: [s0, s1, s2, s3] of a[0..4] and of a[4..8].
+        let u0 = _mm256_hadd_ps(t0, t1);
+        let u1 = _mm256_hadd_ps(t2, t3);
+        let lo = _mm256_permute2f128_ps::<0x20>(u0, u1);
+        let hi = _mm256_permute2f128_ps::<0x31>(u0, u1);
+        _mm256_add_ps(lo, hi)
+    }
+
+    /// As `super::attend_row_portable`, for D a multiple of 8. Scores are computed eight keys
+    /// at a time (one combined horizontal sum instead of one per key), and each head's output
+    /// stays in registers across the keys.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn attend_row(
         q: &[f32],
@@ -619,30 +671,61 @@ mod avx2 {
         let rep = nh / nkv;
         let len = kc.len() / (nkv * d);
         let scale = 1.0 / (d as f32).sqrt();
+        let sv = _mm256_set1_ps(scale);
         scores.resize(nh * len, 0.0);
         let qv = q.as_chunks::<8>().0;
-        for (t, kt) in kc.as_chunks::<8>().0.chunks_exact(nkv * c).enumerate() {
-            for (h, qh) in qv.chunks_exact(c).enumerate() {
-                let kg = &kt[(h / rep) * c..(h / rep + 1) * c];
-                let mut acc = _mm256_setzero_ps();
-                for (a, b) in qh.iter().zip(kg) {
-                    acc = _mm256_fmadd_ps(load(a), load(b), acc);
+        let kv = kc.as_chunks::<8>().0;
+        let vv = vc.as_chunks::<8>().0;
+        for h in 0..nh {
+            let g = h / rep;
+            let qh = &qv[h * c..(h + 1) * c];
+            let s = &mut scores[h * len..(h + 1) * len];
+            let (blocks, tail) = s.as_chunks_mut::<8>();
+            for (bi, sb) in blocks.iter_mut().enumerate() {
+                let mut acc = [_mm256_setzero_ps(); 8];
+                for (j, a) in acc.iter_mut().enumerate() {
+                    let base = ((bi * 8 + j) * nkv + g) * c;
+                    for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
+                        *a = _mm256_fmadd_ps(load(qc), load(kc), *a);
+                    }
                 }
-                scores[h * len + t] = hsum(acc) * scale;
+                store(sb, _mm256_mul_ps(hsum8(&acc), sv));
+            }
+            let t0 = blocks.len() * 8;
+            for (j, x) in tail.iter_mut().enumerate() {
+                let base = ((t0 + j) * nkv + g) * c;
+                let mut a = _mm256_setzero_ps();
+                for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
+                    a = _mm256_fmadd_ps(load(qc), load(kc), a);
+                }
+                *x = hsum(a) * scale;
             }
         }
         for s in scores.chunks_exact_mut(len) {
             softmax_in_place(s);
         }
         let ov = out.as_chunks_mut::<8>().0;
-        ov.fill([0.0; 8]);
-        for (t, vt) in vc.as_chunks::<8>().0.chunks_exact(nkv * c).enumerate() {
-            for (h, oh) in ov.chunks_exact_mut(c).enumerate() {
-                let vg = &vt[(h / rep) * c..(h / rep + 1) * c];
-                let p = _mm256_set1_ps(scores[h * len + t]);
-                for (o, v) in oh.iter_mut().zip(vg) {
-                    let cur = load(o);
-                    store(o, _mm256_fmadd_ps(p, load(v), cur));
+        for h in 0..nh {
+            let g = h / rep;
+            let oh = &mut ov[h * c..(h + 1) * c];
+            let s = &scores[h * len..(h + 1) * len];
+            // The accumulators stay in registers only with a constant count.
+            match c {
+                1 => weighted_sum::<1>(s, vv, nkv, g, oh),
+                2 => weighted_sum::<2>(s, vv, nkv, g, oh),
+                4 => weighted_sum::<4>(s, vv, nkv, g, oh),
+                8 => weighted_sum::<8>(s, vv, nkv, g, oh),
+                16 => weighted_sum::<16>(s, vv, nkv, g, oh),
+                _ => {
+                    oh.fill([0.0; 8]);
+                    for (t, &p) in s.iter().enumerate() {
+                        let pv = _mm256_set1_ps(p);
+                        let base = (t * nkv + g) * c;
+                        for (o, v) in oh.iter_mut().zip(&vv[base..base + c]) {
+                            let cur = load(o);
+                            store(o, _mm256_fmadd_ps(pv, load(v), cur));
+                        }
+                    }
                 }
             }
         }
@@ -659,35 +742,40 @@ mod tests {
     /// integration tests check whichever path this CPU takes against candle.
     #[test]
     fn portable_kernels_match_simd() {
-        let spec = TinySpec {
-            vocab_size: 77,
-            hidden_size: 32,
-            intermediate_size: 40,
-            num_hidden_layers: 2,
-            num_attention_heads: 4,
-            num_key_value_heads: 2,
-            head_dim: 8,
-            max_position_embeddings: 64,
-        };
-        let model = Model::random(tiny_config(&spec, 77, 0, None), 7, &Device::Cpu).unwrap();
-        let simd = DecodeWeights::new(&model).unwrap();
-        let mut cache = KvCache::default();
-        for p in [&[1u32, 2, 3][..], &[9], &[4, 4, 4, 4, 4, 4, 4]] {
-            cache.rows.push(model.prefill(p).unwrap().0);
-        }
-        let mut portable_cache = cache.clone();
-        let mut portable = DecodeWeights::new(&model).unwrap();
-        portable.avx2_fma = false;
-        for step in 0..4u32 {
-            let tokens = [step, 10 + step, 20 + step];
-            let a = simd.step(&tokens, &mut cache).unwrap();
-            let b = portable.step(&tokens, &mut portable_cache).unwrap();
-            let err = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0f32, f32::max);
-            assert!(err < 1e-4, "step {step}: max |Δlogit| = {err}");
+        // Head dims of one and two AVX2 registers; caches shorter and longer than the
+        // eight-key blocks of the score kernel, with a tail.
+        for head_dim in [8usize, 16] {
+            let spec = TinySpec {
+                vocab_size: 77,
+                hidden_size: 32,
+                intermediate_size: 40,
+                num_hidden_layers: 2,
+                num_attention_heads: 4,
+                num_key_value_heads: 2,
+                head_dim,
+                max_position_embeddings: 64,
+            };
+            let model = Model::random(tiny_config(&spec, 77, 0, None), 7, &Device::Cpu).unwrap();
+            let simd = DecodeWeights::new(&model).unwrap();
+            let mut cache = KvCache::default();
+            let long: Vec<u32> = (0..19).map(|i| (i * 5 % 77) as u32).collect();
+            for p in [&[1u32, 2, 3][..], &[9], &[4, 4, 4, 4, 4, 4, 4], &long] {
+                cache.rows.push(model.prefill(p).unwrap().0);
+            }
+            let mut portable_cache = cache.clone();
+            let mut portable = DecodeWeights::new(&model).unwrap();
+            portable.avx2_fma = false;
+            for step in 0..4u32 {
+                let tokens = [step, 10 + step, 20 + step, 30 + step];
+                let a = simd.step(&tokens, &mut cache).unwrap();
+                let b = portable.step(&tokens, &mut portable_cache).unwrap();
+                let err = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(err < 1e-4, "d {head_dim} step {step}: max |Δlogit| = {err}");
+            }
         }
     }
 }
