@@ -2,12 +2,13 @@
 //! per second at batch 1 and 8 (one prompt, a GRPO group), and training tokens per second for
 //! forward + backward + AdamW (full-parameter or LoRA).
 
+use crate::error::LmError;
 use crate::error::Result;
 use crate::generation::{generate_group, SamplingConfig};
 use crate::lora::LoraConfig;
-use crate::model::{causal_lm_loss, Model};
+use crate::model::Model;
 use crate::optim::{AdamW, AdamWConfig};
-use candle_core::Tensor;
+use crate::train_pass::PackedBatch;
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -96,12 +97,18 @@ pub fn measure(model: &Model, spec: &ThroughputSpec) -> Result<ThroughputReport>
     let mut opt = AdamW::new(vars, AdamWConfig::default())?;
     let (b, t) = (spec.train_batch, spec.train_seq_len);
     let ids: Vec<u32> = (0..b * t).map(|_| rng.random_range(0..v)).collect();
-    let ids = Tensor::from_vec(ids, (b, t), model.device())?;
-    let mask = Tensor::ones((b, t), candle_core::DType::U32, model.device())?;
+    // The training pass on b independent rows, every next token scored.
+    let mut batch = PackedBatch::new();
+    let mut scored = Vec::new();
+    for row in ids.chunks_exact(t) {
+        let start = batch.push(row);
+        scored.extend((0..t - 1).map(|j| (start + j, row[j + 1])));
+    }
+    let n = scored.len() as f32;
     let mut step = |rng: &mut StdRng| -> Result<()> {
-        let logits = m.forward_train(&ids, None, rng)?;
-        let (loss, _) = causal_lm_loss(&logits, &ids, &mask)?;
-        let grads = loss.backward()?;
+        let (_, tape) = m.token_logprobs(&batch, &scored, 1.0, Some(rng), true)?;
+        let tape = tape.ok_or_else(|| LmError::Generation("no tape".into()))?;
+        let grads = tape.backward(&vec![-1.0 / n; scored.len()])?;
         opt.step(&grads)?;
         Ok(())
     };
