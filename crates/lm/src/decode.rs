@@ -199,11 +199,21 @@ impl DecodeWeights {
         }
         let kv_row = self.n_kv_heads * self.head_dim;
         for (r, row) in cache.rows.iter().enumerate() {
-            let consistent = row.layers.len() == self.layers.len()
+            let own = row.len.saturating_sub(row.prefix_len());
+            let prefix_ok = row.prefix.as_ref().is_none_or(|p| {
+                p.prefix.is_none()
+                    && p.layers.len() == self.layers.len()
+                    && p.layers
+                        .iter()
+                        .all(|(k, v)| k.len() == p.len * kv_row && v.len() == p.len * kv_row)
+            });
+            let consistent = prefix_ok
+                && row.len >= row.prefix_len()
+                && row.layers.len() == self.layers.len()
                 && row
                     .layers
                     .iter()
-                    .all(|(k, v)| k.len() == row.len * kv_row && v.len() == row.len * kv_row);
+                    .all(|(k, v)| k.len() == own * kv_row && v.len() == own * kv_row);
             if !consistent {
                 return Err(LmError::Generation(format!(
                     "cache row {r} does not hold {} layers of {} cached positions",
@@ -287,10 +297,11 @@ impl DecodeWeights {
                 let (kc, vc) = &mut row.layers[li];
                 kc.extend_from_slice(k);
                 vc.extend_from_slice(v);
+                let (ks, vs) = row.segments(li);
                 self.attend_row(
                     q,
-                    kc,
-                    vc,
+                    ks,
+                    vs,
                     nkv,
                     d,
                     &mut scores,
@@ -422,8 +433,8 @@ impl DecodeWeights {
     fn attend_row(
         &self,
         q: &[f32],
-        kc: &[f32],
-        vc: &[f32],
+        ks: [&[f32]; 2],
+        vs: [&[f32]; 2],
         nkv: usize,
         d: usize,
         scores: &mut Vec<f32>,
@@ -432,10 +443,10 @@ impl DecodeWeights {
         #[cfg(target_arch = "x86_64")]
         if self.avx2_fma && d.is_multiple_of(8) {
             // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
-            unsafe { avx2::attend_row(q, kc, vc, nkv, d, scores, out) };
+            unsafe { avx2::attend_row(q, ks, vs, nkv, d, scores, out) };
             return;
         }
-        attend_row_portable(q, kc, vc, nkv, d, scores, out);
+        attend_row_portable(q, ks, vs, nkv, d, scores, out);
     }
 
     /// silu(g)·u, silu(g) = g / (1 + e^(−g)) as candle computes it.
@@ -474,20 +485,23 @@ fn product_portable(panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f
 /// read once.
 fn attend_row_portable(
     q: &[f32],
-    kc: &[f32],
-    vc: &[f32],
+    ks: [&[f32]; 2],
+    vs: [&[f32]; 2],
     nkv: usize,
     d: usize,
     scores: &mut Vec<f32>,
     out: &mut [f32],
 ) {
     let rep = q.len() / (nkv * d);
-    let len = kc.len() / (nkv * d);
+    let len = (ks[0].len() + ks[1].len()) / (nkv * d);
     let scale = 1.0 / (d as f32).sqrt();
     scores.resize(rep * len, 0.0);
     for g in 0..nkv {
         let qg = &q[g * rep * d..(g + 1) * rep * d];
-        for (t, kt) in kc.chunks_exact(d).skip(g).step_by(nkv).enumerate() {
+        let keys = ks
+            .iter()
+            .flat_map(|k| k.chunks_exact(d).skip(g).step_by(nkv));
+        for (t, kt) in keys.enumerate() {
             for (j, qh) in qg.chunks_exact(d).enumerate() {
                 scores[j * len + t] = dot_f32(qh, kt) * scale;
             }
@@ -497,7 +511,10 @@ fn attend_row_portable(
         }
         let og = &mut out[g * rep * d..(g + 1) * rep * d];
         og.fill(0.0);
-        for (t, vt) in vc.chunks_exact(d).skip(g).step_by(nkv).enumerate() {
+        let values = vs
+            .iter()
+            .flat_map(|v| v.chunks_exact(d).skip(g).step_by(nkv));
+        for (t, vt) in values.enumerate() {
             for (j, oh) in og.chunks_exact_mut(d).enumerate() {
                 let p = scores[j * len + t];
                 for (o, &v) in oh.iter_mut().zip(vt) {
@@ -602,12 +619,12 @@ mod avx2 {
         }
     }
 
-    /// out (C registers) = Σ_t s[t] · v[t] for the values of kv head `g`.
+    /// out (C registers) = Σ_t s[t] · v[t] for the values of kv head `g`, over the segments
+    /// (scores, values) in turn.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn weighted_sum<const C: usize>(
-        s: &[f32],
-        vv: &[[f32; 8]],
+        segs: [(&[f32], &[[f32; 8]]); 2],
         nkv: usize,
         g: usize,
         out: &mut [[f32; 8]],
@@ -615,21 +632,22 @@ mod avx2 {
         // Two sets of accumulators for alternate keys: with one, each FMA waits for the
         // previous key's (latency 4, C chains), which leaves the FMA units half idle.
         let mut acc = [[_mm256_setzero_ps(); C]; 2];
-        let row = |t: usize| &vv[(t * nkv + g) * C..(t * nkv + g + 1) * C];
-        let pairs = s.len() / 2;
-        for t in 0..pairs {
-            let (p0, p1) = (_mm256_set1_ps(s[2 * t]), _mm256_set1_ps(s[2 * t + 1]));
-            let (v0, v1) = (row(2 * t), row(2 * t + 1));
-            for i in 0..C {
-                acc[0][i] = _mm256_fmadd_ps(p0, load(&v0[i]), acc[0][i]);
-                acc[1][i] = _mm256_fmadd_ps(p1, load(&v1[i]), acc[1][i]);
+        for (s, vv) in segs {
+            let row = |t: usize| &vv[(t * nkv + g) * C..(t * nkv + g + 1) * C];
+            for t in 0..s.len() / 2 {
+                let (p0, p1) = (_mm256_set1_ps(s[2 * t]), _mm256_set1_ps(s[2 * t + 1]));
+                let (v0, v1) = (row(2 * t), row(2 * t + 1));
+                for i in 0..C {
+                    acc[0][i] = _mm256_fmadd_ps(p0, load(&v0[i]), acc[0][i]);
+                    acc[1][i] = _mm256_fmadd_ps(p1, load(&v1[i]), acc[1][i]);
+                }
             }
-        }
-        if s.len() % 2 == 1 {
-            let t = s.len() - 1;
-            let p = _mm256_set1_ps(s[t]);
-            for (a, v) in acc[0].iter_mut().zip(row(t)) {
-                *a = _mm256_fmadd_ps(p, load(v), *a);
+            if s.len() % 2 == 1 {
+                let t = s.len() - 1;
+                let p = _mm256_set1_ps(s[t]);
+                for (a, v) in acc[0].iter_mut().zip(row(t)) {
+                    *a = _mm256_fmadd_ps(p, load(v), *a);
+                }
             }
         }
         for (i, o) in out.iter_mut().enumerate().take(C) {
@@ -659,8 +677,8 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn attend_row(
         q: &[f32],
-        kc: &[f32],
-        vc: &[f32],
+        ks: [&[f32]; 2],
+        vs: [&[f32]; 2],
         nkv: usize,
         d: usize,
         scores: &mut Vec<f32>,
@@ -669,61 +687,68 @@ mod avx2 {
         let c = d / 8;
         let nh = q.len() / d;
         let rep = nh / nkv;
-        let len = kc.len() / (nkv * d);
+        let lens = [ks[0].len() / (nkv * d), ks[1].len() / (nkv * d)];
+        let len = lens[0] + lens[1];
         let scale = 1.0 / (d as f32).sqrt();
         let sv = _mm256_set1_ps(scale);
         scores.resize(nh * len, 0.0);
         let qv = q.as_chunks::<8>().0;
-        let kv = kc.as_chunks::<8>().0;
-        let vv = vc.as_chunks::<8>().0;
         for h in 0..nh {
             let g = h / rep;
             let qh = &qv[h * c..(h + 1) * c];
-            let s = &mut scores[h * len..(h + 1) * len];
-            let (blocks, tail) = s.as_chunks_mut::<8>();
-            for (bi, sb) in blocks.iter_mut().enumerate() {
-                let mut acc = [_mm256_setzero_ps(); 8];
-                for (j, a) in acc.iter_mut().enumerate() {
-                    let base = ((bi * 8 + j) * nkv + g) * c;
-                    for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
-                        *a = _mm256_fmadd_ps(load(qc), load(kc), *a);
+            let (s0, s1) = scores[h * len..(h + 1) * len].split_at_mut(lens[0]);
+            // Scores against the shared prefix's keys, then the row's own.
+            for (seg, s) in [(ks[0], s0), (ks[1], s1)] {
+                let kv = seg.as_chunks::<8>().0;
+                let (blocks, tail) = s.as_chunks_mut::<8>();
+                for (bi, sb) in blocks.iter_mut().enumerate() {
+                    let mut acc = [_mm256_setzero_ps(); 8];
+                    for (j, a) in acc.iter_mut().enumerate() {
+                        let base = ((bi * 8 + j) * nkv + g) * c;
+                        for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
+                            *a = _mm256_fmadd_ps(load(qc), load(kc), *a);
+                        }
                     }
+                    store(sb, _mm256_mul_ps(hsum8(&acc), sv));
                 }
-                store(sb, _mm256_mul_ps(hsum8(&acc), sv));
-            }
-            let t0 = blocks.len() * 8;
-            for (j, x) in tail.iter_mut().enumerate() {
-                let base = ((t0 + j) * nkv + g) * c;
-                let mut a = _mm256_setzero_ps();
-                for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
-                    a = _mm256_fmadd_ps(load(qc), load(kc), a);
+                let t0 = blocks.len() * 8;
+                for (j, x) in tail.iter_mut().enumerate() {
+                    let base = ((t0 + j) * nkv + g) * c;
+                    let mut a = _mm256_setzero_ps();
+                    for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
+                        a = _mm256_fmadd_ps(load(qc), load(kc), a);
+                    }
+                    *x = hsum(a) * scale;
                 }
-                *x = hsum(a) * scale;
             }
         }
         for s in scores.chunks_exact_mut(len) {
             softmax_in_place(s);
         }
         let ov = out.as_chunks_mut::<8>().0;
+        let vv = [vs[0].as_chunks::<8>().0, vs[1].as_chunks::<8>().0];
         for h in 0..nh {
             let g = h / rep;
             let oh = &mut ov[h * c..(h + 1) * c];
-            let s = &scores[h * len..(h + 1) * len];
+            let (s0, s1) = scores[h * len..(h + 1) * len].split_at(lens[0]);
+            let segs = [(s0, vv[0]), (s1, vv[1])];
             // The accumulators stay in registers only with a constant count.
             match c {
-                1 => weighted_sum::<1>(s, vv, nkv, g, oh),
-                2 => weighted_sum::<2>(s, vv, nkv, g, oh),
-                4 => weighted_sum::<4>(s, vv, nkv, g, oh),
-                8 => weighted_sum::<8>(s, vv, nkv, g, oh),
-                16 => weighted_sum::<16>(s, vv, nkv, g, oh),
+                1 => weighted_sum::<1>(segs, nkv, g, oh),
+                2 => weighted_sum::<2>(segs, nkv, g, oh),
+                4 => weighted_sum::<4>(segs, nkv, g, oh),
+                8 => weighted_sum::<8>(segs, nkv, g, oh),
+                16 => weighted_sum::<16>(segs, nkv, g, oh),
                 _ => {
                     oh.fill([0.0; 8]);
-                    for (t, &p) in s.iter().enumerate() {
-                        let pv = _mm256_set1_ps(p);
-                        let base = (t * nkv + g) * c;
-                        for (o, v) in oh.iter_mut().zip(&vv[base..base + c]) {
-                            let cur = load(o);
-                            store(o, _mm256_fmadd_ps(pv, load(v), cur));
+                    for (s, vv) in segs {
+                        for (t, &p) in s.iter().enumerate() {
+                            let pv = _mm256_set1_ps(p);
+                            let base = (t * nkv + g) * c;
+                            for (o, v) in oh.iter_mut().zip(&vv[base..base + c]) {
+                                let cur = load(o);
+                                store(o, _mm256_fmadd_ps(pv, load(v), cur));
+                            }
                         }
                     }
                 }
@@ -762,11 +787,14 @@ mod tests {
             for p in [&[1u32, 2, 3][..], &[9], &[4, 4, 4, 4, 4, 4, 4], &long] {
                 cache.rows.push(model.prefill(p).unwrap().0);
             }
+            // Two rows sharing the long prompt as a prefix, as a GRPO group does.
+            let group = KvCache::fork(&model.prefill(&long).unwrap().0, 2);
+            cache.rows.extend(group.rows);
             let mut portable_cache = cache.clone();
             let mut portable = DecodeWeights::new(&model).unwrap();
             portable.avx2_fma = false;
             for step in 0..4u32 {
-                let tokens = [step, 10 + step, 20 + step, 30 + step];
+                let tokens = [step, 10 + step, 20 + step, 30 + step, 40 + step, 50 + step];
                 let a = simd.step(&tokens, &mut cache).unwrap();
                 let b = portable.step(&tokens, &mut portable_cache).unwrap();
                 let err = a

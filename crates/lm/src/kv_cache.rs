@@ -1,17 +1,70 @@
 //! The KV cache of sampling: per row and per layer, keys and values as flat f32 rows of
 //! (T, Hkv, D), appended one position per step. Rows are independent (their own length and
 //! positions), so a batch of prompts of different lengths needs no padding, and the G
-//! completions of a group start from clones of one prefilled prompt row.
+//! completions of a group share one prefilled prompt row: each reads it as a prefix and
+//! appends only its own positions, so the prompt's keys and values are stored and read from
+//! memory once per group rather than once per row.
 
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// One sequence's cache.
 #[derive(Clone, Debug)]
 pub struct RowCache {
-    /// Per layer: keys and values, each (len, Hkv, D) flattened.
+    /// Per layer: keys and values of this row's own positions (those after `prefix`), each
+    /// (n, Hkv, D) flattened.
     pub layers: Vec<(Vec<f32>, Vec<f32>)>,
-    /// Number of cached positions.
+    /// Number of cached positions, the prefix's included.
     pub len: usize,
+    /// A prompt cache shared with other rows (itself without a prefix); read, never written.
+    pub prefix: Option<Arc<RowCache>>,
+}
+
+impl RowCache {
+    /// A cache of `len` positions held by the row itself.
+    pub fn new(layers: Vec<(Vec<f32>, Vec<f32>)>, len: usize) -> Self {
+        RowCache {
+            layers,
+            len,
+            prefix: None,
+        }
+    }
+
+    /// Positions held by the shared prefix.
+    pub fn prefix_len(&self) -> usize {
+        self.prefix.as_ref().map_or(0, |p| p.len)
+    }
+
+    /// Keys and values of layer `l` as two segments in position order: the prefix's, then
+    /// the row's own.
+    pub fn segments(&self, l: usize) -> ([&[f32]; 2], [&[f32]; 2]) {
+        let (k, v) = &self.layers[l];
+        match &self.prefix {
+            Some(p) => {
+                let (pk, pv) = &p.layers[l];
+                ([pk, k], [pv, v])
+            }
+            None => ([&[], k], [&[], v]),
+        }
+    }
+
+    /// The same cache with the prefix copied in (no sharing).
+    pub fn flattened(&self) -> RowCache {
+        match &self.prefix {
+            None => self.clone(),
+            Some(p) => {
+                let layers = p
+                    .layers
+                    .iter()
+                    .zip(&self.layers)
+                    .map(|((pk, pv), (k, v))| {
+                        ([pk.as_slice(), k].concat(), [pv.as_slice(), v].concat())
+                    })
+                    .collect();
+                RowCache::new(layers, self.len)
+            }
+        }
+    }
 }
 
 /// The cache of a batch of sequences.
@@ -21,11 +74,16 @@ pub struct KvCache {
 }
 
 impl KvCache {
-    /// `n` rows that all start from the same prompt cache (the prompt is computed once).
+    /// `n` rows that all start from the same prompt cache (the prompt is computed once and
+    /// shared, not copied).
     pub fn fork(prompt: &RowCache, n: usize) -> Self {
-        KvCache {
-            rows: vec![prompt.clone(); n],
-        }
+        let shared = Arc::new(prompt.flattened());
+        let row = RowCache {
+            layers: vec![(Vec::new(), Vec::new()); shared.layers.len()],
+            len: shared.len,
+            prefix: Some(shared),
+        };
+        KvCache { rows: vec![row; n] }
     }
 
     /// Drop the rows whose `keep` flag is false (finished sequences).
@@ -64,13 +122,23 @@ pub fn attend_cached(
     let work = |idx: usize, o: &mut [f32]| {
         let (r, h) = (idx / nh, idx % nh);
         let g = h / rep;
-        let (kc, vc) = &rows[r].layers[layer];
-        let len = kc.len() / (nkv * d);
+        let (ks, vs) = rows[r].segments(layer);
+        // Key t of the row: the prefix's first, then its own.
+        fn at(seg: [&[f32]; 2], t: usize, nkv: usize, g: usize, d: usize) -> &[f32] {
+            let n0 = seg[0].len() / (nkv * d);
+            let (x, t) = if t < n0 {
+                (seg[0], t)
+            } else {
+                (seg[1], t - n0)
+            };
+            &x[(t * nkv + g) * d..(t * nkv + g + 1) * d]
+        }
+        let len = (ks[0].len() + ks[1].len()) / (nkv * d);
         let qh = &q[(r * nh + h) * d..(r * nh + h + 1) * d];
         let mut s = Vec::with_capacity(len);
         let mut max = f32::NEG_INFINITY;
         for t in 0..len {
-            let kt = &kc[(t * nkv + g) * d..(t * nkv + g + 1) * d];
+            let kt = at(ks, t, nkv, g, d);
             let dot: f32 = qh.iter().zip(kt).map(|(a, b)| a * b).sum::<f32>() * scale;
             max = max.max(dot);
             s.push(dot);
@@ -82,14 +150,14 @@ pub fn attend_cached(
         }
         let inv = 1.0 / sum;
         for (t, &p) in s.iter().enumerate() {
-            let vt = &vc[(t * nkv + g) * d..(t * nkv + g + 1) * d];
+            let vt = at(vs, t, nkv, g, d);
             let w = p * inv;
             for (oi, vi) in o.iter_mut().zip(vt) {
                 *oi += w * vi;
             }
         }
     };
-    let total: usize = rows.iter().map(|r| r.layers[layer].0.len()).sum::<usize>() * rep;
+    let total: usize = rows.iter().map(|r| r.len).sum::<usize>() * nkv * d * rep;
     if total > 1 << 15 {
         out.par_chunks_mut(d)
             .enumerate()

@@ -550,13 +550,7 @@ impl Model {
         for (k, v) in kvs {
             layers.push((k.flatten_all()?.to_vec1()?, v.flatten_all()?.to_vec1()?));
         }
-        Ok((
-            RowCache {
-                layers,
-                len: prompt.len(),
-            },
-            logits,
-        ))
+        Ok((RowCache::new(layers, prompt.len()), logits))
     }
 
     /// One decoding step: append `tokens[r]` to row r of `cache` and return logits (B, V).
