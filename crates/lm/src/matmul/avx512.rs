@@ -35,11 +35,17 @@ pub(crate) fn available() -> bool {
 /// Pack rows `i0..i0+rows` × depth `p0..p0+kc` of A into MR-row micro-panels [p][MR].
 fn pack_a(a: View, i0: usize, rows: usize, p0: usize, kc: usize, out: &mut Vec<f32>) {
     let panels = rows.div_ceil(MR);
-    out.clear();
+    // Every entry is written below (padding rows with 0), so the buffer is not cleared first.
+    out.truncate(panels * MR * kc);
     out.resize(panels * MR * kc, 0.0);
     for ip in 0..panels {
         let base = ip * MR * kc;
         let r_here = (rows - ip * MR).min(MR);
+        if r_here < MR {
+            for p in 0..kc {
+                out[base + p * MR + r_here..base + (p + 1) * MR].fill(0.0);
+            }
+        }
         let first = a.off + (i0 + ip * MR) * a.rs + p0 * a.cs;
         for p in 0..kc {
             let src = first + p * a.cs;
@@ -58,10 +64,16 @@ fn pack_a(a: View, i0: usize, rows: usize, p0: usize, kc: usize, out: &mut Vec<f
 /// Pack depth `p0..p0+kc` × columns `j0..j0+n` of B into NR-column panels [panel][p][NR].
 fn pack_b(b: View, p0: usize, kc: usize, j0: usize, n: usize, out: &mut Vec<f32>) {
     let panels = n.div_ceil(NR);
-    out.clear();
+    // Every entry is written below (padding columns with 0), so the buffer is not cleared.
+    out.truncate(panels * NR * kc);
     out.resize(panels * NR * kc, 0.0);
     let fill = |(jp, dst): (usize, &mut [f32])| {
         let c_here = (n - jp * NR).min(NR);
+        if c_here < NR {
+            for p in 0..kc {
+                dst[p * NR + c_here..(p + 1) * NR].fill(0.0);
+            }
+        }
         let first = b.off + p0 * b.rs + (j0 + jp * NR) * b.cs;
         if b.cs == 1 {
             for p in 0..kc {
