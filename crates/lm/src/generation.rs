@@ -233,6 +233,16 @@ fn decode_loop(
             finish: FinishReason::MaxTokens,
         })
         .collect();
+    // Room for every new position up front: growing the caches step by step copies them and
+    // faults in fresh pages over and over.
+    let kv_row = model.cfg.num_kv_heads() * model.cfg.head_dim();
+    let room = cfg.max_new_tokens.min(max_pos) * kv_row;
+    for row in cache.rows.iter_mut() {
+        for (k, v) in row.layers.iter_mut() {
+            k.reserve(room);
+            v.reserve(room);
+        }
+    }
     // `active[i]` = index into `out` of cache row i.
     let mut active: Vec<usize> = (0..n).collect();
     for step in 0..cfg.max_new_tokens {
