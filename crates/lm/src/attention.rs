@@ -9,7 +9,39 @@
 //! for the backward pass, which produces dq, dk and dv with four more chunked products.
 //! Blocks run in parallel on rayon; each product is a single-threaded `gemm` call.
 
-use crate::matmul::{mm, View};
+use crate::matmul::{mm_with, Kernel, View};
+
+/// The small per-chunk products of attention (k or n = head_dim) go to the gemm crate: the
+/// AVX-512 kernel packs a transposed operand per call, which costs as much as these products.
+#[allow(clippy::too_many_arguments)]
+fn mm(
+    dst: &mut [f32],
+    off: usize,
+    rs: usize,
+    acc: bool,
+    lhs: View,
+    rhs: View,
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    par: bool,
+) {
+    mm_with(
+        Kernel::GemmCrate,
+        dst,
+        off,
+        rs,
+        acc,
+        lhs,
+        rhs,
+        m,
+        n,
+        k,
+        alpha,
+        par,
+    )
+}
 use crate::ops::{exp_f32, exp_sub_sum, f32_data, max_f32};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;

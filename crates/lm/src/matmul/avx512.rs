@@ -50,7 +50,11 @@ fn pack_a(a: View, i0: usize, rows: usize, p0: usize, kc: usize, out: &mut Vec<f
         for p in 0..kc {
             let src = first + p * a.cs;
             let dst = &mut out[base + p * MR..base + p * MR + r_here];
-            if a.rs == 1 {
+            if a.rs == 1 && r_here == MR {
+                // A constant length: moved in registers, not by a call to memmove.
+                let d: &mut [f32; MR] = dst.try_into().expect("MR floats");
+                d.copy_from_slice(&a.data[src..src + MR]);
+            } else if a.rs == 1 {
                 dst.copy_from_slice(&a.data[src..src + r_here]);
             } else {
                 for (i, x) in dst.iter_mut().enumerate() {
@@ -75,7 +79,15 @@ fn pack_b(b: View, p0: usize, kc: usize, j0: usize, n: usize, out: &mut Vec<f32>
             }
         }
         let first = b.off + p0 * b.rs + (j0 + jp * NR) * b.cs;
-        if b.cs == 1 {
+        if b.cs == 1 && c_here == NR {
+            for p in 0..kc {
+                let src = first + p * b.rs;
+                let d: &mut [f32; NR] = (&mut dst[p * NR..(p + 1) * NR])
+                    .try_into()
+                    .expect("NR floats");
+                d.copy_from_slice(&b.data[src..src + NR]);
+            }
+        } else if b.cs == 1 {
             for p in 0..kc {
                 let src = first + p * b.rs;
                 dst[p * NR..p * NR + c_here].copy_from_slice(&b.data[src..src + c_here]);
