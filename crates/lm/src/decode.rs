@@ -13,7 +13,7 @@ use crate::error::{LmError, Result};
 use crate::kv_cache::{KvCache, RowCache};
 use crate::linear::Linear;
 use crate::model::Model;
-use crate::ops::{dot_f32, exp_sub_sum, max_f32, rms_factor};
+use crate::ops::{add_assign, dot_f32, exp_sub_sum, max_f32, rms_factor, rms_norm_rows};
 use rayon::prelude::*;
 
 /// Output features per weight panel: two AVX2 registers.
@@ -176,7 +176,7 @@ impl DecodeWeights {
             layers,
             norm: param_vec(&model.norm)?,
             head,
-            avx2_fma: avx2_fma_detected(),
+            avx2_fma: crate::ops::has_avx2_fma(),
         })
     }
 
@@ -329,31 +329,6 @@ impl DecodeWeights {
     }
 }
 
-fn avx2_fma_detected() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-fn add_assign(x: &mut [f32], y: &[f32]) {
-    for (a, b) in x.iter_mut().zip(y) {
-        *a += b;
-    }
-}
-
-/// RMSNorm of each row of x (rows of w.len()) into `out`.
-fn rms_norm_rows(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
-    let c = w.len();
-    for (xr, o) in x.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
-        let inv = rms_factor(xr, eps);
-        for ((o, &x), &w) in o.iter_mut().zip(xr).zip(w) {
-            *o = x * inv * w;
-        }
-    }
-}
-
 fn rms_norm_in_place(x: &mut [f32], w: &[f32], eps: f32) {
     let inv = rms_factor(x, eps);
     for (x, &w) in x.iter_mut().zip(w) {
@@ -449,17 +424,15 @@ impl DecodeWeights {
         attend_row_portable(q, ks, vs, nkv, d, scores, out);
     }
 
-    /// silu(g)·u, silu(g) = g / (1 + e^(−g)) as candle computes it.
+    /// silu(g)·u, the kernels of `ops` (AVX2 or portable as the step was built).
     fn swiglu(&self, g: &[f32], u: &[f32], out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if self.avx2_fma {
             // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
-            unsafe { avx2::swiglu(g, u, out) };
+            unsafe { crate::ops::simd::swiglu_row(g, u, out) };
             return;
         }
-        for ((o, &g), &u) in out.iter_mut().zip(g).zip(u) {
-            *o = g / (1.0 + (-g).exp()) * u;
-        }
+        crate::ops::swiglu_row_portable(g, u, out);
     }
 }
 
@@ -530,23 +503,9 @@ fn attend_row_portable(
 /// the crate is built for baseline x86-64, where `f32::mul_add` is a libm call.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{store_tile, transpose_tiles, PANEL, TILE_ROWS};
-    use crate::ops::simd::{exp, hsum};
+    use super::{softmax_in_place, store_tile, transpose_tiles, PANEL, TILE_ROWS};
+    use crate::ops::simd::{hsum, load, store};
     use std::arch::x86_64::*;
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn load(a: &[f32; 8]) -> __m256 {
-        // SAFETY: `a` is 8 initialised floats and the load is unaligned.
-        unsafe { _mm256_loadu_ps(a.as_ptr()) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn store(a: &mut [f32; 8], v: __m256) {
-        // SAFETY: `a` is 8 writable floats and the store is unaligned.
-        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
-    }
 
     /// As `super::product_portable`.
     #[target_feature(enable = "avx2,fma")]
@@ -573,49 +532,6 @@ mod avx2 {
                 }
                 store_tile(&out, t, rows, p * PANEL, y);
             }
-        }
-    }
-
-    /// As `super::softmax_in_place`.
-    #[target_feature(enable = "avx2,fma")]
-    fn softmax_in_place(s: &mut [f32]) {
-        let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let (chunks, tail) = s.as_chunks_mut::<8>();
-        let m = _mm256_set1_ps(max);
-        let mut sum = _mm256_setzero_ps();
-        for c in chunks.iter_mut() {
-            let e = exp(_mm256_sub_ps(load(c), m));
-            store(c, e);
-            sum = _mm256_add_ps(sum, e);
-        }
-        let mut sum = hsum(sum);
-        for x in tail.iter_mut() {
-            *x = (*x - max).exp();
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        for x in s.iter_mut() {
-            *x *= inv;
-        }
-    }
-
-    /// silu(g)·u for each lane, silu(g) = g / (1 + e^(−g)) as candle computes it.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) fn swiglu(g: &[f32], u: &[f32], out: &mut [f32]) {
-        let (gc, gt) = g.as_chunks::<8>();
-        let (uc, ut) = u.as_chunks::<8>();
-        let (oc, ot) = out.as_chunks_mut::<8>();
-        let one = _mm256_set1_ps(1.0);
-        for ((o, g), u) in oc.iter_mut().zip(gc).zip(uc) {
-            let g = load(g);
-            let e = exp(_mm256_sub_ps(_mm256_setzero_ps(), g));
-            store(
-                o,
-                _mm256_mul_ps(_mm256_div_ps(g, _mm256_add_ps(one, e)), load(u)),
-            );
-        }
-        for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
-            *o = g / (1.0 + (-g).exp()) * u;
         }
     }
 

@@ -54,6 +54,17 @@ where
     }
 }
 
+/// dst += src elementwise, on the pool when large.
+pub(crate) fn add_assign(dst: &mut [f32], src: &[f32]) {
+    if dst.len() >= PAR_MIN_ELEMS {
+        dst.par_chunks_mut(4096)
+            .zip(src.par_chunks(4096))
+            .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d += s));
+    } else {
+        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+    }
+}
+
 /// e^x to within 2 ulp for the softmax, cross-entropy and SiLU kernels. libm's `expf` is a
 /// call per element; this branch-free form (Cephes' range reduction and polynomial, rounding
 /// by the 1.5·2²³ trick) is inlined and vectorised by the compiler. Exactly 0 below −87.3.
@@ -825,7 +836,7 @@ fn swiglu_row(g: &[f32], u: &[f32], out: &mut [f32]) {
 }
 
 #[inline(always)]
-fn swiglu_row_portable(g: &[f32], u: &[f32], out: &mut [f32]) {
+pub(crate) fn swiglu_row_portable(g: &[f32], u: &[f32], out: &mut [f32]) {
     for ((y, &a), &b) in out.iter_mut().zip(g).zip(u) {
         *y = a * sigmoid(a) * b;
     }
@@ -903,6 +914,42 @@ pub fn swiglu(gate: &Tensor, up: &Tensor) -> CResult<Tensor> {
 // Here the backward pass writes dL/dx = g·W and, only when the weight trains, dL/dW = gᵀ·x
 // straight into contiguous (N, in) and (out, in) buffers.
 
+/// y (rows, out) = x (rows, inp) · Wᵀ for W (out, inp); element (i, o) of Wᵀ is W[o, i].
+pub(crate) fn linear_fwd(x: &[f32], w: &[f32], rows: usize, inp: usize, out: usize, y: &mut [f32]) {
+    let (xv, wt) = (View::new(x, 0, inp, 1), View::new(w, 0, 1, inp));
+    mm(y, 0, out, false, xv, wt, rows, out, inp, 1.0, true);
+}
+
+/// dx (rows, inp) (+)= g (rows, out) · W (out, inp).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_dx(
+    g: &[f32],
+    w: &[f32],
+    rows: usize,
+    out: usize,
+    inp: usize,
+    dx: &mut [f32],
+    accumulate: bool,
+) {
+    let (gv, wv) = (View::new(g, 0, out, 1), View::new(w, 0, inp, 1));
+    mm(dx, 0, inp, accumulate, gv, wv, rows, inp, out, 1.0, true);
+}
+
+/// dW (out, inp) (+)= gᵀ (out, rows) · x (rows, inp).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_dw(
+    g: &[f32],
+    x: &[f32],
+    rows: usize,
+    out: usize,
+    inp: usize,
+    dw: &mut [f32],
+    accumulate: bool,
+) {
+    let (gt, xv) = (View::new(g, 0, 1, out), View::new(x, 0, inp, 1));
+    mm(dw, 0, inp, accumulate, gt, xv, out, inp, rows, 1.0, true);
+}
+
 struct LinearOp {
     /// Compute dL/dW in the backward pass (false for a frozen weight).
     weight_grad: bool,
@@ -928,20 +975,7 @@ impl CustomOp2 for LinearOp {
             bail!("linear: input has {inp} features, weight expects {win}");
         }
         let mut y = vec![0f32; rows * out];
-        // y = x · Wᵀ: element (depth i, column o) of Wᵀ is W[o, i].
-        mm(
-            &mut y,
-            0,
-            out,
-            false,
-            View::new(x, 0, inp, 1),
-            View::new(w, 0, 1, inp),
-            rows,
-            out,
-            inp,
-            1.0,
-            true,
-        );
+        linear_fwd(x, w, rows, inp, out, &mut y);
         Ok((CpuStorage::F32(y), Shape::from((rows, out))))
     }
 
@@ -983,19 +1017,7 @@ impl CustomOp2 for LinearDx {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dx = vec![0f32; rows * inp];
-        mm(
-            &mut dx,
-            0,
-            inp,
-            false,
-            View::new(g, 0, out, 1),
-            View::new(w, 0, inp, 1),
-            rows,
-            inp,
-            out,
-            1.0,
-            true,
-        );
+        linear_dx(g, w, rows, out, inp, &mut dx, false);
         Ok((CpuStorage::F32(dx), Shape::from((rows, inp))))
     }
 }
@@ -1020,19 +1042,7 @@ impl CustomOp2 for LinearDw {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dw = vec![0f32; out * inp];
-        mm(
-            &mut dw,
-            0,
-            inp,
-            false,
-            View::new(g, 0, 1, out),
-            View::new(x, 0, inp, 1),
-            out,
-            inp,
-            rows,
-            1.0,
-            true,
-        );
+        linear_dw(g, x, rows, out, inp, &mut dw, false);
         Ok((CpuStorage::F32(dw), Shape::from((out, inp))))
     }
 }
@@ -1175,14 +1185,14 @@ pub(crate) mod simd {
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    fn load(a: &[f32; 8]) -> __m256 {
+    pub(crate) fn load(a: &[f32; 8]) -> __m256 {
         // SAFETY: `a` is 8 initialised floats and the load is unaligned.
         unsafe { _mm256_loadu_ps(a.as_ptr()) }
     }
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    fn store(a: &mut [f32; 8], v: __m256) {
+    pub(crate) fn store(a: &mut [f32; 8], v: __m256) {
         // SAFETY: `a` is 8 writable floats and the store is unaligned.
         unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
     }

@@ -23,12 +23,14 @@ use crate::linear::{Linear, Param};
 use crate::matmul::{mm, View};
 use crate::model::Model;
 use crate::ops::{
-    exp_f32, for_rows, log_sum_exp, rms_norm_dw_rows, rms_norm_dx_rows, rms_norm_rows, RopeTable,
+    add_assign, exp_f32, for_rows, linear_dw, linear_dx, linear_fwd, log_sum_exp, rms_norm_dw_rows,
+    rms_norm_dx_rows, rms_norm_rows, RopeTable,
 };
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, Layout, Storage, Tensor};
 use rand::rngs::StdRng;
 use rand::RngExt;
+use std::borrow::Cow;
 
 /// Index of a weight in `Plan::tensors`, and whether it receives a gradient.
 #[derive(Clone, Copy)]
@@ -75,6 +77,8 @@ struct LayerRef {
 #[derive(Clone)]
 struct Plan {
     tensors: Vec<Tensor>,
+    /// Whether each tensor receives a gradient (its `Param` trains, or it is a LoRA matrix).
+    trainable: Vec<bool>,
     embed: Slot,
     layers: Vec<LayerRef>,
     norm: Slot,
@@ -84,20 +88,22 @@ struct Plan {
 impl Plan {
     fn new(model: &Model) -> Plan {
         let mut tensors = Vec::new();
-        let mut push = |t: &Tensor| {
+        let mut trainable = Vec::new();
+        let mut push = |t: &Tensor, train: bool| {
             tensors.push(t.clone());
+            trainable.push(train);
             tensors.len() - 1
         };
-        let param = |p: &Param, push: &mut dyn FnMut(&Tensor) -> usize| Slot {
-            idx: push(p.var.as_tensor()),
+        let param = |p: &Param, push: &mut dyn FnMut(&Tensor, bool) -> usize| Slot {
+            idx: push(p.var.as_tensor(), p.trainable),
             train: p.trainable,
         };
-        let lin = |l: &Linear, push: &mut dyn FnMut(&Tensor) -> usize| {
+        let lin = |l: &Linear, push: &mut dyn FnMut(&Tensor, bool) -> usize| {
             let w = param(&l.weight, push);
             let bias = l.bias.as_ref().map(|b| param(b, push));
             let lora = l.lora.as_ref().filter(|a| !a.merged).map(|a| LoraRef {
-                a: push(a.a.as_tensor()),
-                b: push(a.b.as_tensor()),
+                a: push(a.a.as_tensor(), true),
+                b: push(a.b.as_tensor(), true),
                 r: a.a.dims()[0],
                 scale: a.scale as f32,
                 dropout: a.dropout,
@@ -143,50 +149,12 @@ impl Plan {
         };
         Plan {
             tensors,
+            trainable,
             embed,
             layers,
             norm,
             head,
         }
-    }
-
-    /// Whether `slot`-like index `i` is trainable anywhere in the plan (LoRA tensors always).
-    fn trainable(&self) -> Vec<bool> {
-        let mut t = vec![false; self.tensors.len()];
-        let mut mark = |s: Slot| {
-            if s.train {
-                t[s.idx] = true;
-            }
-        };
-        let lin = |l: &LinRef, mark: &mut dyn FnMut(Slot), t: &mut Vec<bool>| {
-            mark(l.w);
-            if let Some(b) = l.bias {
-                mark(b);
-            }
-            if let Some(a) = l.lora {
-                t[a.a] = true;
-                t[a.b] = true;
-            }
-        };
-        let mut lora_marks = vec![false; self.tensors.len()];
-        mark(self.embed);
-        mark(self.norm);
-        for l in &self.layers {
-            mark(l.ln1);
-            mark(l.ln2);
-            if let Some(s) = l.q_norm {
-                mark(s);
-            }
-            if let Some(s) = l.k_norm {
-                mark(s);
-            }
-            for li in [&l.q, &l.k, &l.v, &l.o, &l.gate, &l.up, &l.down] {
-                lin(li, &mut mark, &mut lora_marks);
-            }
-        }
-        lin(&self.head, &mut mark, &mut lora_marks);
-        t.iter_mut().zip(lora_marks).for_each(|(a, b)| *a |= b);
-        t
     }
 }
 
@@ -218,6 +186,14 @@ struct LoraActs {
     h: Vec<f32>,
 }
 
+/// x ∘ mask (the adapter's dropped input), or x itself without dropout.
+fn dropped<'a>(x: &'a [f32], mask: Option<&[f32]>) -> Cow<'a, [f32]> {
+    match mask {
+        Some(m) => Cow::Owned(x.iter().zip(m).map(|(x, m)| x * m).collect()),
+        None => Cow::Borrowed(x),
+    }
+}
+
 /// y (N, out) = x·Wᵀ + b + s·(drop(x)·Aᵀ)·Bᵀ.
 fn lin_fwd(
     w: &[&[f32]],
@@ -228,20 +204,7 @@ fn lin_fwd(
 ) -> (Vec<f32>, Option<LoraActs>) {
     let (o, i) = (l.out, l.inp);
     let mut y = vec![0f32; n * o];
-    let wt = w[l.w.idx];
-    mm(
-        &mut y,
-        0,
-        o,
-        false,
-        View::new(x, 0, i, 1),
-        View::new(wt, 0, 1, i),
-        n,
-        o,
-        i,
-        1.0,
-        true,
-    );
+    linear_fwd(x, w[l.w.idx], n, i, o, &mut y);
     if let Some(b) = l.bias {
         let bias = w[b.idx];
         for_rows(&mut y, o, |_, row| {
@@ -267,28 +230,8 @@ fn lin_fwd(
             }
             _ => None,
         };
-        let dropped: Vec<f32>;
-        let xd = match &mask {
-            Some(m) => {
-                dropped = x.iter().zip(m).map(|(x, m)| x * m).collect();
-                &dropped[..]
-            }
-            None => x,
-        };
         let mut h = vec![0f32; n * a.r];
-        mm(
-            &mut h,
-            0,
-            a.r,
-            false,
-            View::new(xd, 0, i, 1),
-            View::new(w[a.a], 0, 1, i),
-            n,
-            a.r,
-            i,
-            1.0,
-            true,
-        );
+        linear_fwd(&dropped(x, mask.as_deref()), w[a.a], n, i, a.r, &mut h);
         mm(
             &mut y,
             0,
@@ -342,34 +285,9 @@ fn lin_bwd(
     grads: &mut Grads,
 ) {
     let (o, i) = (l.out, l.inp);
-    mm(
-        dx,
-        0,
-        i,
-        accumulate,
-        View::new(gy, 0, o, 1),
-        View::new(w[l.w.idx], 0, i, 1),
-        n,
-        i,
-        o,
-        1.0,
-        true,
-    );
+    linear_dx(gy, w[l.w.idx], n, o, i, dx, accumulate);
     if l.w.train {
-        // dW (out, in) += gyᵀ·x
-        mm(
-            grads.buf(l.w.idx),
-            0,
-            i,
-            true,
-            View::new(gy, 0, 1, o),
-            View::new(x, 0, i, 1),
-            o,
-            i,
-            n,
-            1.0,
-            true,
-        );
+        linear_dw(gy, x, n, o, i, grads.buf(l.w.idx), true);
     }
     if let Some(b) = l.bias.filter(|b| b.train) {
         let db = grads.buf(b.idx);
@@ -408,74 +326,27 @@ fn lin_bwd(
             a.scale,
             true,
         );
-        let dropped: Vec<f32>;
-        let xd = match &acts.mask {
-            Some(m) => {
-                dropped = x.iter().zip(m).map(|(x, m)| x * m).collect();
-                &dropped[..]
-            }
-            None => x,
-        };
         // dA (r, in) += ghᵀ·drop(x)
-        mm(
-            grads.buf(a.a),
-            0,
-            i,
-            true,
-            View::new(&gh, 0, 1, r),
-            View::new(xd, 0, i, 1),
+        linear_dw(
+            &gh,
+            &dropped(x, acts.mask.as_deref()),
+            n,
             r,
             i,
-            n,
-            1.0,
+            grads.buf(a.a),
             true,
         );
         // dx += (gh·A) ∘ mask
         match &acts.mask {
-            None => mm(
-                dx,
-                0,
-                i,
-                true,
-                View::new(&gh, 0, r, 1),
-                View::new(w[a.a], 0, i, 1),
-                n,
-                i,
-                r,
-                1.0,
-                true,
-            ),
+            None => linear_dx(&gh, w[a.a], n, r, i, dx, true),
             Some(m) => {
                 let mut t = vec![0f32; n * i];
-                mm(
-                    &mut t,
-                    0,
-                    i,
-                    false,
-                    View::new(&gh, 0, r, 1),
-                    View::new(w[a.a], 0, i, 1),
-                    n,
-                    i,
-                    r,
-                    1.0,
-                    true,
-                );
+                linear_dx(&gh, w[a.a], n, r, i, &mut t, false);
                 dx.iter_mut()
                     .zip(t.iter().zip(m))
                     .for_each(|(d, (t, m))| *d += t * m);
             }
         }
-    }
-}
-
-fn add_into(dst: &mut [f32], src: &[f32]) {
-    if dst.len() >= 1 << 14 {
-        use rayon::prelude::*;
-        dst.par_chunks_mut(4096)
-            .zip(src.par_chunks(4096))
-            .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d += s));
-    } else {
-        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
     }
 }
 
@@ -683,7 +554,7 @@ impl Model {
             let (attn, probs) = packed_forward(&seqs, nh, nkv, d, &q, &k, &v, scale, keep);
             let (ao, lo) = lin_fwd(&w, &l.o, &attn, n, &mut dropout);
             let mut x_mid = ao;
-            add_into(&mut x_mid, &x);
+            add_assign(&mut x_mid, &x);
             let mut hn2 = vec![0f32; n * c];
             rms_norm_rows(&x_mid, w[l.ln2.idx], eps, &mut hn2);
             let (g, lg) = lin_fwd(&w, &l.gate, &hn2, n, &mut dropout);
@@ -692,7 +563,7 @@ impl Model {
             crate::ops::swiglu_rows(&g, &u, l.gate.out, &mut act);
             let (dn, ld) = lin_fwd(&w, &l.down, &act, n, &mut dropout);
             let mut x_out = dn;
-            add_into(&mut x_out, &x_mid);
+            add_assign(&mut x_out, &x_mid);
             let x_in = std::mem::replace(&mut x, x_out);
             if keep {
                 layers.push(LayerActs {
@@ -847,7 +718,7 @@ impl Tape {
         rms_norm_dx_rows(&x_sel, w[plan.norm.idx], &dh_sel, eps, &mut dxs, false);
         if plan.norm.train {
             let dw = rms_norm_dw_rows(&x_sel, &dh_sel, eps, c);
-            add_into(grads.buf(plan.norm.idx), &dw);
+            add_assign(grads.buf(plan.norm.idx), &dw);
         }
         let mut dx = vec![0f32; n * c];
         for (row, &p) in dxs.chunks_exact(c).zip(&positions) {
@@ -905,7 +776,7 @@ impl Tape {
             rms_norm_dx_rows(&a.x_mid, w[l.ln2.idx], &dhn2, eps, &mut dx, true);
             if l.ln2.train {
                 let dw = rms_norm_dw_rows(&a.x_mid, &dhn2, eps, c);
-                add_into(grads.buf(l.ln2.idx), &dw);
+                add_assign(grads.buf(l.ln2.idx), &dw);
             }
             drop(dhn2);
             // Attention: x_mid = x_in + o(attn(rope(norm(q(hn1))), rope(norm(k(hn1))), v(hn1))).
@@ -936,7 +807,7 @@ impl Tape {
                     rms_norm_dx_rows(pre, w[s.idx], &gn, eps, &mut o, false);
                     if s.train {
                         let dw = rms_norm_dw_rows(pre, &gn, eps, d);
-                        add_into(grads.buf(s.idx), &dw);
+                        add_assign(grads.buf(s.idx), &dw);
                     }
                     o
                 }
@@ -981,7 +852,7 @@ impl Tape {
             rms_norm_dx_rows(&a.x_in, w[l.ln1.idx], &dhn1, eps, &mut dx, true);
             if l.ln1.train {
                 let dw = rms_norm_dw_rows(&a.x_in, &dhn1, eps, c);
-                add_into(grads.buf(l.ln1.idx), &dw);
+                add_assign(grads.buf(l.ln1.idx), &dw);
             }
             // This layer's activations are no longer needed.
             *a = LayerActs::empty();
@@ -1000,9 +871,8 @@ impl Tape {
         // candle's GradStore has no public constructor: take the (empty) one of a constant.
         let dev = plan.tensors[0].device().clone();
         let mut store = Tensor::zeros((), DType::F32, &dev)?.backward()?;
-        let trainable = plan.trainable();
         for (i, buf) in grads.bufs.into_iter().enumerate() {
-            if let (true, Some(g)) = (trainable[i], buf) {
+            if let (true, Some(g)) = (plan.trainable[i], buf) {
                 let tensor = &plan.tensors[i];
                 store.insert(tensor, Tensor::from_vec(g, tensor.shape(), &dev)?);
             }

@@ -27,7 +27,7 @@ use llmctrl_lm::optim::AdamWConfig;
 use llmctrl_lm::{causal_lm_loss, AdamW, SamplingConfig};
 use llmctrl_train::grpo::completion_logprobs;
 use llmctrl_train::grpo_loss::{group_advantages, Aggregation, GrpoObjective};
-use llmctrl_train::sft::{collate, completion_nll_grads, Example};
+use llmctrl_train::sft::{completion_nll_grads, Example};
 use llmctrl_train::step::clip_and_step;
 use llmctrl_train::Policy;
 use serde_json::{json, Value};
@@ -282,6 +282,35 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }))?
     );
     Ok(())
+}
+
+/// A padded micro-batch for the autograd path (`--autograd`): ids (B, T), attention mask
+/// (B, T), loss mask (B, T) on the targets.
+fn collate(
+    examples: &[&Example],
+    pad: u32,
+    device: &Device,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    let t = examples.iter().map(|e| e.ids.len()).max().unwrap_or(1);
+    let b = examples.len();
+    let mut ids = vec![pad; b * t];
+    let mut attn = vec![0u32; b * t];
+    let mut loss = vec![0f32; b * t];
+    for (row, e) in examples.iter().enumerate() {
+        for (j, &id) in e.ids.iter().enumerate() {
+            ids[row * t + j] = id;
+            attn[row * t + j] = 1;
+            // Position j is a loss target when it lies in the completion (EOS included).
+            if j >= e.prompt_len {
+                loss[row * t + j] = 1.0;
+            }
+        }
+    }
+    Ok((
+        Tensor::from_vec(ids, (b, t), device)?,
+        Tensor::from_vec(attn, (b, t), device)?,
+        Tensor::from_vec(loss, (b, t), device)?,
+    ))
 }
 
 /// Completion log-probabilities (G, L) and mask through candle's autograd (`--autograd`).

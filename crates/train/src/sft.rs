@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor};
 use llmctrl_lm::{Model, PackedBatch, SamplingConfig};
 use llmctrl_tasks::{Record, Task};
 use rand::rngs::StdRng;
@@ -97,34 +96,6 @@ pub fn completion_nll_grads(
     let upstream = vec![(-scale / n as f64) as f32; n];
     let tape = tape.ok_or_else(|| TrainError::Invalid("training pass kept no tape".into()))?;
     Ok((loss, n, tape.backward(&upstream)?))
-}
-
-/// A padded micro-batch: ids (B, T), attention mask (B, T), loss mask (B, T) on the targets.
-pub fn collate(
-    examples: &[&Example],
-    pad: u32,
-    device: &Device,
-) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-    let t = examples.iter().map(|e| e.ids.len()).max().unwrap_or(1);
-    let b = examples.len();
-    let mut ids = vec![pad; b * t];
-    let mut attn = vec![0u32; b * t];
-    let mut loss = vec![0f32; b * t];
-    for (row, e) in examples.iter().enumerate() {
-        for (j, &id) in e.ids.iter().enumerate() {
-            ids[row * t + j] = id;
-            attn[row * t + j] = 1;
-            // Position j is a loss target when it lies in the completion (EOS included).
-            if j >= e.prompt_len {
-                loss[row * t + j] = 1.0;
-            }
-        }
-    }
-    Ok((
-        Tensor::from_vec(ids, (b, t), device)?,
-        Tensor::from_vec(attn, (b, t), device)?,
-        Tensor::from_vec(loss, (b, t), device)?,
-    ))
 }
 
 /// What an evaluation on the eval split measured.
