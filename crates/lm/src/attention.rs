@@ -66,12 +66,6 @@ pub(crate) struct Dims {
     pub(crate) d: usize,
 }
 
-impl Dims {
-    fn rep(&self) -> usize {
-        self.h / self.hkv
-    }
-}
-
 /// One attention block: the `rep` query heads of one kv head over one sequence. Query i sits
 /// at key position `off + i` and sees keys 0..=off + i (a shared prefix of `off` keys, then
 /// its own causal keys); `tk = off + tq`.
@@ -254,37 +248,20 @@ fn block_backward(
     (dq, dk, dv)
 }
 
-/// The block of (batch row, kv head) `blk` of a padded (B, T) batch.
-fn padded_block<'a>(
-    dims: Dims,
-    blk: usize,
-    q: &'a [f32],
-    k: &'a [f32],
-    v: &'a [f32],
-    mask: &'a Option<AttnKeyMask>,
-) -> Block<'a> {
-    let Dims { t, h, hkv, d, .. } = dims;
-    let (b, g) = (blk / hkv, blk % hkv);
-    Block {
-        q,
-        q_base: b * t * h * d,
-        q_rs: h * d,
-        k,
-        v,
-        kv_base: (b * t * hkv + g) * d,
-        kv_rs: hkv * d,
-        tq: t,
-        tk: t,
-        off: 0,
-        hh0: g * dims.rep(),
-        rep: dims.rep(),
-        d,
-        mask: mask.as_ref().map(|m| &m[b * t..(b + 1) * t]),
-    }
+/// Every row of a padded (B, T) batch as a packed sequence of its own.
+fn padded_seqs(dims: Dims) -> Vec<PackedSeq> {
+    (0..dims.b)
+        .map(|b| PackedSeq {
+            start: b * dims.t,
+            len: dims.t,
+            prefix_start: b * dims.t,
+            prefix_len: 0,
+        })
+        .collect()
 }
 
-/// Forward of every block, in parallel; o scattered to (B, T, H, D), plus each block's
-/// probabilities when `keep`.
+/// Forward of every (batch row, kv head) block of a padded batch, `mask` hiding padded keys;
+/// o as (B, T, H·D), plus each block's probabilities when `keep`.
 pub(crate) fn forward_all(
     dims: Dims,
     q: &[f32],
@@ -294,31 +271,13 @@ pub(crate) fn forward_all(
     mask: &Option<AttnKeyMask>,
     keep: bool,
 ) -> (Vec<f32>, Vec<Vec<f32>>) {
-    let Dims { b, t, h, hkv, d } = dims;
-    let rep = dims.rep();
-    let blocks: Vec<(Vec<f32>, Vec<f32>)> = (0..b * hkv)
-        .into_par_iter()
-        .map(|blk| block_forward(padded_block(dims, blk, q, k, v, mask), scale, keep))
-        .collect();
-    let mut out = vec![0f32; b * t * h * d];
-    let mut probs = Vec::with_capacity(blocks.len());
-    for (blk, (o, p)) in blocks.into_iter().enumerate() {
-        let (bb, g) = (blk / hkv, blk % hkv);
-        for hl in 0..rep {
-            let hh = g * rep + hl;
-            for tq in 0..t {
-                let dst = ((bb * t + tq) * h + hh) * d;
-                let src = (hl * t + tq) * d;
-                out[dst..dst + d].copy_from_slice(&o[src..src + d]);
-            }
-        }
-        probs.push(p);
-    }
-    (out, probs)
+    let Dims { h, hkv, d, .. } = dims;
+    let mask = mask.as_ref().map(|m| m.as_slice());
+    packed_forward(&padded_seqs(dims), h, hkv, d, q, k, v, scale, keep, mask)
 }
 
 /// dq (B, T, H, D), dk and dv (B, T, Hkv, D) for upstream `go` (B, T, H·D), from the
-/// inputs, the output `o` and the probabilities `forward_all` kept.
+/// inputs, the output `o` and the probabilities `forward_all` kept (they hold the mask).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_all(
     dims: Dims,
@@ -330,33 +289,8 @@ pub(crate) fn backward_all(
     probs: &[Vec<f32>],
     scale: f32,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let Dims { b, t, h, hkv, d } = dims;
-    let rep = dims.rep();
-    let none = None;
-    let blocks: Vec<_> = (0..b * hkv)
-        .into_par_iter()
-        .map(|blk| {
-            let bl = padded_block(dims, blk, q, k, v, &none);
-            block_backward(bl, o, go, &probs[blk], scale)
-        })
-        .collect();
-    let mut dq = vec![0f32; b * t * h * d];
-    let mut dk = vec![0f32; b * t * hkv * d];
-    let mut dv = vec![0f32; b * t * hkv * d];
-    for (blk, (bq, bk, bv)) in blocks.into_iter().enumerate() {
-        let (bb, g) = (blk / hkv, blk % hkv);
-        for tq in 0..t {
-            for hl in 0..rep {
-                let dst = ((bb * t + tq) * h + g * rep + hl) * d;
-                let src = (hl * t + tq) * d;
-                dq[dst..dst + d].copy_from_slice(&bq[src..src + d]);
-            }
-            let dst = ((bb * t + tq) * hkv + g) * d;
-            dk[dst..dst + d].copy_from_slice(&bk[tq * d..(tq + 1) * d]);
-            dv[dst..dst + d].copy_from_slice(&bv[tq * d..(tq + 1) * d]);
-        }
-    }
-    (dq, dk, dv)
+    let Dims { h, hkv, d, .. } = dims;
+    packed_backward(&padded_seqs(dims), h, hkv, d, q, k, v, o, go, probs, scale)
 }
 
 /// A sequence of a packed batch (no padding): `len` token rows from `start` of the packed
@@ -384,7 +318,8 @@ fn gather_kv(x: &[f32], sq: PackedSeq, g: usize, hkv: usize, d: usize) -> Vec<f3
 }
 
 /// Causal attention over packed sequences: q (N, H, D), k and v (N, Hkv, D) → o (N, H·D),
-/// plus each (sequence, kv head) block's probabilities when `keep`.
+/// plus each (sequence, kv head) block's probabilities when `keep`. `mask` (N flags, 0 =
+/// padding) hides keys of sequences without a prefix.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn packed_forward(
     seqs: &[PackedSeq],
@@ -396,6 +331,7 @@ pub(crate) fn packed_forward(
     v: &[f32],
     scale: f32,
     keep: bool,
+    mask: Option<&[u8]>,
 ) -> (Vec<f32>, Vec<Vec<f32>>) {
     let n = q.len() / (h * d);
     let rep = h / hkv;
@@ -403,9 +339,12 @@ pub(crate) fn packed_forward(
         .into_par_iter()
         .map(|blk| {
             let (sq, g) = (seqs[blk / hkv], blk % hkv);
-            let (kb, vb) = (gather_kv(k, sq, g, hkv, d), gather_kv(v, sq, g, hkv, d));
-            let bl = packed_block(sq, g, (h, rep, d), q, &kb, &vb);
-            block_forward(bl, scale, keep)
+            let kv = gathered(sq, g, hkv, d, k, v);
+            block_forward(
+                seq_block(sq, g, (h, hkv, d), q, k, v, &kv, mask),
+                scale,
+                keep,
+            )
         })
         .collect();
     let mut out = vec![0f32; n * h * d];
@@ -424,30 +363,56 @@ pub(crate) fn packed_forward(
     (out, probs)
 }
 
-/// The block of kv head `g` over packed sequence `sq`, its keys gathered into `kb`, `vb`.
-fn packed_block<'a>(
+/// A sequence's keys and values gathered contiguous when it continues a prefix (prefix rows
+/// then its own); None when they can be read in place.
+fn gathered(
     sq: PackedSeq,
     g: usize,
-    (h, rep, d): (usize, usize, usize),
+    hkv: usize,
+    d: usize,
+    k: &[f32],
+    v: &[f32],
+) -> Option<(Vec<f32>, Vec<f32>)> {
+    (sq.prefix_len > 0).then(|| (gather_kv(k, sq, g, hkv, d), gather_kv(v, sq, g, hkv, d)))
+}
+
+/// The block of kv head `g` over packed sequence `sq`: keys from `kv` when gathered, else
+/// in place in `k`, `v`.
+#[allow(clippy::too_many_arguments)]
+fn seq_block<'a>(
+    sq: PackedSeq,
+    g: usize,
+    (h, hkv, d): (usize, usize, usize),
     q: &'a [f32],
-    kb: &'a [f32],
-    vb: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    kv: &'a Option<(Vec<f32>, Vec<f32>)>,
+    mask: Option<&'a [u8]>,
 ) -> Block<'a> {
+    let (k, v, kv_base, kv_rs) = match kv {
+        Some((kb, vb)) => (&kb[..], &vb[..], 0, d),
+        None => (k, v, (sq.start * hkv + g) * d, hkv * d),
+    };
+    debug_assert!(
+        mask.is_none() || sq.prefix_len == 0,
+        "masks apply to unprefixed rows"
+    );
+    let rep = h / hkv;
     Block {
         q,
         q_base: sq.start * h * d,
         q_rs: h * d,
-        k: kb,
-        v: vb,
-        kv_base: 0,
-        kv_rs: d,
+        k,
+        v,
+        kv_base,
+        kv_rs,
         tq: sq.len,
         tk: sq.prefix_len + sq.len,
         off: sq.prefix_len,
         hh0: g * rep,
         rep,
         d,
-        mask: None,
+        mask: mask.map(|m| &m[sq.start..sq.start + sq.len]),
     }
 }
 
@@ -474,8 +439,8 @@ pub(crate) fn packed_backward(
         .into_par_iter()
         .map(|blk| {
             let (sq, g) = (seqs[blk / hkv], blk % hkv);
-            let (kb, vb) = (gather_kv(k, sq, g, hkv, d), gather_kv(v, sq, g, hkv, d));
-            let bl = packed_block(sq, g, (h, rep, d), q, &kb, &vb);
+            let kv = gathered(sq, g, hkv, d, k, v);
+            let bl = seq_block(sq, g, (h, hkv, d), q, k, v, &kv, None);
             block_backward(bl, o, go, &probs[blk], scale)
         })
         .collect();

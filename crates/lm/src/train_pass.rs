@@ -551,7 +551,7 @@ impl Model {
             let mut k = vec![0f32; kn.len()];
             rope.rotate(&qn, nh, false, &mut q);
             rope.rotate(&kn, nkv, false, &mut k);
-            let (attn, probs) = packed_forward(&seqs, nh, nkv, d, &q, &k, &v, scale, keep);
+            let (attn, probs) = packed_forward(&seqs, nh, nkv, d, &q, &k, &v, scale, keep, None);
             let (ao, lo) = lin_fwd(&w, &l.o, &attn, n, &mut dropout);
             let mut x_mid = ao;
             add_assign(&mut x_mid, &x);
