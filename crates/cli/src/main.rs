@@ -39,6 +39,8 @@ enum Command {
     Report(commands::report_cmd::Args),
     /// One decision: the model's reasoning and controls from a state, simulated next to the expert's.
     Control(commands::control::Args),
+    /// Pretrain the built-in model on many expert solutions in the compact form.
+    Pretrain(commands::pretrain::Args),
     /// Supervised fine-tuning on a system's demonstrations.
     Sft(commands::sft::Args),
     /// Improve an SFT policy by GRPO in simulation.
@@ -63,6 +65,7 @@ fn main() {
         Command::Eval(args) => commands::eval::run(args),
         Command::Report(args) => commands::report_cmd::run(args),
         Command::Control(args) => commands::control::run(args),
+        Command::Pretrain(args) => commands::pretrain::run(args),
         Command::Sft(args) => commands::sft::run(args),
         Command::Grpo(args) => commands::grpo::run(args),
         Command::Run(args) => commands::run::run(args),

@@ -20,8 +20,13 @@ fn fixture(name: &str) -> PathBuf {
 
 /// Token rows of different lengths (equal ones with `equal`); with `shared` > 0 they all
 /// start with the same `shared` tokens (a GRPO group's prompt).
-fn rows(vocab: usize, shared: usize, equal: bool) -> Vec<Vec<u32>> {
-    let lens = if equal { [11usize; 3] } else { [11, 7, 9] };
+fn rows(vocab: usize, shared: usize, equal: bool, long: bool) -> Vec<Vec<u32>> {
+    let lens = match (equal, long) {
+        (true, _) => [11usize; 3],
+        (false, false) => [11, 7, 9],
+        // Longer than one attention chunk, as SFT's 700-token demonstrations are.
+        (false, true) => [700, 333, 517],
+    };
     lens.iter()
         .enumerate()
         .map(|(r, &len)| {
@@ -43,11 +48,22 @@ fn max_abs(v: &[f32]) -> f32 {
 /// each row (from position `shared − 1` on when the rows share a prefix, else all but the
 /// first two of row 1): autograd on the padded batch, the training pass on the packed one.
 fn compare(model: &Model, temperature: f64, seed: Option<u64>, shared: usize, what: &str) {
+    compare_rows(model, temperature, seed, shared, false, what)
+}
+
+fn compare_rows(
+    model: &Model,
+    temperature: f64,
+    seed: Option<u64>,
+    shared: usize,
+    long: bool,
+    what: &str,
+) {
     let dev = Device::Cpu;
     // Dropout draws one number per input element, so both paths draw the same masks only
     // when the padded and the packed batch hold the same tokens: no padding, no sharing.
     assert!(seed.is_none() || shared == 0);
-    let rows = rows(model.cfg.vocab_size, shared, seed.is_some());
+    let rows = rows(model.cfg.vocab_size, shared, seed.is_some(), long);
     let (b, t) = (rows.len(), rows.iter().map(|r| r.len()).max().unwrap());
     let mut ids = vec![0u32; b * t];
     let mut mask = vec![0u32; b * t];
@@ -176,6 +192,14 @@ fn full_parameter_pass_matches_autograd() {
         compare(&model, 0.7, None, 0, &format!("{fx} at temperature 0.7"));
         compare(&model, 1.0, None, 5, &format!("{fx} with a shared prompt"));
     }
+}
+
+#[test]
+fn long_rows_match_autograd() {
+    let mut model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
+    model.set_all_trainable(true);
+    compare_rows(&model, 1.0, None, 0, true, "qwen3, long rows");
+    compare_rows(&model, 1.0, None, 40, true, "qwen3, long rows, shared prompt");
 }
 
 #[test]

@@ -6,8 +6,10 @@
 //! - [`decoder`]: free text to admissible controls, with every defect typed.
 //! - [`reward`]: the reward components, the curriculum and the per-component breakdown.
 //! - [`dataset`]: verified JSONL demonstration datasets.
+//! - [`corpus`]: the compact pretraining corpus of expert solutions.
 
 pub mod answer;
+pub mod corpus;
 pub mod dataset;
 pub mod decoder;
 pub mod error;
@@ -17,6 +19,7 @@ pub mod reward;
 pub mod strategy;
 pub mod task;
 
+pub use corpus::{CompactExample, CorpusOptions};
 pub use dataset::{read_jsonl, Annotations, Dataset, GenerateOptions, Record};
 pub use decoder::{Decoded, Defect, Tag};
 pub use error::TaskError;

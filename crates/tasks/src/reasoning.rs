@@ -108,12 +108,12 @@ fn render(sections: &[Section], keep: &[usize]) -> String {
 }
 
 /// Keeps optional sentences, dropping them from the last section backwards, until the text
-/// fits `MAX_WORDS`.
-fn fit(sections: &[Section]) -> String {
+/// fits `max_words`.
+fn fit(sections: &[Section], max_words: usize) -> String {
     let mut keep: Vec<usize> = sections.iter().map(|s| s.optional.len()).collect();
     let mut text = render(sections, &keep);
     let mut i = sections.len();
-    while word_count(&text) > MAX_WORDS && i > 0 {
+    while word_count(&text) > max_words && i > 0 {
         if keep[i - 1] == 0 {
             i -= 1;
             continue;
@@ -518,39 +518,25 @@ fn prediction<R: rand::Rng + ?Sized>(
     let traj = ctx.trajectory;
     let n = traj.steps();
     let mid = n / 2;
-    let (peak, peak_step) = peak_control(ctx);
-    let first = traj.control(0);
-    let first = if first.len() == 1 {
-        fmt3(first[0])
-    } else {
-        format!(
-            "[{}]",
-            first
-                .iter()
-                .map(|x| fmt3(*x))
-                .collect::<Vec<_>>()
-                .join(", ")
-        )
-    };
+    let peak_step = peak_control(ctx).1;
     let mid_state = state_list(sys, traj.state(mid));
     let final_state = state_list(sys, traj.final_state());
     let t_mid = f2(mid as f64 * sys.step_s());
     let m = ctx.metrics;
     let mut core = Vec::new();
     let mut optional = Vec::new();
+    // No control value is stated before the answer: a demonstration that writes its first
+    // input here teaches the model to copy it into the controls, so the map from the state to
+    // the controls is learned where the plan line (below) puts it, next to the answer.
+    let front = if peak_step == 1 {
+        "front-loaded"
+    } else {
+        "built up over the first steps"
+    };
     core.push(w.pick(vec![
-        format!(
-            "The first input is {first} and the largest magnitude, {}, comes at step {peak_step}.",
-            fmt3(peak)
-        ),
-        format!(
-            "Control starts at {first}; the peak magnitude is {} at step {peak_step}.",
-            fmt3(peak)
-        ),
-        format!(
-            "Peak control magnitude {} (step {peak_step}), first command {first}.",
-            fmt3(peak)
-        ),
+        format!("The effort is {front}, with the largest input at step {peak_step}."),
+        format!("The largest input comes at step {peak_step}; the effort is {front}."),
+        format!("Input profile: {front}, peaking at step {peak_step}."),
     ]));
     core.push(w.pick(vec![
         format!("By t = {t_mid} s the state is [{mid_state}], and at the end [{final_state}]."),
@@ -685,9 +671,11 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     let mut outro = Section::new(None, false);
     outro.optional.push(closing);
     sections.push(outro);
-    let text = fit(&sections);
-    if word_count(&text) >= MIN_WORDS {
-        return text;
+    let plan = plan_line(ctx.sys, ctx.variant, ctx.params, ctx.s0);
+    let reserve = word_count(&plan);
+    let text = fit(&sections, MAX_WORDS - reserve);
+    if word_count(&text) + reserve >= MIN_WORDS {
+        return format!("{text}\n{plan}");
     }
     // Short texts (terse phrasings) gain general remarks until they reach the minimum.
     let remarks = [
@@ -704,11 +692,39 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     ];
     let mut text = text;
     for r in remarks {
-        if word_count(&text) >= MIN_WORDS {
+        if word_count(&text) + reserve >= MIN_WORDS {
             break;
         }
         text.push(' ');
         text.push_str(&r);
     }
-    text
+    format!("{text}\n{plan}")
+}
+
+/// The control law a plan line names: the expert's map for optimal and recovery
+/// demonstrations (both are the expert's solution), the variant and its numbers otherwise.
+fn law(variant: Variant, params: &[(String, f64)]) -> String {
+    let name = match variant {
+        Variant::Expert | Variant::BoundaryStart => return "optimal".to_string(),
+        Variant::EnergyEfficient => "energy-efficient",
+        Variant::TimeOptimal => "time-optimal",
+        Variant::SaturatedPd => "saturated PD",
+        Variant::BangOffBang => "bang-off-bang",
+        Variant::RadialDamping => "radial damping",
+        Variant::PitchProgram => "pitch program",
+    };
+    let numbers = params
+        .iter()
+        .map(|(n, v)| format!("{n}={}", fmt_bound(*v)))
+        .collect::<Vec<_>>()
+        .join(", ");
+    format!("{name} ({numbers})")
+}
+
+/// The last line of every reasoning, just before the answer: the law and the start it is
+/// applied to, in one fixed form. The controls follow from exactly these numbers, so this
+/// line is also the whole input of the compact pretraining corpus ([`crate::corpus`]): the
+/// map from state to controls that pretraining teaches is used here unchanged.
+pub fn plan_line(sys: &dyn System, variant: Variant, params: &[(String, f64)], s0: &[f64]) -> String {
+    format!("Plan: {} from [{}].", law(variant, params), state_list(sys, s0))
 }

@@ -1,6 +1,8 @@
 //! `Task`: one system seen as a text problem — the calls the training and evaluation stages
 //! make (prompt, decode, reference, reward, datasets).
 
+use llmctrl_control::cost::{evaluate, CostWeights};
+use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
 use llmctrl_control::systems::{by_name, SystemSpec};
 
@@ -119,6 +121,14 @@ impl Task {
             progress,
             &self.reward,
         )
+    }
+
+    /// ‖s_N − target‖ of `controls` (row-major N × m) simulated from `s0`; `None` when the
+    /// rollout fails.
+    pub fn final_error(&self, s0: &[f64], controls: &[f64], target: &[f64]) -> Option<f64> {
+        let sys = self.system();
+        let traj = Simulator::default().rollout(sys, s0, controls).ok()?;
+        Some(evaluate(sys, &traj, target, &CostWeights::for_system(sys)).final_error)
     }
 
     /// An answer in the protocol: reasoning and controls (row-major N × m) in their tags.

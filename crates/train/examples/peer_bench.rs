@@ -144,9 +144,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 .encode(r["completion"].as_str().ok_or("sft completion")?)?,
         );
         ids.push(policy.eos());
+        let control_from = ids.len();
         examples.push(Example {
             ids,
             prompt_len: p.len(),
+            control_from,
         });
     }
     let pad = policy.tok.pad_id.unwrap_or(policy.eos());
@@ -165,7 +167,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let (loss, _) = causal_lm_loss(&logits, &ids, &loss_mask)?;
             loss.backward()?
         } else {
-            completion_nll_grads(&policy.model, &batch, Some(&mut rand_rng(step)), 1.0)?.2
+            completion_nll_grads(&policy.model, &batch, Some(&mut rand_rng(step)), 1.0, 1.0)?.2
         };
         clip_and_step(&mut opt, &vars, &mut grads, 1.0)?;
         if step >= warmup {

@@ -87,6 +87,10 @@ pub struct SftConfig {
     pub max_seq_len: usize,
     /// Global gradient-norm clip.
     pub grad_clip: f64,
+    /// Loss weight of the control-value tokens against the reasoning's (1: the paper's plain
+    /// mean NLL). The ~300 near-constant reasoning tokens otherwise outweigh the few dozen
+    /// tokens that carry the controls.
+    pub control_weight: f64,
     /// Evaluate every this many steps (0 = only at the end).
     pub eval_every: usize,
     /// Eval-split records scored for loss at each evaluation.
@@ -115,6 +119,7 @@ impl Default for SftConfig {
             grad_accumulation: 1,
             max_seq_len: 1024,
             grad_clip: 1.0,
+            control_weight: 1.0,
             eval_every: 100,
             eval_loss_samples: 50,
             eval_generate_samples: 20,
@@ -125,6 +130,94 @@ impl Default for SftConfig {
             seed: 0,
         }
     }
+}
+
+/// Pretraining of the built-in model on the compact corpus of expert solutions (DESIGN.md §7;
+/// not in the paper, whose base model is pretrained): what a base model's pretraining gives a
+/// pretrained model, the map from a start to the expert's controls.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Optimizer steps (0: no pretraining).
+    pub steps: usize,
+    /// Solved starts in the corpus.
+    pub samples: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: usize,
+    pub batch_size: usize,
+    pub grad_clip: f64,
+    /// Evaluate every this many steps (0 = only at the end).
+    pub eval_every: usize,
+    /// Held-out corpus examples answered greedily at each evaluation.
+    pub eval_samples: usize,
+    pub checkpoint_every: usize,
+    pub seed: u64,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 0,
+            samples: 20_000,
+            lr: 2e-3,
+            weight_decay: 0.01,
+            warmup_steps: 50,
+            batch_size: 32,
+            grad_clip: 1.0,
+            eval_every: 0,
+            eval_samples: 64,
+            checkpoint_every: 200,
+            seed: 0,
+        }
+    }
+}
+
+impl PretrainConfig {
+    /// The preset for `system` (the built-in model only; a pretrained model skips it).
+    pub fn preset(preset: Preset, system: &str, full_parameters: bool) -> Self {
+        let base = Self::default();
+        if !full_parameters {
+            return base;
+        }
+        // Orbit raising's expert takes 25 ms a start: its corpus is kept small.
+        let samples = if system == "orbit_raising" { 8_000 } else { 40_000 };
+        match preset {
+            Preset::Smoke => Self {
+                steps: 4,
+                samples: 64,
+                batch_size: 8,
+                warmup_steps: 1,
+                eval_samples: 4,
+                checkpoint_every: 2,
+                ..base
+            },
+            Preset::Quick => Self {
+                steps: 1500,
+                samples,
+                ..base
+            },
+            Preset::Paper => Self {
+                steps: 6000,
+                samples: samples * 4,
+                ..base
+            },
+        }
+    }
+}
+
+pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
+    let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+    if c.steps > 0 && (c.batch_size == 0 || c.samples < 2) {
+        return bad("pretraining needs batch_size >= 1 and samples >= 2");
+    }
+    if !(c.lr > 0.0 && c.lr.is_finite()) {
+        return bad("lr must be a positive number");
+    }
+    if !(c.grad_clip >= 0.0) || !(c.weight_decay >= 0.0) {
+        return bad("grad_clip and weight_decay must be >= 0");
+    }
+    Ok(())
 }
 
 /// Group relative policy optimisation (paper Table II).
@@ -295,6 +388,9 @@ pub fn validate_sft(c: &SftConfig) -> Result<(), ConfigError> {
     }
     if c.max_seq_len < 16 {
         return bad("max_seq_len must be at least 16");
+    }
+    if !(c.control_weight > 0.0 && c.control_weight.is_finite()) {
+        return bad("control_weight must be a positive number");
     }
     Ok(())
 }

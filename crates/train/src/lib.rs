@@ -10,11 +10,13 @@ pub mod grpo_loss;
 pub mod interrupt;
 pub mod logs;
 pub mod policy;
+pub mod pretrain;
 pub mod schedule;
 pub mod sft;
 pub mod step;
 
-pub use config::{GrpoConfig, Preset, SftConfig};
+pub use config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
+pub use pretrain::{run_pretrain, PretrainPaths, PretrainReport};
 pub use grpo::{run_grpo, GrpoPaths, GrpoReport};
 pub use policy::Policy;
 pub use sft::{run_sft, SftPaths, SftReport};

@@ -29,6 +29,52 @@ pub struct Example {
     pub ids: Vec<u32>,
     /// Tokens of the prompt (not in the loss).
     pub prompt_len: usize,
+    /// First token of the control values (after `<CONTROLS>`); `ids.len()` when there are
+    /// none. Tokens from here on carry the control weight in the loss.
+    pub control_from: usize,
+}
+
+impl Example {
+    /// A prompt and a completion, tokenised apart and joined, then EOS.
+    pub fn new(prompt: Vec<u32>, completion: Vec<u32>, control_at: Option<usize>, eos: u32) -> Self {
+        let prompt_len = prompt.len();
+        let mut ids = prompt;
+        ids.extend(completion);
+        ids.push(eos);
+        let control_from = control_at.map_or(ids.len(), |c| prompt_len + c);
+        Self {
+            ids,
+            prompt_len,
+            control_from,
+        }
+    }
+}
+
+/// The marker after which the control values start.
+const CONTROLS_OPEN: &str = "<CONTROLS>\n";
+
+/// Tokenises a completion and finds the token where its control values start: the tokens of
+/// the text up to `<CONTROLS>\n` must be a prefix of the whole text's tokens (they are for
+/// the byte-level BPE, which never merges across a newline), otherwise no token is weighted.
+pub fn completion_ids(
+    policy: &Policy,
+    completion: &str,
+) -> Result<(Vec<u32>, Option<usize>), TrainError> {
+    let enc = |t: &str| {
+        policy
+            .tok
+            .encode(t)
+            .map_err(|e| TrainError::Policy(e.into()))
+    };
+    let ids = enc(completion)?;
+    let at = match completion.find(CONTROLS_OPEN) {
+        Some(i) => {
+            let head = enc(&completion[..i + CONTROLS_OPEN.len()])?;
+            ids.starts_with(&head).then_some(head.len())
+        }
+        None => None,
+    };
+    Ok((ids, at))
 }
 
 /// Tokenises `records` as prompt ids then completion ids then EOS; records longer than
@@ -42,21 +88,13 @@ pub fn tokenize(
     let mut skipped = Vec::new();
     for (i, r) in records.iter().enumerate() {
         let p = policy.prompt_ids(&r.prompt)?;
-        let c = policy
-            .tok
-            .encode(&r.completion)
-            .map_err(|e| TrainError::Policy(e.into()))?;
-        let mut ids = p.clone();
-        ids.extend(c);
-        ids.push(policy.eos());
-        if ids.len() > max_len {
+        let (c, at) = completion_ids(policy, &r.completion)?;
+        let e = Example::new(p, c, at, policy.eos());
+        if e.ids.len() > max_len {
             skipped.push(i);
             continue;
         }
-        out.push(Example {
-            ids,
-            prompt_len: p.len(),
-        });
+        out.push(e);
     }
     Ok((out, skipped))
 }
@@ -65,26 +103,45 @@ pub fn tokenize(
 /// the (row, target) pairs of the loss, one per completion token (EOS included), each scored
 /// from the row of the token before it.
 pub fn pack(examples: &[&Example]) -> (PackedBatch, Vec<(usize, u32)>) {
+    let (batch, scored, _) = pack_weighted(examples, 1.0);
+    (batch, scored)
+}
+
+/// [`pack`] with each scored token's loss weight: `control_weight` for the control values
+/// and the closing tag, 1 for the rest of the completion.
+pub fn pack_weighted(
+    examples: &[&Example],
+    control_weight: f64,
+) -> (PackedBatch, Vec<(usize, u32)>, Vec<f64>) {
     let mut batch = PackedBatch::new();
     let mut scored = Vec::new();
+    let mut weights = Vec::new();
     for e in examples {
         let start = batch.push(&e.ids);
         for j in e.prompt_len.max(1)..e.ids.len() {
             scored.push((start + j - 1, e.ids[j]));
+            weights.push(if j >= e.control_from {
+                control_weight
+            } else {
+                1.0
+            });
         }
     }
-    (batch, scored)
+    (batch, scored, weights)
 }
 
-/// Mean completion-token NLL of a micro-batch, its token count, and the gradients of
-/// `scale` × that mean (the training pass, LoRA dropout drawn from `dropout`).
+/// Mean completion-token NLL of a micro-batch (unweighted, comparable across settings), its
+/// token count, and the gradients of `scale` × the weighted mean Σ wᵢ·nllᵢ / Σ wᵢ, the
+/// control values weighted by `control_weight` (the training pass, LoRA dropout drawn from
+/// `dropout`).
 pub fn completion_nll_grads(
     model: &Model,
     examples: &[&Example],
     dropout: Option<&mut StdRng>,
     scale: f64,
+    control_weight: f64,
 ) -> Result<(f64, usize, GradStore), TrainError> {
-    let (batch, scored) = pack(examples);
+    let (batch, scored, weights) = pack_weighted(examples, control_weight);
     if scored.is_empty() {
         return Err(TrainError::Invalid(
             "a micro-batch has no completion tokens".into(),
@@ -93,7 +150,11 @@ pub fn completion_nll_grads(
     let (lp, tape) = model.token_logprobs(&batch, &scored, 1.0, dropout, true)?;
     let n = lp.len();
     let loss = -lp.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-    let upstream = vec![(-scale / n as f64) as f32; n];
+    let total: f64 = weights.iter().sum();
+    let upstream: Vec<f32> = weights
+        .iter()
+        .map(|w| (-scale * w / total) as f32)
+        .collect();
     let tape = tape.ok_or_else(|| TrainError::Invalid("training pass kept no tape".into()))?;
     Ok((loss, n, tape.backward(&upstream)?))
 }
@@ -299,99 +360,37 @@ pub fn run_sft(
         eprintln!("sft: resuming at step {start_step}");
     }
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
-    let per_step = cfg.batch_size * cfg.grad_accumulation;
     let bar = progress_bar(show_progress, cfg.steps, start_step, "sft");
-    let mut last_loss = f64::NAN;
     let mut last_eval = None;
-    let mut perm_cache: Option<(usize, Vec<usize>)> = None;
-    for step in start_step..cfg.steps {
-        let t0 = Instant::now();
-        let lr = schedule.lr(step);
-        opt.set_lr(lr);
-        let mut rng = StdRng::seed_from_u64(mix_seed(cfg.seed, step as u64, 1));
-        let mut grads: Option<candle_core::backprop::GradStore> = None;
-        let mut loss_sum = 0.0;
-        let mut tokens = 0;
-        for micro in 0..cfg.grad_accumulation {
-            let batch: Vec<&Example> = (0..cfg.batch_size)
-                .map(|j| {
-                    let g = step * per_step + micro * cfg.batch_size + j;
-                    let epoch = g / examples.len();
-                    if perm_cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                        perm_cache = Some((
-                            epoch,
-                            permutation(examples.len(), mix_seed(cfg.seed, epoch as u64, 2)),
-                        ));
-                    }
-                    &examples[perm_cache
-                        .as_ref()
-                        .map(|(_, p)| p[g % examples.len()])
-                        .unwrap_or(0)]
-                })
-                .collect();
-            let (loss, n, g) = completion_nll_grads(
-                &policy.model,
-                &batch,
-                Some(&mut rng),
-                1.0 / cfg.grad_accumulation as f64,
-            )?;
-            loss_sum += loss;
-            tokens += n;
-            grads = Some(match grads {
-                None => g,
-                Some(mut acc) => {
-                    for v in &vars {
-                        if let Some(new) = g.get(v.as_tensor()) {
-                            let sum = match acc.get(v.as_tensor()) {
-                                Some(old) => (old + new)?,
-                                None => new.clone(),
-                            };
-                            acc.insert(v.as_tensor(), sum);
-                        }
-                    }
-                    acc
-                }
-            });
-        }
-        let mut grads = grads.ok_or_else(|| TrainError::Invalid("no gradient computed".into()))?;
-        let grad_norm = clip_and_step(&mut opt, &vars, &mut grads, cfg.grad_clip)?;
-        last_loss = loss_sum / cfg.grad_accumulation as f64;
-        if !last_loss.is_finite() {
-            return Err(TrainError::Diverged(format!(
-                "SFT loss became {last_loss} at step {step}"
-            )));
-        }
-        let done = step + 1;
-        log.write(&json!({
-            "kind": "train", "step": done, "loss": last_loss, "lr": lr, "grad_norm": grad_norm,
-            "tokens": tokens, "step_s": t0.elapsed().as_secs_f64(),
-        }))?;
-        if cfg.eval_every > 0 && done % cfg.eval_every == 0 && done < cfg.steps {
+    let settings = NllLoop {
+        steps: cfg.steps,
+        batch_size: cfg.batch_size,
+        grad_accumulation: cfg.grad_accumulation,
+        grad_clip: cfg.grad_clip,
+        control_weight: cfg.control_weight,
+        eval_every: cfg.eval_every,
+        checkpoint_every: cfg.checkpoint_every,
+        seed: cfg.seed,
+        checkpoint: paths.checkpoint(),
+        stage: "SFT",
+    };
+    let last_loss = nll_loop(
+        policy,
+        &mut opt,
+        &schedule,
+        &vars,
+        &examples,
+        &settings,
+        &mut log,
+        start_step,
+        bar.as_ref(),
+        |policy, done, log| {
             let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
             log.write(&eval_line(&e))?;
             last_eval = Some(e);
-        }
-        if let Some(b) = &bar {
-            b.set_position(done as u64);
-            b.set_message(format!("loss {last_loss:.4}"));
-        }
-        let interrupted = crate::interrupt::requested();
-        if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || interrupted {
-            let pos = Position {
-                step: done,
-                seed: cfg.seed,
-                log_lines: log.lines(),
-                extra: BTreeMap::new(),
-            };
-            save_state(policy, &opt, &paths.checkpoint(), &pos)?;
-        }
-        if interrupted {
-            return Err(TrainError::Interrupted(paths.checkpoint()));
-        }
-    }
-    if let Some(b) = &bar {
-        b.finish_and_clear();
-    }
+            Ok(())
+        },
+    )?;
     let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
     log.write(&eval_line(&final_eval))?;
     let pos = Position {
@@ -424,6 +423,136 @@ fn eval_line(e: &SftEval) -> serde_json::Value {
         "parse_success": e.parse_success, "final_error_mean": e.final_error_mean,
         "cost_ratio_mean": e.cost_ratio_mean, "answers": e.answers,
     })
+}
+
+/// The settings of a next-token training loop (SFT and pretraining share it).
+pub struct NllLoop {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub grad_accumulation: usize,
+    pub grad_clip: f64,
+    /// Loss weight of the control-value tokens (1: plain mean NLL).
+    pub control_weight: f64,
+    /// Call the evaluation every this many steps (0: never inside the loop).
+    pub eval_every: usize,
+    pub checkpoint_every: usize,
+    pub seed: u64,
+    pub checkpoint: PathBuf,
+    /// The stage's name in errors.
+    pub stage: &'static str,
+}
+
+/// Steps `start_step..steps` of next-token training on `examples`: seeded epoch
+/// permutations, gradient accumulation, clipping, the JSONL log, periodic `eval` and
+/// checkpoints, and Ctrl-C. Returns the last step's mean loss.
+#[allow(clippy::too_many_arguments)]
+pub fn nll_loop<E>(
+    policy: &mut Policy,
+    opt: &mut llmctrl_lm::AdamW,
+    schedule: &crate::schedule::WarmupCosine,
+    vars: &[candle_core::Var],
+    examples: &[Example],
+    s: &NllLoop,
+    log: &mut JsonlLog,
+    start_step: usize,
+    bar: Option<&indicatif::ProgressBar>,
+    mut eval: E,
+) -> Result<f64, TrainError>
+where
+    E: FnMut(&Policy, usize, &mut JsonlLog) -> Result<(), TrainError>,
+{
+    let per_step = s.batch_size * s.grad_accumulation;
+    let mut last_loss = f64::NAN;
+    let mut perm_cache: Option<(usize, Vec<usize>)> = None;
+    for step in start_step..s.steps {
+        let t0 = Instant::now();
+        let lr = schedule.lr(step);
+        opt.set_lr(lr);
+        let mut rng = StdRng::seed_from_u64(mix_seed(s.seed, step as u64, 1));
+        let mut grads: Option<GradStore> = None;
+        let mut loss_sum = 0.0;
+        let mut tokens = 0;
+        for micro in 0..s.grad_accumulation {
+            let batch: Vec<&Example> = (0..s.batch_size)
+                .map(|j| {
+                    let g = step * per_step + micro * s.batch_size + j;
+                    let epoch = g / examples.len();
+                    if perm_cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                        perm_cache = Some((
+                            epoch,
+                            permutation(examples.len(), mix_seed(s.seed, epoch as u64, 2)),
+                        ));
+                    }
+                    &examples[perm_cache
+                        .as_ref()
+                        .map(|(_, p)| p[g % examples.len()])
+                        .unwrap_or(0)]
+                })
+                .collect();
+            let (loss, n, g) = completion_nll_grads(
+                &policy.model,
+                &batch,
+                Some(&mut rng),
+                1.0 / s.grad_accumulation as f64,
+                s.control_weight,
+            )?;
+            loss_sum += loss;
+            tokens += n;
+            grads = Some(match grads {
+                None => g,
+                Some(mut acc) => {
+                    for v in vars {
+                        if let Some(new) = g.get(v.as_tensor()) {
+                            let sum = match acc.get(v.as_tensor()) {
+                                Some(old) => (old + new)?,
+                                None => new.clone(),
+                            };
+                            acc.insert(v.as_tensor(), sum);
+                        }
+                    }
+                    acc
+                }
+            });
+        }
+        let mut grads = grads.ok_or_else(|| TrainError::Invalid("no gradient computed".into()))?;
+        let grad_norm = clip_and_step(opt, vars, &mut grads, s.grad_clip)?;
+        last_loss = loss_sum / s.grad_accumulation as f64;
+        if !last_loss.is_finite() {
+            return Err(TrainError::Diverged(format!(
+                "{} loss became {last_loss} at step {step}",
+                s.stage
+            )));
+        }
+        let done = step + 1;
+        log.write(&json!({
+            "kind": "train", "step": done, "loss": last_loss, "lr": lr, "grad_norm": grad_norm,
+            "tokens": tokens, "step_s": t0.elapsed().as_secs_f64(),
+        }))?;
+        if s.eval_every > 0 && done % s.eval_every == 0 && done < s.steps {
+            eval(policy, done, log)?;
+        }
+        if let Some(b) = bar {
+            b.set_position(done as u64);
+            b.set_message(format!("loss {last_loss:.4}"));
+        }
+        let interrupted = crate::interrupt::requested();
+        if (s.checkpoint_every > 0 && done % s.checkpoint_every == 0) || interrupted {
+            let pos = Position {
+                step: done,
+                seed: s.seed,
+                log_lines: log.lines(),
+                extra: BTreeMap::new(),
+            };
+            save_state(policy, opt, &s.checkpoint, &pos)?;
+        }
+        if interrupted {
+            return Err(TrainError::Interrupted(s.checkpoint.clone()));
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    Ok(last_loss)
 }
 
 /// Reads the report of a finished stage in `dir`.

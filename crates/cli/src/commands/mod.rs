@@ -7,6 +7,7 @@ pub mod expert;
 pub mod generate;
 pub mod grpo;
 pub mod parse;
+pub mod pretrain;
 pub mod prompt;
 mod report;
 pub mod report_cmd;

@@ -9,11 +9,12 @@ use anyhow::Context;
 use llmctrl_eval::{Controller, EvalOptions, ModelPolicy};
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{GenerateOptions, Task};
-use llmctrl_train::config::{GrpoConfig, Preset, SftConfig};
+use llmctrl_train::config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
 use llmctrl_train::Policy;
 use serde::Serialize;
 
 use super::grpo::grpo_stage;
+use super::pretrain::pretrain_stage;
 use super::sft::{layered, parse_preset, read_data, sft_stage};
 use crate::input::{input_error, parse_system};
 
@@ -37,6 +38,9 @@ pub struct Args {
     /// Eval-split states evaluated per controller (default: smoke 4, quick 50, paper 200).
     #[arg(long)]
     pub eval_states: Option<usize>,
+    /// TOML overrides for the pretraining stage (the built-in model only; `steps = 0` skips it).
+    #[arg(long)]
+    pub pretrain_config: Option<PathBuf>,
     /// TOML overrides for the SFT stage.
     #[arg(long)]
     pub sft_config: Option<PathBuf>,
@@ -59,6 +63,7 @@ struct RunConfig<'a> {
     samples: usize,
     seed: u64,
     eval_states: usize,
+    pretrain: &'a PretrainConfig,
     sft: &'a SftConfig,
     grpo: &'a GrpoConfig,
 }
@@ -93,6 +98,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Result<()> {
     let task = Task::new(system).map_err(|e| input_error(e.to_string()))?;
     let full = args.model == "tiny";
+    let pretrain_cfg: PretrainConfig = layered(
+        PretrainConfig {
+            seed: args.seed,
+            ..PretrainConfig::preset(preset, system, full)
+        },
+        args.pretrain_config.as_deref(),
+    )?;
     let sft_cfg: SftConfig = layered(
         SftConfig {
             seed: args.seed,
@@ -123,6 +135,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         samples,
         seed: args.seed,
         eval_states,
+        pretrain: &pretrain_cfg,
         sft: &sft_cfg,
         grpo: &grpo_cfg,
     };
@@ -149,6 +162,35 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
     let device = Device::Cpu;
     let logs = dir.join("logs");
 
+    let pretrain_dir = dir.join("pretrain");
+    let pretrained = full && pretrain_cfg.steps > 0;
+    if pretrained && !pretrain_dir.join("report.json").exists() {
+        stage("pretrain", dir);
+        let t = Instant::now();
+        let resume = pretrain_dir.join("checkpoint").exists();
+        let r = pretrain_stage(
+            &task,
+            &train,
+            &eval,
+            &pretrain_cfg,
+            &pretrain_dir,
+            resume,
+            true,
+        )?;
+        eprintln!(
+            "pretrain: {} steps on {} solved starts, eval loss {:.4}, control error {:.4}, final error {:.4} (zero control {:.4}; parse {:.1} %)",
+            r.steps,
+            r.corpus,
+            r.eval.loss,
+            r.eval.control_mae,
+            r.eval.final_error_mean,
+            r.eval.zero_final_error_mean,
+            100.0 * r.eval.parse_success
+        );
+        times.push(("pretrain", t.elapsed().as_secs_f64()));
+    }
+    let init = pretrained.then(|| pretrain_dir.join("model"));
+
     let sft_dir = dir.join("sft");
     if !sft_dir.join("report.json").exists() {
         stage("sft", dir);
@@ -157,6 +199,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         let r = sft_stage(
             &task,
             &args.model,
+            init.as_deref(),
             &train,
             &eval,
             &sft_cfg,

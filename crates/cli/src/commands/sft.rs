@@ -28,6 +28,10 @@ pub struct Args {
     /// TOML file whose keys override the preset (unknown keys are errors).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Start `tiny` from a pretrained model (the `model/` directory `llmctrl pretrain` wrote)
+    /// instead of random weights.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// smoke (seconds), quick (minutes on a CPU) or paper (the paper's steps).
     #[arg(long, default_value = "quick")]
     pub preset: String,
@@ -66,7 +70,9 @@ pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<R
     Ok((read("train.jsonl")?, read("eval.jsonl")?))
 }
 
-/// The preset's config with the keys of `file` laid over it.
+/// The preset's config with the keys of `file` laid over it. The merge goes through JSON,
+/// which keeps a preset's `None` as `null`: TOML has no null, so a round trip through TOML
+/// would drop it and the field's serde default would come back (LoRA on the built-in model).
 pub fn layered<T>(preset: T, file: Option<&Path>) -> anyhow::Result<T>
 where
     T: serde::Serialize + for<'de> serde::Deserialize<'de>,
@@ -76,13 +82,16 @@ where
         .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
     let overlay: toml::Table = toml::from_str(&text)
         .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
-    let mut base = toml::Table::try_from(&preset).context("serialising the preset")?;
+    let mut base = match serde_json::to_value(&preset).context("serialising the preset")? {
+        serde_json::Value::Object(m) => m,
+        _ => anyhow::bail!("a stage config serialises to a table"),
+    };
     for (k, v) in overlay {
+        let v = serde_json::to_value(v).context("converting the config")?;
         base.insert(k, v);
     }
-    toml::Value::Table(base)
-        .try_into()
-        .map_err(|e: toml::de::Error| input_error(format!("--config {}: {e}", path.display())))
+    serde_json::from_value(serde_json::Value::Object(base))
+        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))
 }
 
 pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
@@ -90,9 +99,11 @@ pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
 }
 
 /// The policy to fine-tune: a fresh `tiny` (kept in OUT/base so a resume finds the same
-/// tokenizer and initial weights) or a pretrained model.
+/// tokenizer and initial weights), a `tiny` pretrained by `llmctrl pretrain` (`init`, its
+/// `model/` directory), or a pretrained model.
 pub fn base_policy(
     model: &str,
+    init: Option<&Path>,
     train: &[Record],
     out: &Path,
     seed: u64,
@@ -101,6 +112,15 @@ pub fn base_policy(
 ) -> anyhow::Result<Policy> {
     if model != "tiny" {
         return Policy::load_base(model, device).map_err(|e| input_error(format!("--model: {e}")));
+    }
+    if let Some(dir) = init {
+        let spec = dir.display().to_string();
+        if !dir.join("config.json").exists() {
+            return Err(input_error(format!(
+                "--init: {spec} holds no pretrained model (expected {spec}/config.json from `llmctrl pretrain`)"
+            )));
+        }
+        return Policy::load_base(&spec, device).map_err(|e| input_error(format!("--init: {e}")));
     }
     let base_dir = out.join("base");
     if resume && base_dir.join("config.json").exists() {
@@ -126,6 +146,7 @@ pub fn base_policy(
 pub fn sft_stage(
     task: &Task,
     model: &str,
+    init: Option<&Path>,
     train: &[Record],
     eval: &[Record],
     cfg: &SftConfig,
@@ -140,7 +161,7 @@ pub fn sft_stage(
         &out.join("config.toml"),
         toml::to_string(cfg)?.as_bytes(),
     )?;
-    let mut policy = base_policy(model, train, out, cfg.seed, resume, &device)?;
+    let mut policy = base_policy(model, init, train, out, cfg.seed, resume, &device)?;
     policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
     let paths = SftPaths {
         out: out.to_path_buf(),
@@ -175,6 +196,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let report = sft_stage(
         &task,
         &args.model,
+        args.init.as_deref(),
         &train,
         &eval,
         &cfg,
@@ -203,4 +225,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("policy saved to {}", report.policy_dir.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_file_keeps_the_presets_none() {
+        let dir = std::env::temp_dir().join(format!("llmctrl-layered-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("sft.toml");
+        std::fs::write(&file, "steps = 3\ncontrol_weight = 2.5\n").unwrap();
+        let preset = SftConfig::preset(Preset::Quick, true);
+        assert!(preset.lora.is_none());
+        let cfg: SftConfig = layered(preset.clone(), Some(&file)).unwrap();
+        assert!(cfg.lora.is_none(), "a file that does not name lora turned it on");
+        assert_eq!((cfg.steps, cfg.control_weight), (3, 2.5));
+        assert_eq!(cfg.lr, preset.lr);
+        std::fs::write(&file, "stepz = 3\n").unwrap();
+        let err = layered(preset, Some(&file)).unwrap_err().to_string();
+        assert!(err.contains("stepz"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

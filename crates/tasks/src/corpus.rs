@@ -1,0 +1,179 @@
+//! The compact pretraining corpus (DESIGN.md §7): many expert solutions, each written as the
+//! plan line that ends every demonstration's reasoning followed by the controls in their tags.
+//!
+//! A model trained from scratch has never seen a number. A pretrained base model brings what
+//! this corpus gives the built-in model before its SFT: the map from a start to the expert's
+//! controls, seen on tens of thousands of solved states (the experts solve one in 9 µs – 25 ms)
+//! instead of the 1,800 long demonstrations. The text is exactly the tail of a demonstration
+//! (`…Plan: optimal from [x=0.523, v=-0.300].\n</REASONING>\n<CONTROLS>\n…`), so the map is
+//! used in the full answer unchanged.
+//!
+//! Example i draws its start from its own RNG (seed, i) on a stream apart from the
+//! demonstrations'; starts that read the same as an excluded state at the written precision
+//! (the eval split's) are drawn again, so no eval state is ever trained on.
+
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::RngExt;
+use rayon::prelude::*;
+
+use crate::answer::{format_controls, written_controls};
+use crate::dataset::record_rng;
+use crate::error::TaskError;
+use crate::reasoning::plan_line;
+use crate::strategy::{self, Variant};
+use crate::task::Task;
+
+/// One solved start in the compact form.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CompactExample {
+    pub initial_state: Vec<f64>,
+    /// The plan line and the tags before the controls (not in the loss).
+    pub prompt: String,
+    /// The controls and the closing tag (the loss is on these).
+    pub completion: String,
+    /// The expert's controls as written (3 decimals), row-major N × m.
+    pub controls: Vec<f64>,
+    /// The target the final error is measured to (orbit raising: the expert's circular orbit).
+    pub target: Vec<f64>,
+}
+
+/// How to build a corpus.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorpusOptions {
+    pub samples: usize,
+    pub seed: u64,
+    /// Share of starts drawn near the state bounds, as the recovery demonstrations are (10 %).
+    pub boundary_fraction: f64,
+    pub progress: bool,
+}
+
+impl Default for CorpusOptions {
+    fn default() -> Self {
+        Self {
+            samples: 20_000,
+            seed: 0,
+            boundary_fraction: 0.1,
+            progress: false,
+        }
+    }
+}
+
+/// Keeps the corpus's RNG streams apart from the demonstrations' (`dataset::record_rng`).
+const STREAM: u64 = 0x636f_7270_7573_0001;
+
+/// Draws per example before giving up.
+const MAX_ATTEMPTS: usize = 40;
+
+/// A state at the precision it is written in a prompt (3 decimals), for exclusion.
+pub fn written_key(s: &[f64]) -> Vec<i64> {
+    s.iter().map(|x| (x * 1000.0).round() as i64).collect()
+}
+
+/// The compact text of `controls` (row-major, already admissible) applied from `s0`.
+pub fn compact_text(task: &Task, s0: &[f64], controls: &[f64]) -> (String, String) {
+    let sys = task.system();
+    let prompt = format!(
+        "{}\n</REASONING>\n<CONTROLS>\n",
+        plan_line(sys, Variant::Expert, &[], s0)
+    );
+    let completion = format!("{}\n</CONTROLS>", format_controls(sys, controls));
+    (prompt, completion)
+}
+
+/// Example `index`: a start, its expert solution, and the text.
+pub fn compact_example(
+    task: &Task,
+    opts: &CorpusOptions,
+    index: usize,
+    exclude: &HashSet<Vec<i64>>,
+) -> Result<CompactExample, TaskError> {
+    let sys = task.system();
+    let mut rng = record_rng(opts.seed ^ STREAM, index as u64);
+    let mut why = String::from("no attempt made");
+    for _ in 0..MAX_ATTEMPTS {
+        let s0 = if rng.random_bool(opts.boundary_fraction.clamp(0.0, 1.0)) {
+            strategy::sample_boundary_state(sys, &mut rng)
+        } else {
+            strategy::sample_initial_state(sys, &mut rng)
+        };
+        if exclude.contains(&written_key(&s0)) {
+            why = "the start is an excluded state".into();
+            continue;
+        }
+        let sol = match strategy::expert(sys, &s0) {
+            Ok(s) => s,
+            Err(e) => {
+                why = e.to_string();
+                continue;
+            }
+        };
+        if !sol.metrics.violations.is_empty() {
+            why = format!("the expert breaks a bound from {s0:?}");
+            continue;
+        }
+        let controls = written_controls(sys, &sol.controls);
+        let (prompt, completion) = compact_text(task, &s0, &controls);
+        return Ok(CompactExample {
+            initial_state: s0,
+            prompt,
+            completion,
+            controls,
+            target: sol.target,
+        });
+    }
+    Err(TaskError::NoDemonstration {
+        index,
+        attempts: MAX_ATTEMPTS,
+        why,
+    })
+}
+
+/// `opts.samples` examples on all cores, in index order (same seed, same corpus). Examples
+/// whose expert fails from every draw are left out and counted.
+pub fn generate(
+    task: &Task,
+    opts: &CorpusOptions,
+    exclude: &[Vec<f64>],
+) -> Result<(Vec<CompactExample>, usize), TaskError> {
+    let exclude: HashSet<Vec<i64>> = exclude.iter().map(|s| written_key(s)).collect();
+    let bar = if opts.progress {
+        let bar = ProgressBar::new(opts.samples as u64);
+        if let Ok(style) = ProgressStyle::with_template(
+            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} solved starts (eta {eta})",
+        ) {
+            bar.set_style(style);
+        }
+        bar.set_message(format!("corpus {}", task.name()));
+        bar
+    } else {
+        ProgressBar::hidden()
+    };
+    let failed = AtomicUsize::new(0);
+    let examples: Vec<CompactExample> = (0..opts.samples)
+        .into_par_iter()
+        .filter_map(|i| {
+            let r = compact_example(task, opts, i, &exclude);
+            bar.inc(1);
+            match r {
+                Ok(e) => Some(e),
+                Err(_) => {
+                    failed.fetch_add(1, Ordering::Relaxed);
+                    None
+                }
+            }
+        })
+        .collect();
+    bar.finish_and_clear();
+    let failed = failed.load(Ordering::Relaxed);
+    if examples.is_empty() && opts.samples > 0 {
+        return Err(TaskError::NoDemonstration {
+            index: 0,
+            attempts: MAX_ATTEMPTS,
+            why: "the expert failed from every start of the corpus".into(),
+        });
+    }
+    Ok((examples, failed))
+}

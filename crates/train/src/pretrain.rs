@@ -1,0 +1,290 @@
+//! Pretraining of the built-in model on the compact corpus (`llmctrl_tasks::corpus`): the
+//! next-token loss on the expert's controls after each plan line, with the SFT loop's
+//! optimizer, schedule, checkpoints and resume. It gives the model trained from scratch what
+//! a pretrained base model brings to its SFT: numbers, and the map from a start to controls.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use llmctrl_lm::SamplingConfig;
+use llmctrl_tasks::{CompactExample, Task};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::config::PretrainConfig;
+use crate::logs::JsonlLog;
+use crate::policy::Policy;
+use crate::sft::{eval_loss, nll_loop, Example, NllLoop};
+use crate::step::{optimizer, progress_bar, restore_state, save_state, TrainError};
+
+/// What an evaluation on held-out corpus examples measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainEval {
+    pub step: usize,
+    /// Mean NLL of the control tokens.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub loss: f64,
+    /// Fraction of greedy answers whose controls could be read.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub parse_success: f64,
+    /// Mean |a_model − a_expert| over every control value of the parsed answers.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub control_mae: f64,
+    /// Mean final error ‖s_N − s*‖ of the parsed answers, simulated.
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub final_error_mean: f64,
+    /// Mean final error of zero control from the same starts (the scale to beat).
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub zero_final_error_mean: f64,
+    pub answers: usize,
+}
+
+/// The outcome of a pretraining run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainReport {
+    pub steps: usize,
+    pub corpus: usize,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub final_train_loss: f64,
+    pub eval: PretrainEval,
+    #[serde(deserialize_with = "crate::step::f64_or_nan")]
+    pub wall_s: f64,
+    pub policy_dir: PathBuf,
+}
+
+/// Where a pretraining run writes.
+#[derive(Debug, Clone)]
+pub struct PretrainPaths {
+    pub out: PathBuf,
+    pub log: PathBuf,
+}
+
+impl PretrainPaths {
+    pub fn checkpoint(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+    pub fn report(&self) -> PathBuf {
+        self.out.join("report.json")
+    }
+}
+
+/// Tokenises corpus examples: the plan line and tags as the prompt, the controls as the
+/// completion, all of which are control tokens.
+pub fn tokenize_corpus(
+    policy: &Policy,
+    corpus: &[CompactExample],
+) -> Result<Vec<Example>, TrainError> {
+    corpus
+        .iter()
+        .map(|c| {
+            let enc = |t: &str| {
+                policy
+                    .tok
+                    .encode(t)
+                    .map_err(|e| TrainError::Policy(e.into()))
+            };
+            Ok(Example::new(
+                enc(&c.prompt)?,
+                enc(&c.completion)?,
+                Some(0),
+                policy.eos(),
+            ))
+        })
+        .collect()
+}
+
+/// What greedy answers to held-out corpus prompts scored.
+struct AnswerScores {
+    parse_success: f64,
+    control_mae: f64,
+    final_error_mean: f64,
+    zero_final_error_mean: f64,
+}
+
+/// The final error of `controls` from `s0`, simulated (NaN when the rollout fails).
+fn final_error(task: &Task, s0: &[f64], controls: &[f64], target: &[f64]) -> f64 {
+    task.final_error(s0, controls, target).unwrap_or(f64::NAN)
+}
+
+/// Greedy answers to held-out corpus prompts: parse rate, control error and final error.
+fn eval_answers(
+    policy: &Policy,
+    task: &Task,
+    corpus: &[CompactExample],
+) -> Result<AnswerScores, TrainError> {
+    if corpus.is_empty() {
+        return Ok(AnswerScores {
+            parse_success: f64::NAN,
+            control_mae: f64::NAN,
+            final_error_mean: f64::NAN,
+            zero_final_error_mean: f64::NAN,
+        });
+    }
+    let sys = task.system();
+    let values = sys.steps() * sys.control_dim();
+    let cfg = SamplingConfig {
+        greedy: true,
+        // Up to 8 tokens a value ("-1.234, ") and the closing tag.
+        max_new_tokens: 8 * values + 16,
+        ..SamplingConfig::default()
+    };
+    let prompts: Vec<Vec<u32>> = corpus
+        .iter()
+        .map(|c| policy.tok.encode(&c.prompt))
+        .collect::<Result<_, _>>()
+        .map_err(|e| TrainError::Policy(e.into()))?;
+    let answers = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
+    let (mut parsed, mut err_sum, mut fe_sum, mut zero_sum) = (0usize, 0.0, 0.0, 0.0);
+    let zero = llmctrl_tasks::decoder::zero_control(sys);
+    for (c, a) in corpus.iter().zip(&answers) {
+        let text = policy
+            .tok
+            .decode(&a.tokens)
+            .map_err(|e| TrainError::Policy(e.into()))?;
+        let decoded = task.decode(&format!("<REASONING>\n{}{text}", c.prompt));
+        if !decoded.fallback {
+            parsed += 1;
+            err_sum += decoded
+                .controls
+                .iter()
+                .zip(&c.controls)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f64>()
+                / values as f64;
+            fe_sum += final_error(task, &c.initial_state, &decoded.controls, &c.target);
+            zero_sum += final_error(task, &c.initial_state, &zero, &c.target);
+        }
+    }
+    let mean = |s: f64| {
+        if parsed > 0 {
+            s / parsed as f64
+        } else {
+            f64::NAN
+        }
+    };
+    Ok(AnswerScores {
+        parse_success: parsed as f64 / corpus.len() as f64,
+        control_mae: mean(err_sum),
+        final_error_mean: mean(fe_sum),
+        zero_final_error_mean: mean(zero_sum),
+    })
+}
+
+fn evaluate(
+    policy: &Policy,
+    task: &Task,
+    eval_examples: &[Example],
+    eval: &[CompactExample],
+    cfg: &PretrainConfig,
+    step: usize,
+) -> Result<PretrainEval, TrainError> {
+    let n = cfg.eval_samples.min(eval.len());
+    let loss = eval_loss(policy, &eval_examples[..n], cfg.batch_size)?;
+    let a = eval_answers(policy, task, &eval[..n])?;
+    Ok(PretrainEval {
+        step,
+        loss,
+        parse_success: a.parse_success,
+        control_mae: a.control_mae,
+        final_error_mean: a.final_error_mean,
+        zero_final_error_mean: a.zero_final_error_mean,
+        answers: n,
+    })
+}
+
+fn eval_line(e: &PretrainEval) -> serde_json::Value {
+    json!({
+        "kind": "eval", "step": e.step, "eval_loss": e.loss, "parse_success": e.parse_success,
+        "control_mae": e.control_mae, "final_error_mean": e.final_error_mean,
+        "zero_final_error_mean": e.zero_final_error_mean, "answers": e.answers,
+    })
+}
+
+/// Pretrains `policy` (all parameters trainable) on `train`, evaluating on `eval`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_pretrain(
+    policy: &mut Policy,
+    task: &Task,
+    train: &[CompactExample],
+    eval: &[CompactExample],
+    cfg: &PretrainConfig,
+    paths: &PretrainPaths,
+    resume: bool,
+    show_progress: bool,
+) -> Result<PretrainReport, TrainError> {
+    crate::config::validate_pretrain(cfg)?;
+    crate::interrupt::install();
+    let started = Instant::now();
+    let device = policy.model.device().clone();
+    let examples = tokenize_corpus(policy, train)?;
+    if examples.is_empty() {
+        return Err(TrainError::Invalid("the pretraining corpus is empty".into()));
+    }
+    let eval_examples = tokenize_corpus(policy, eval)?;
+    let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
+    let (mut opt, schedule) =
+        optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
+    let mut start_step = 0;
+    let mut keep_lines = None;
+    if resume && paths.checkpoint().join(crate::checkpoint::MANIFEST).exists() {
+        let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
+        start_step = pos.step;
+        keep_lines = Some(pos.log_lines);
+        eprintln!("pretrain: resuming at step {start_step}");
+    }
+    let mut log = JsonlLog::open(&paths.log, keep_lines)?;
+    let bar = progress_bar(show_progress, cfg.steps, start_step, "pretrain");
+    let settings = NllLoop {
+        steps: cfg.steps,
+        batch_size: cfg.batch_size,
+        grad_accumulation: 1,
+        grad_clip: cfg.grad_clip,
+        control_weight: 1.0,
+        eval_every: cfg.eval_every,
+        checkpoint_every: cfg.checkpoint_every,
+        seed: cfg.seed,
+        checkpoint: paths.checkpoint(),
+        stage: "pretraining",
+    };
+    let last_loss = nll_loop(
+        policy,
+        &mut opt,
+        &schedule,
+        &vars,
+        &examples,
+        &settings,
+        &mut log,
+        start_step,
+        bar.as_ref(),
+        |policy, done, log| {
+            let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+            log.write(&eval_line(&e))?;
+            Ok(())
+        },
+    )?;
+    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
+    log.write(&eval_line(&final_eval))?;
+    let pos = crate::checkpoint::Position {
+        step: cfg.steps,
+        seed: cfg.seed,
+        log_lines: log.lines(),
+        extra: Default::default(),
+    };
+    save_state(policy, &opt, &paths.checkpoint(), &pos)?;
+    let policy_dir = policy.save(&paths.out)?;
+    let report = PretrainReport {
+        steps: cfg.steps,
+        corpus: train.len(),
+        final_train_loss: last_loss,
+        eval: final_eval,
+        wall_s: started.elapsed().as_secs_f64(),
+        policy_dir,
+    };
+    crate::step::write_report(&paths.report(), &report)?;
+    Ok(report)
+}
+
+/// Reads the report of a finished pretraining in `dir`.
+pub fn read_report(dir: &Path) -> Result<PretrainReport, TrainError> {
+    crate::step::read_report(dir)
+}
