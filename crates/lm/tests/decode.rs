@@ -220,3 +220,84 @@ fn step_matches_forward_decode_with_unmerged_lora() {
     assert!(moved > 1e-3, "LoRA changed the logits by only {moved}");
     assert_step_matches(&model, "qwen3 + unmerged LoRA", 6);
 }
+
+/// A random model at the built-in `tiny` shapes (hidden 256, 4 heads of 64 over 2 kv heads,
+/// vocabulary 1024): large enough that the products run on the thread pool and the AVX-512
+/// kernel's task split, and head_dim 64 runs the AVX2 attention kernel where the CPU has it.
+fn tiny_shaped_model() -> Model {
+    let mut cfg = config("qwen3", false, true);
+    cfg.vocab_size = 1024;
+    cfg.hidden_size = 256;
+    cfg.intermediate_size = 768;
+    cfg.num_attention_heads = 4;
+    cfg.num_key_value_heads = Some(2);
+    cfg.head_dim = Some(64);
+    let m = Model::random(cfg, 5, &Device::Cpu).unwrap();
+    perturb(&m);
+    m
+}
+
+fn last_logits(model: &Model, seq: &[u32], pos: usize) -> Vec<f32> {
+    let ids = Tensor::from_vec(seq.to_vec(), (1, seq.len()), &Device::Cpu).unwrap();
+    model
+        .forward(&ids, None)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .get(pos)
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
+/// Causality of the full forward: the logits of position i do not depend on the tokens after
+/// it, so a sequence cut after i gives the same logits there as the whole one. (An AVX-512
+/// task split that skipped row blocks of 31–40-row products broke this and nothing else saw.)
+#[test]
+fn the_full_forward_is_causal_at_every_length() {
+    let model = tiny_shaped_model();
+    let v = model.cfg.vocab_size as u32;
+    let seq: Vec<u32> = (0..140u32).map(|t| (t * 13 + 7) % v).collect();
+    let whole = {
+        let ids = Tensor::from_vec(seq.clone(), (1, seq.len()), &Device::Cpu).unwrap();
+        model.forward(&ids, None).unwrap().squeeze(0).unwrap()
+    };
+    for n in [1usize, 8, 14, 15, 31, 32, 33, 40, 64, 70, 71, 100, 129] {
+        let cut = last_logits(&model, &seq[..n], n - 1);
+        let full: Vec<f32> = whole.get(n - 1).unwrap().to_vec1().unwrap();
+        let err = max_diff(&cut, &full);
+        assert!(err < 1e-4, "position {}: max |Δlogit| = {err}", n - 1);
+    }
+}
+
+/// Prefill then decode against the full causal forward over the whole sequence: the logits of
+/// each decoded position must be those the model gives that position with no cache at all.
+#[test]
+fn decode_matches_the_full_forward_at_tiny_shapes() {
+    let model = tiny_shaped_model();
+    let v = model.cfg.vocab_size as u32;
+    for plen in [1u32, 20, 33, 70] {
+        let prompt: Vec<u32> = (0..plen).map(|t| (t * 13 + 7) % v).collect();
+        let (row, first) = model.prefill(&prompt).unwrap();
+        let mut cache = KvCache::default();
+        cache.rows.push(row);
+        let weights = DecodeWeights::new(&model).unwrap();
+        let mut seq = prompt.clone();
+        let mut logits = first;
+        for step in 0..12 {
+            let full = last_logits(&model, &seq, seq.len() - 1);
+            let err = max_diff(&full, &logits);
+            assert!(err < 1e-3, "prompt {plen}, position {}: max |Δlogit| = {err}", seq.len() - 1);
+            let next = (step as u32 * 11 + 3) % v;
+            seq.push(next);
+            logits = weights.step(&[next], &mut cache).unwrap();
+        }
+    }
+}

@@ -1,12 +1,15 @@
 //! The compact pretraining corpus (DESIGN.md §7): many expert solutions, each written as the
-//! plan line that ends every demonstration's reasoning followed by the controls in their tags.
+//! user prompt of its start, then a reasoning of one line (the plan line that ends every
+//! demonstration's reasoning) and the controls in their tags.
 //!
 //! A model trained from scratch has never seen a number. A pretrained base model brings what
 //! this corpus gives the built-in model before its SFT: the map from a start to the expert's
 //! controls, seen on tens of thousands of solved states (the experts solve one in 9 µs – 25 ms)
-//! instead of the 1,800 long demonstrations. The text is exactly the tail of a demonstration
-//! (`…Plan: optimal from [x=0.523, v=-0.300].\n</REASONING>\n<CONTROLS>\n…`), so the map is
-//! used in the full answer unchanged.
+//! instead of the 1,800 long demonstrations. Two skills are learned: reading the state out of
+//! the prompt into the plan line (a copy the SFT alone did not learn in 300 steps), and the
+//! map from the plan line to the controls. The plan line and what follows it are exactly the
+//! tail of a demonstration (`…Plan: optimal from [x=0.523, v=-0.300].\n</REASONING>\n
+//! <CONTROLS>\n…`), so both are used in the full answer unchanged.
 //!
 //! Example i draws its start from its own RNG (seed, i) on a stream apart from the
 //! demonstrations'; starts that read the same as an excluded state at the written precision
@@ -19,7 +22,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::RngExt;
 use rayon::prelude::*;
 
-use crate::answer::{format_controls, written_controls};
+use crate::answer::{format_response, written_controls};
 use crate::dataset::record_rng;
 use crate::error::TaskError;
 use crate::reasoning::plan_line;
@@ -30,9 +33,9 @@ use crate::task::Task;
 #[derive(Debug, Clone, PartialEq)]
 pub struct CompactExample {
     pub initial_state: Vec<f64>,
-    /// The plan line and the tags before the controls (not in the loss).
+    /// The user prompt of the start (not in the loss).
     pub prompt: String,
-    /// The controls and the closing tag (the loss is on these).
+    /// The one-line reasoning (the plan line) and the controls in their tags.
     pub completion: String,
     /// The expert's controls as written (3 decimals), row-major N × m.
     pub controls: Vec<f64>,
@@ -72,15 +75,18 @@ pub fn written_key(s: &[f64]) -> Vec<i64> {
     s.iter().map(|x| (x * 1000.0).round() as i64).collect()
 }
 
-/// The compact text of `controls` (row-major, already admissible) applied from `s0`.
-pub fn compact_text(task: &Task, s0: &[f64], controls: &[f64]) -> (String, String) {
+/// The compact text of `controls` (row-major, already admissible) applied from `s0`: the
+/// user prompt, and the answer whose reasoning is the plan line alone.
+pub fn compact_text(
+    task: &Task,
+    s0: &[f64],
+    target: &[f64],
+    controls: &[f64],
+) -> Result<(String, String), TaskError> {
     let sys = task.system();
-    let prompt = format!(
-        "{}\n</REASONING>\n<CONTROLS>\n",
-        plan_line(sys, Variant::Expert, &[], s0)
-    );
-    let completion = format!("{}\n</CONTROLS>", format_controls(sys, controls));
-    (prompt, completion)
+    let prompt = task.prompt_with_target(s0, target)?.user;
+    let completion = format_response(sys, &plan_line(sys, Variant::Expert, &[], s0), controls);
+    Ok((prompt, completion))
 }
 
 /// Example `index`: a start, its expert solution, and the text.
@@ -115,7 +121,7 @@ pub fn compact_example(
             continue;
         }
         let controls = written_controls(sys, &sol.controls);
-        let (prompt, completion) = compact_text(task, &s0, &controls);
+        let (prompt, completion) = compact_text(task, &s0, &sol.target, &controls)?;
         return Ok(CompactExample {
             initial_state: s0,
             prompt,

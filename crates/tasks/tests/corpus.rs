@@ -33,8 +33,7 @@ fn corpus_controls_are_the_experts_and_read_back() {
             let m = evaluate(sys, &traj, &sol.target, &CostWeights::for_system(sys));
             assert!(m.violations.is_empty(), "{name}: {:?}", m.violations);
             // The text decodes to exactly these controls, with no defect.
-            let text = format!("<REASONING>\n{}{}", e.prompt, e.completion);
-            let d = task.decode(&text);
+            let d = task.decode(&e.completion);
             assert!(d.defects.is_empty(), "{name}: {:?}", d.defects);
             assert_eq!(d.controls, e.controls);
         }
@@ -55,10 +54,16 @@ fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
         .iter()
         .find(|r| r.strategy == Strategy::Optimal)
         .expect("an optimal record");
-    let (prompt, completion) = corpus::compact_text(&task, &rec.initial_state, &rec.controls_flat());
+    let (prompt, completion) =
+        corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat())
+            .unwrap();
+    // The prompt is the demonstration's user prompt; the answer is its plan line and controls.
+    assert_eq!(prompt, rec.user_prompt);
+    let plan_at = completion.find("Plan: ").unwrap();
+    assert!(completion.starts_with("<REASONING>\n"));
     assert!(
-        rec.completion.ends_with(&format!("{prompt}{completion}")),
-        "{}\n---\n{prompt}{completion}",
+        rec.completion.ends_with(&completion[plan_at..]),
+        "{}\n---\n{completion}",
         rec.completion
     );
 }

@@ -181,7 +181,7 @@ impl PretrainConfig {
             return base;
         }
         // Orbit raising's expert takes 25 ms a start: its corpus is kept small.
-        let samples = if system == "orbit_raising" { 8_000 } else { 40_000 };
+        let samples = if system == "orbit_raising" { 8_000 } else { 20_000 };
         match preset {
             Preset::Smoke => Self {
                 steps: 4,
@@ -193,8 +193,10 @@ impl PretrainConfig {
                 ..base
             },
             Preset::Quick => Self {
-                steps: 1500,
+                steps: 400,
                 samples,
+                warmup_steps: 30,
+                eval_every: 100,
                 ..base
             },
             Preset::Paper => Self {
@@ -309,10 +311,14 @@ impl SftConfig {
         match preset {
             Preset::Paper => base,
             // A model trained from scratch needs a far larger rate than LoRA on a pretrained one.
+            // The built-in model arrives pretrained on the compact corpus: SFT teaches the
+            // reasoning format on top, at half the from-scratch rate, with the plan line and
+            // the controls weighted 3:1 against the reasoning.
             Preset::Quick => Self {
-                steps: 600,
-                lr: if full_parameters { 2e-3 } else { base.lr },
-                warmup_steps: 30,
+                steps: 300,
+                lr: if full_parameters { 1e-3 } else { base.lr },
+                control_weight: if full_parameters { 3.0 } else { 1.0 },
+                warmup_steps: 20,
                 eval_every: 200,
                 eval_loss_samples: 20,
                 eval_generate_samples: 10,

@@ -68,8 +68,8 @@ impl PretrainPaths {
     }
 }
 
-/// Tokenises corpus examples: the plan line and tags as the prompt, the controls as the
-/// completion, all of which are control tokens.
+/// Tokenises corpus examples as SFT tokenises demonstrations: the user prompt, then the
+/// answer (plan line and controls), which is all in the loss.
 pub fn tokenize_corpus(
     policy: &Policy,
     corpus: &[CompactExample],
@@ -77,16 +77,14 @@ pub fn tokenize_corpus(
     corpus
         .iter()
         .map(|c| {
-            let enc = |t: &str| {
-                policy
-                    .tok
-                    .encode(t)
-                    .map_err(|e| TrainError::Policy(e.into()))
-            };
+            let completion = policy
+                .tok
+                .encode(&c.completion)
+                .map_err(|e| TrainError::Policy(e.into()))?;
             Ok(Example::new(
-                enc(&c.prompt)?,
-                enc(&c.completion)?,
-                Some(0),
+                policy.prompt_ids(&c.prompt)?,
+                completion,
+                None,
                 policy.eos(),
             ))
         })
@@ -124,15 +122,14 @@ fn eval_answers(
     let values = sys.steps() * sys.control_dim();
     let cfg = SamplingConfig {
         greedy: true,
-        // Up to 8 tokens a value ("-1.234, ") and the closing tag.
-        max_new_tokens: 8 * values + 16,
+        // Up to 8 tokens a value ("-1.234, "), the plan line and the tags.
+        max_new_tokens: 8 * values + 96,
         ..SamplingConfig::default()
     };
     let prompts: Vec<Vec<u32>> = corpus
         .iter()
-        .map(|c| policy.tok.encode(&c.prompt))
-        .collect::<Result<_, _>>()
-        .map_err(|e| TrainError::Policy(e.into()))?;
+        .map(|c| policy.prompt_ids(&c.prompt))
+        .collect::<Result<_, _>>()?;
     let answers = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
     let (mut parsed, mut err_sum, mut fe_sum, mut zero_sum) = (0usize, 0.0, 0.0, 0.0);
     let zero = llmctrl_tasks::decoder::zero_control(sys);
@@ -141,7 +138,7 @@ fn eval_answers(
             .tok
             .decode(&a.tokens)
             .map_err(|e| TrainError::Policy(e.into()))?;
-        let decoded = task.decode(&format!("<REASONING>\n{}{text}", c.prompt));
+        let decoded = task.decode(&text);
         if !decoded.fallback {
             parsed += 1;
             err_sum += decoded

@@ -29,8 +29,9 @@ pub struct Example {
     pub ids: Vec<u32>,
     /// Tokens of the prompt (not in the loss).
     pub prompt_len: usize,
-    /// First token of the control values (after `<CONTROLS>`); `ids.len()` when there are
-    /// none. Tokens from here on carry the control weight in the loss.
+    /// First token of the plan line (the reasoning's last line, which restates the start)
+    /// and the controls after it; `ids.len()` when there is none. Tokens from here on carry
+    /// the control weight in the loss.
     pub control_from: usize,
 }
 
@@ -50,11 +51,11 @@ impl Example {
     }
 }
 
-/// The marker after which the control values start.
-const CONTROLS_OPEN: &str = "<CONTROLS>\n";
+/// The line before which the weighted part of a completion starts: the plan line.
+const PLAN_LINE: &str = "\nPlan: ";
 
-/// Tokenises a completion and finds the token where its control values start: the tokens of
-/// the text up to `<CONTROLS>\n` must be a prefix of the whole text's tokens (they are for
+/// Tokenises a completion and finds the token where its plan line starts: the tokens of the
+/// text up to that line's newline must be a prefix of the whole text's tokens (they are for
 /// the byte-level BPE, which never merges across a newline), otherwise no token is weighted.
 pub fn completion_ids(
     policy: &Policy,
@@ -67,9 +68,9 @@ pub fn completion_ids(
             .map_err(|e| TrainError::Policy(e.into()))
     };
     let ids = enc(completion)?;
-    let at = match completion.find(CONTROLS_OPEN) {
+    let at = match completion.rfind(PLAN_LINE) {
         Some(i) => {
-            let head = enc(&completion[..i + CONTROLS_OPEN.len()])?;
+            let head = enc(&completion[..i + 1])?;
             ids.starts_with(&head).then_some(head.len())
         }
         None => None,

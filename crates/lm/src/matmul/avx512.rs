@@ -240,11 +240,14 @@ pub(crate) fn gemm(
         pack_b(rhs, p0, kc, j0, nc, &mut bp);
         let bp = &bp;
         let nc_panels = nc.div_ceil(NR);
-        let split = n_split.min(nc_panels);
-        let per_split = nc_panels.div_ceil(split);
-        let tasks = m_tasks * nc_panels.div_ceil(per_split);
+        let per_split = nc_panels.div_ceil(n_split.min(nc_panels));
+        // The column chunks actually made: rounding `per_split` up can leave fewer than
+        // `n_split` (8 panels in splits of 2 are 4 chunks, not 6). Tasks are indexed by this
+        // count; indexing them by the requested split skipped whole row tasks.
+        let chunks = nc_panels.div_ceil(per_split);
+        let tasks = m_tasks * chunks;
         let task = |t: usize, ap: &mut Vec<f32>| {
-            let (ti, tj) = (t / split, t % split);
+            let (ti, tj) = (t / chunks, t % chunks);
             let i0 = ti * per_task * MR;
             let rows = (per_task * MR).min(m - i0);
             let panels = (tj * per_split)..((tj + 1) * per_split).min(nc_panels);

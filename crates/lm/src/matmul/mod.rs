@@ -188,6 +188,12 @@ mod tests {
             (64, 70, 32),
             (29, 100, 600),
             (200, 65, 130),
+            // Few row panels and a column count whose split rounds to fewer chunks than
+            // asked for (3 row tasks × 8 column panels): the shapes of a 31–40-token
+            // sequence through the built-in model's 256-wide layers.
+            (31, 256, 256),
+            (40, 256, 768),
+            (71, 768, 256),
         ];
         for &(m, n, k) in &shapes {
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
