@@ -13,7 +13,7 @@ use std::path::Path;
 /// The size of the built-in model. The default is ≈ 3.4 M parameters with a 1024-token
 /// vocabulary: small enough to train from scratch on 2 CPU cores in minutes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct TinySpec {
     pub vocab_size: usize,
     pub hidden_size: usize,

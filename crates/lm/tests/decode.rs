@@ -264,12 +264,12 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 fn the_full_forward_is_causal_at_every_length() {
     let model = tiny_shaped_model();
     let v = model.cfg.vocab_size as u32;
-    let seq: Vec<u32> = (0..140u32).map(|t| (t * 13 + 7) % v).collect();
+    let seq: Vec<u32> = (0..900u32).map(|t| (t * 13 + 7) % v).collect();
     let whole = {
         let ids = Tensor::from_vec(seq.clone(), (1, seq.len()), &Device::Cpu).unwrap();
         model.forward(&ids, None).unwrap().squeeze(0).unwrap()
     };
-    for n in [1usize, 8, 14, 15, 31, 32, 33, 40, 64, 70, 71, 100, 129] {
+    for n in [1usize, 8, 14, 15, 31, 32, 33, 40, 64, 70, 71, 100, 129, 255, 257, 300, 513, 700, 899] {
         let cut = last_logits(&model, &seq[..n], n - 1);
         let full: Vec<f32> = whole.get(n - 1).unwrap().to_vec1().unwrap();
         let err = max_diff(&cut, &full);

@@ -33,7 +33,7 @@ use crate::task::Task;
 #[derive(Debug, Clone, PartialEq)]
 pub struct CompactExample {
     pub initial_state: Vec<f64>,
-    /// The user prompt of the start (not in the loss).
+    /// The prompt of the start, system and user, as in a demonstration (not in the loss).
     pub prompt: String,
     /// The one-line reasoning (the plan line) and the controls in their tags.
     pub completion: String,
@@ -76,7 +76,9 @@ pub fn written_key(s: &[f64]) -> Vec<i64> {
 }
 
 /// The compact text of `controls` (row-major, already admissible) applied from `s0`: the
-/// user prompt, and the answer whose reasoning is the plan line alone.
+/// prompt of a demonstration (the copy from the user prompt into the plan line must be
+/// learned behind the system prompt: learned without it, it did not carry over to SFT), and
+/// the answer whose reasoning is the plan line alone.
 pub fn compact_text(
     task: &Task,
     s0: &[f64],
@@ -84,7 +86,7 @@ pub fn compact_text(
     controls: &[f64],
 ) -> Result<(String, String), TaskError> {
     let sys = task.system();
-    let prompt = task.prompt_with_target(s0, target)?.user;
+    let prompt = task.prompt_with_target(s0, target)?.text();
     let completion = format_response(sys, &plan_line(sys, Variant::Expert, &[], s0), controls);
     Ok((prompt, completion))
 }

@@ -57,8 +57,8 @@ fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
     let (prompt, completion) =
         corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat())
             .unwrap();
-    // The prompt is the demonstration's user prompt; the answer is its plan line and controls.
-    assert_eq!(prompt, rec.user_prompt);
+    // The prompt is the demonstration's; the answer is its plan line and controls.
+    assert_eq!(prompt, rec.prompt);
     let plan_at = completion.find("Plan: ").unwrap();
     assert!(completion.starts_with("<REASONING>\n"));
     assert!(

@@ -153,6 +153,8 @@ pub struct PretrainConfig {
     pub eval_samples: usize,
     pub checkpoint_every: usize,
     pub seed: u64,
+    /// The size of the built-in model that pretraining builds.
+    pub model: llmctrl_lm::TinySpec,
 }
 
 impl Default for PretrainConfig {
@@ -169,6 +171,7 @@ impl Default for PretrainConfig {
             eval_samples: 64,
             checkpoint_every: 200,
             seed: 0,
+            model: llmctrl_lm::TinySpec::default(),
         }
     }
 }
@@ -218,6 +221,23 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
     }
     if !(c.grad_clip >= 0.0) || !(c.weight_decay >= 0.0) {
         return bad("grad_clip and weight_decay must be >= 0");
+    }
+    let m = &c.model;
+    if m.hidden_size == 0
+        || m.num_hidden_layers == 0
+        || m.num_hidden_layers > 64
+        || m.num_attention_heads == 0
+        || m.num_key_value_heads == 0
+        || m.num_attention_heads % m.num_key_value_heads != 0
+        || m.head_dim == 0
+        || m.head_dim % 2 != 0
+        || m.hidden_size > 8192
+        || m.intermediate_size == 0
+        || m.intermediate_size > 32768
+        || !(256..=65536).contains(&m.vocab_size)
+        || !(64..=32768).contains(&m.max_position_embeddings)
+    {
+        return bad("model: a built-in model needs 1-64 layers, hidden 1-8192, intermediate 1-32768, heads a multiple of kv heads, an even head_dim, vocab 256-65536 and 64-32768 positions");
     }
     Ok(())
 }

@@ -56,8 +56,17 @@ impl Policy {
 
     /// The built-in `tiny` model: a BPE tokenizer trained on `corpus` and a fresh model.
     pub fn tiny(corpus: &[String], seed: u64, device: &Device) -> Result<Self, PolicyError> {
-        let (model, tok) =
-            llmctrl_lm::build_tiny(corpus, &llmctrl_lm::TinySpec::default(), seed, device)?;
+        Self::tiny_with(corpus, &llmctrl_lm::TinySpec::default(), seed, device)
+    }
+
+    /// [`Policy::tiny`] of another size.
+    pub fn tiny_with(
+        corpus: &[String],
+        spec: &llmctrl_lm::TinySpec,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, PolicyError> {
+        let (model, tok) = llmctrl_lm::build_tiny(corpus, spec, seed, device)?;
         Ok(Self {
             model,
             tok,

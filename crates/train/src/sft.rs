@@ -108,8 +108,37 @@ pub fn pack(examples: &[&Example]) -> (PackedBatch, Vec<(usize, u32)>) {
     (batch, scored)
 }
 
-/// [`pack`] with each scored token's loss weight: `control_weight` for the control values
-/// and the closing tag, 1 for the rest of the completion.
+/// Tokens that every example of a micro-batch starts with (the system prompt and the fixed
+/// start of the user prompt), at most each one's prompt; 0 when fewer than 16 are shared.
+fn shared_prefix(examples: &[&Example]) -> usize {
+    let Some(first) = examples.first() else {
+        return 0;
+    };
+    let mut n = examples.iter().map(|e| e.prompt_len).min().unwrap_or(0);
+    for e in &examples[1..] {
+        n = n.min(
+            first
+                .ids
+                .iter()
+                .zip(&e.ids)
+                .take_while(|(a, b)| a == b)
+                .count(),
+        );
+    }
+    // Keep at least one prompt token of each example outside the prefix, so that the first
+    // scored token is predicted from a row of the example's own.
+    let n = n.min(examples.iter().map(|e| e.prompt_len).min().unwrap_or(0).saturating_sub(1));
+    if examples.len() > 1 && n >= 16 {
+        n
+    } else {
+        0
+    }
+}
+
+/// [`pack`] with each scored token's loss weight: `control_weight` for the plan line and
+/// the controls, 1 for the rest of the completion. The prompt tokens that all examples share
+/// (the system prompt) are packed once and the examples continue them: causal attention
+/// makes this the same computation as one copy per example, at a fraction of the cost.
 pub fn pack_weighted(
     examples: &[&Example],
     control_weight: f64,
@@ -117,10 +146,18 @@ pub fn pack_weighted(
     let mut batch = PackedBatch::new();
     let mut scored = Vec::new();
     let mut weights = Vec::new();
+    let shared = shared_prefix(examples);
+    let prefix = (shared > 0).then(|| batch.push(&examples[0].ids[..shared]));
     for e in examples {
-        let start = batch.push(&e.ids);
+        let start = match prefix {
+            Some(p) => batch
+                .push_continuation(p, &e.ids[shared..])
+                .expect("the prefix row was pushed above"),
+            None => batch.push(&e.ids),
+        };
         for j in e.prompt_len.max(1)..e.ids.len() {
-            scored.push((start + j - 1, e.ids[j]));
+            // Row of token j − 1, the one that predicts token j (never in the prefix).
+            scored.push((start + j - 1 - shared, e.ids[j]));
             weights.push(if j >= e.control_from {
                 control_weight
             } else {
@@ -559,4 +596,61 @@ where
 /// Reads the report of a finished stage in `dir`.
 pub fn read_report(dir: &Path) -> Result<SftReport, TrainError> {
     crate::step::read_report(dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn fixture_model() -> Model {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../lm/tests/fixtures/qwen3");
+        llmctrl_lm::weights::load_hf_model(&dir, &Device::Cpu).unwrap()
+    }
+
+    /// Packing the shared prompt once gives every scored token the log-probability it has
+    /// when each example carries its own copy of the prompt.
+    #[test]
+    fn a_shared_prompt_packed_once_scores_as_separate_copies() {
+        let model = fixture_model();
+        let v = model.cfg.vocab_size as u32;
+        let prefix: Vec<u32> = (0..20u32).map(|t| (t * 7 + 1) % v).collect();
+        let examples: Vec<Example> = (0..3u32)
+            .map(|r| {
+                let mut prompt = prefix.clone();
+                prompt.extend((0..3 + r).map(|t| (t * 5 + r * 11 + 2) % v));
+                let completion: Vec<u32> = (0..6 + r).map(|t| (t * 3 + r + 4) % v).collect();
+                Example::new(prompt, completion, Some(2), 0)
+            })
+            .collect();
+        let refs: Vec<&Example> = examples.iter().collect();
+        assert_eq!(shared_prefix(&refs), 20);
+        let (shared, scored, weights) = pack_weighted(&refs, 3.0);
+        let mut separate = PackedBatch::new();
+        let mut scored_sep = Vec::new();
+        for e in &refs {
+            let start = separate.push(&e.ids);
+            for j in e.prompt_len..e.ids.len() {
+                scored_sep.push((start + j - 1, e.ids[j]));
+            }
+        }
+        let (a, _) = model
+            .token_logprobs(&shared, &scored, 1.0, None, false)
+            .unwrap();
+        let (b, _) = model
+            .token_logprobs(&separate, &scored_sep, 1.0, None, false)
+            .unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+        // The weights: 1 before each example's control_from, 3 from it on (EOS included).
+        let expect: Vec<f64> = refs
+            .iter()
+            .flat_map(|e| {
+                (e.prompt_len..e.ids.len()).map(|j| if j >= e.control_from { 3.0 } else { 1.0 })
+            })
+            .collect();
+        assert_eq!(weights, expect);
+    }
 }

@@ -34,6 +34,9 @@ pub struct Args {
     /// Continue from out/checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Where the JSONL log goes (default: OUT/logs/pretrain.jsonl).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
     /// Replace a finished pretraining in OUT.
     #[arg(long)]
     pub force: bool,
@@ -53,6 +56,7 @@ pub fn pretrain_stage(
     eval: &[Record],
     cfg: &PretrainConfig,
     out: &Path,
+    log: PathBuf,
     resume: bool,
     progress: bool,
 ) -> anyhow::Result<PretrainReport> {
@@ -63,7 +67,16 @@ pub fn pretrain_stage(
         &out.join("config.toml"),
         toml::to_string(cfg)?.as_bytes(),
     )?;
-    let mut policy: Policy = base_policy("tiny", None, train, out, cfg.seed, resume, &device)?;
+    let mut policy: Policy = base_policy(
+        "tiny",
+        None,
+        &cfg.model,
+        train,
+        out,
+        cfg.seed,
+        resume,
+        &device,
+    )?;
     policy.prepare_training(None, cfg.seed)?;
     let exclude: Vec<Vec<f64>> = eval.iter().map(|r| r.initial_state.clone()).collect();
     let t = std::time::Instant::now();
@@ -92,7 +105,7 @@ pub fn pretrain_stage(
     let held = examples.split_off(examples.len().saturating_sub(HELD_OUT.min(examples.len() / 2)));
     let paths = PretrainPaths {
         out: out.to_path_buf(),
-        log: out.join("logs").join("pretrain.jsonl"),
+        log,
     };
     Ok(run_pretrain(
         &mut policy,
@@ -129,6 +142,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &eval,
         &cfg,
         &args.out,
+        args.log
+            .clone()
+            .unwrap_or_else(|| args.out.join("logs").join("pretrain.jsonl")),
         args.resume,
         !args.json,
     )?;

@@ -35,7 +35,7 @@ pub struct Args {
     /// Dataset size (default: 2000, or 40 for smoke).
     #[arg(long)]
     pub samples: Option<usize>,
-    /// Eval-split states evaluated per controller (default: smoke 4, quick 50, paper 200).
+    /// Eval-split states evaluated per controller (default: smoke 4, quick 100, paper 200).
     #[arg(long)]
     pub eval_states: Option<usize>,
     /// TOML overrides for the pretraining stage (the built-in model only; `steps = 0` skips it).
@@ -124,7 +124,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         .unwrap_or(if preset == Preset::Smoke { 40 } else { 2000 });
     let eval_states = args.eval_states.unwrap_or(match preset {
         Preset::Smoke => 4,
-        Preset::Quick => 50,
+        Preset::Quick => 100,
         Preset::Paper => 200,
     });
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -174,6 +174,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
             &eval,
             &pretrain_cfg,
             &pretrain_dir,
+            logs.join("pretrain.jsonl"),
             resume,
             true,
         )?;

@@ -104,6 +104,7 @@ pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
 pub fn base_policy(
     model: &str,
     init: Option<&Path>,
+    spec: &llmctrl_lm::TinySpec,
     train: &[Record],
     out: &Path,
     seed: u64,
@@ -132,7 +133,7 @@ pub fn base_policy(
         .iter()
         .flat_map(|r| [r.prompt.clone(), r.completion.clone()])
         .collect();
-    let p = Policy::tiny(&corpus, seed, device)?;
+    let p = Policy::tiny_with(&corpus, spec, seed, device)?;
     llmctrl_lm::save_pretrained(&p.model, &p.tok, &base_dir)
         .context("saving the tiny base model")?;
     Ok(Policy {
@@ -161,7 +162,16 @@ pub fn sft_stage(
         &out.join("config.toml"),
         toml::to_string(cfg)?.as_bytes(),
     )?;
-    let mut policy = base_policy(model, init, train, out, cfg.seed, resume, &device)?;
+    let mut policy = base_policy(
+        model,
+        init,
+        &llmctrl_lm::TinySpec::default(),
+        train,
+        out,
+        cfg.seed,
+        resume,
+        &device,
+    )?;
     policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
     let paths = SftPaths {
         out: out.to_path_buf(),
