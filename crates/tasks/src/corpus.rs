@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use crate::answer::{format_response, written_controls};
 use crate::dataset::record_rng;
 use crate::error::TaskError;
+use crate::prompt::Prompt;
 use crate::reasoning::plan_line;
 use crate::strategy::{self, Variant};
 use crate::task::Task;
@@ -35,6 +36,9 @@ pub struct CompactExample {
     pub initial_state: Vec<f64>,
     /// The prompt of the start, system and user, as in a demonstration (not in the loss).
     pub prompt: String,
+    /// The user prompt alone: where the copy of the state into the plan line is learned
+    /// first, with no system prompt between them.
+    pub user_prompt: String,
     /// The one-line reasoning (the plan line) and the controls in their tags.
     pub completion: String,
     /// The expert's controls as written (3 decimals), row-major N × m.
@@ -76,17 +80,15 @@ pub fn written_key(s: &[f64]) -> Vec<i64> {
 }
 
 /// The compact text of `controls` (row-major, already admissible) applied from `s0`: the
-/// prompt of a demonstration (the copy from the user prompt into the plan line must be
-/// learned behind the system prompt: learned without it, it did not carry over to SFT), and
-/// the answer whose reasoning is the plan line alone.
+/// prompt of a demonstration, and the answer whose reasoning is the plan line alone.
 pub fn compact_text(
     task: &Task,
     s0: &[f64],
     target: &[f64],
     controls: &[f64],
-) -> Result<(String, String), TaskError> {
+) -> Result<(Prompt, String), TaskError> {
     let sys = task.system();
-    let prompt = task.prompt_with_target(s0, target)?.text();
+    let prompt = task.prompt_with_target(s0, target)?;
     let completion = format_response(sys, &plan_line(sys, Variant::Expert, &[], s0), controls);
     Ok((prompt, completion))
 }
@@ -126,7 +128,8 @@ pub fn compact_example(
         let (prompt, completion) = compact_text(task, &s0, &sol.target, &controls)?;
         return Ok(CompactExample {
             initial_state: s0,
-            prompt,
+            prompt: prompt.text(),
+            user_prompt: prompt.user,
             completion,
             controls,
             target: sol.target,

@@ -58,7 +58,7 @@ fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
         corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat())
             .unwrap();
     // The prompt is the demonstration's; the answer is its plan line and controls.
-    assert_eq!(prompt, rec.prompt);
+    assert_eq!(prompt.text(), rec.prompt);
     let plan_at = completion.find("Plan: ").unwrap();
     assert!(completion.starts_with("<REASONING>\n"));
     assert!(

@@ -91,6 +91,11 @@ pub struct SftConfig {
     /// mean NLL). The ~300 near-constant reasoning tokens otherwise outweigh the few dozen
     /// tokens that carry the controls.
     pub control_weight: f64,
+    /// Compact-corpus examples (full prompt, plan line, controls) added to each micro-batch
+    /// of the built-in model's SFT: they keep the copy of the state into the plan line and
+    /// the map to the controls that pretraining taught, which SFT on the demonstrations
+    /// alone overwrote (0: none; a pretrained model has no corpus stage).
+    pub replay: usize,
     /// Evaluate every this many steps (0 = only at the end).
     pub eval_every: usize,
     /// Eval-split records scored for loss at each evaluation.
@@ -120,6 +125,7 @@ impl Default for SftConfig {
             max_seq_len: 1024,
             grad_clip: 1.0,
             control_weight: 1.0,
+            replay: 0,
             eval_every: 100,
             eval_loss_samples: 50,
             eval_generate_samples: 20,
@@ -195,9 +201,12 @@ impl PretrainConfig {
                 checkpoint_every: 2,
                 ..base
             },
+            // Detumbling's 30 torques make its examples about twice as long: half the batch
+            // keeps the stage near the others' 11 minutes on 2 cores.
             Preset::Quick => Self {
                 steps: 400,
                 samples,
+                batch_size: if system == "detumbling" { 16 } else { 32 },
                 warmup_steps: 30,
                 eval_every: 100,
                 ..base
@@ -319,7 +328,7 @@ pub fn paper_grpo_steps(system: &str) -> usize {
 
 impl SftConfig {
     /// The preset for `system`; the `tiny` model trains all parameters (no LoRA).
-    pub fn preset(preset: Preset, full_parameters: bool) -> Self {
+    pub fn preset(preset: Preset, system: &str, full_parameters: bool) -> Self {
         let base = Self {
             lora: if full_parameters {
                 None
@@ -336,8 +345,17 @@ impl SftConfig {
             // the controls weighted 3:1 against the reasoning.
             Preset::Quick => Self {
                 steps: 300,
-                lr: if full_parameters { 1e-3 } else { base.lr },
+                lr: if full_parameters { 5e-4 } else { base.lr },
                 control_weight: if full_parameters { 3.0 } else { 1.0 },
+                replay: match (full_parameters, system) {
+                    (false, _) => 0,
+                    (true, "detumbling") => 4,
+                    (true, _) => 8,
+                },
+                // Detumbling's demonstrations (30 torques) run past 1024 tokens with the
+                // built-in tokenizer; skipping them biased its data to the short ones.
+                max_seq_len: if full_parameters { 1536 } else { base.max_seq_len },
+                eval_max_new_tokens: 1024,
                 warmup_steps: 20,
                 eval_every: 200,
                 eval_loss_samples: 20,
@@ -372,7 +390,9 @@ impl GrpoConfig {
             // The tiny model learns at a higher rate than a 4B LoRA; fewer warm-up steps.
             Preset::Quick => Self {
                 steps: 60,
-                lr: if full_parameters { 2e-5 } else { 5e-6 },
+                max_new_tokens: 1024,
+                // 2e-5 moved the built-in model by a KL of 0.002 in 60 steps: nothing.
+                lr: if full_parameters { 1e-4 } else { 5e-6 },
                 warmup_steps: 5,
                 checkpoint_every: 20,
                 ..base

@@ -68,27 +68,50 @@ impl PretrainPaths {
     }
 }
 
-/// Tokenises corpus examples as SFT tokenises demonstrations: the user prompt, then the
-/// answer (plan line and controls), which is all in the loss.
+/// Where the scored part of a compact answer starts: the plan line. The `<REASONING>` tag
+/// before it goes with the prompt, so the corpus never teaches a one-line reasoning: trained
+/// on, it did (SFT with replay answered with the plan line alone, and GRPO's sampled answers
+/// shrank to 99 tokens).
+const SCORED_FROM: &str = "Plan: ";
+
+/// Tokenises corpus examples: the prompt as SFT tokenises a demonstration's, with the
+/// answer's opening tag, then the plan line and the controls, which are in the loss. Every
+/// other example carries the user prompt alone (`user_only`): behind the 250-token system
+/// prompt alone, the copy of the state into the plan line was not found in 200 steps, and
+/// learned without it, it did not carry over to the full prompt. The mix learns it on the
+/// short form and keeps it on the long one.
 pub fn tokenize_corpus(
     policy: &Policy,
     corpus: &[CompactExample],
+    user_only: bool,
 ) -> Result<Vec<Example>, TrainError> {
     corpus
         .iter()
-        .map(|c| {
-            let completion = policy
-                .tok
-                .encode(&c.completion)
-                .map_err(|e| TrainError::Policy(e.into()))?;
-            Ok(Example::new(
-                policy.prompt_ids(&c.prompt)?,
-                completion,
-                None,
-                policy.eos(),
-            ))
+        .enumerate()
+        .map(|(i, c)| {
+            let prompt = if user_only && i % 2 == 1 {
+                &c.user_prompt
+            } else {
+                &c.prompt
+            };
+            let (head, answer) = split_answer(&c.completion);
+            let enc = |t: &str| {
+                policy
+                    .tok
+                    .encode(t)
+                    .map_err(|e| TrainError::Policy(e.into()))
+            };
+            let mut ids = policy.prompt_ids(prompt)?;
+            ids.extend(enc(head)?);
+            Ok(Example::new(ids, enc(answer)?, None, policy.eos()))
         })
         .collect()
+}
+
+/// The answer's opening (up to the plan line) and the scored rest.
+fn split_answer(completion: &str) -> (&str, &str) {
+    let at = completion.find(SCORED_FROM).unwrap_or(0);
+    completion.split_at(at)
 }
 
 /// What greedy answers to held-out corpus prompts scored.
@@ -128,7 +151,17 @@ fn eval_answers(
     };
     let prompts: Vec<Vec<u32>> = corpus
         .iter()
-        .map(|c| policy.prompt_ids(&c.prompt))
+        .map(|c| -> Result<Vec<u32>, TrainError> {
+            let mut ids = policy.prompt_ids(&c.prompt)?;
+            let head = split_answer(&c.completion).0;
+            ids.extend(
+                policy
+                    .tok
+                    .encode(head)
+                    .map_err(|e| TrainError::Policy(e.into()))?,
+            );
+            Ok(ids)
+        })
         .collect::<Result<_, _>>()?;
     let answers = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
     let (mut parsed, mut err_sum, mut fe_sum, mut zero_sum) = (0usize, 0.0, 0.0, 0.0);
@@ -138,7 +171,7 @@ fn eval_answers(
             .tok
             .decode(&a.tokens)
             .map_err(|e| TrainError::Policy(e.into()))?;
-        let decoded = task.decode(&text);
+        let decoded = task.decode(&format!("{}{text}", split_answer(&c.completion).0));
         if !decoded.fallback {
             parsed += 1;
             err_sum += decoded
@@ -213,11 +246,11 @@ pub fn run_pretrain(
     crate::interrupt::install();
     let started = Instant::now();
     let device = policy.model.device().clone();
-    let examples = tokenize_corpus(policy, train)?;
+    let examples = tokenize_corpus(policy, train, true)?;
     if examples.is_empty() {
         return Err(TrainError::Invalid("the pretraining corpus is empty".into()));
     }
-    let eval_examples = tokenize_corpus(policy, eval)?;
+    let eval_examples = tokenize_corpus(policy, eval, false)?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let (mut opt, schedule) =
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
@@ -237,6 +270,7 @@ pub fn run_pretrain(
         grad_accumulation: 1,
         grad_clip: cfg.grad_clip,
         control_weight: 1.0,
+        replay: 0,
         eval_every: cfg.eval_every,
         checkpoint_every: cfg.checkpoint_every,
         seed: cfg.seed,
@@ -249,6 +283,7 @@ pub fn run_pretrain(
         &schedule,
         &vars,
         &examples,
+        &[],
         &settings,
         &mut log,
         start_step,

@@ -361,6 +361,7 @@ pub fn run_sft(
     task: &Task,
     train: &[Record],
     eval: &[Record],
+    replay: &[llmctrl_tasks::CompactExample],
     cfg: &SftConfig,
     paths: &SftPaths,
     resume: bool,
@@ -385,6 +386,12 @@ pub fn run_sft(
         ));
     }
     let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
+    let replay_examples = crate::pretrain::tokenize_corpus(policy, replay, false)?;
+    if cfg.replay > 0 && replay_examples.is_empty() {
+        return Err(TrainError::Invalid(
+            "replay > 0 needs a compact corpus (the built-in model's pretraining stage)".into(),
+        ));
+    }
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let trainable_params: usize = vars.iter().map(|v| v.elem_count()).sum();
     let (mut opt, schedule) =
@@ -406,6 +413,7 @@ pub fn run_sft(
         grad_accumulation: cfg.grad_accumulation,
         grad_clip: cfg.grad_clip,
         control_weight: cfg.control_weight,
+        replay: cfg.replay,
         eval_every: cfg.eval_every,
         checkpoint_every: cfg.checkpoint_every,
         seed: cfg.seed,
@@ -418,6 +426,7 @@ pub fn run_sft(
         &schedule,
         &vars,
         &examples,
+        &replay_examples,
         &settings,
         &mut log,
         start_step,
@@ -471,6 +480,8 @@ pub struct NllLoop {
     pub grad_clip: f64,
     /// Loss weight of the control-value tokens (1: plain mean NLL).
     pub control_weight: f64,
+    /// Examples of the replay set added to each micro-batch.
+    pub replay: usize,
     /// Call the evaluation every this many steps (0: never inside the loop).
     pub eval_every: usize,
     pub checkpoint_every: usize,
@@ -490,6 +501,7 @@ pub fn nll_loop<E>(
     schedule: &crate::schedule::WarmupCosine,
     vars: &[candle_core::Var],
     examples: &[Example],
+    replay: &[Example],
     s: &NllLoop,
     log: &mut JsonlLog,
     start_step: usize,
@@ -502,6 +514,7 @@ where
     let per_step = s.batch_size * s.grad_accumulation;
     let mut last_loss = f64::NAN;
     let mut perm_cache: Option<(usize, Vec<usize>)> = None;
+    let mut replay_perm: Option<(usize, Vec<usize>)> = None;
     for step in start_step..s.steps {
         let t0 = Instant::now();
         let lr = schedule.lr(step);
@@ -527,6 +540,24 @@ where
                         .unwrap_or(0)]
                 })
                 .collect();
+            let mut batch = batch;
+            if !replay.is_empty() {
+                for j in 0..s.replay {
+                    let g = (step * s.grad_accumulation + micro) * s.replay + j;
+                    let epoch = g / replay.len();
+                    if replay_perm.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                        replay_perm = Some((
+                            epoch,
+                            permutation(replay.len(), mix_seed(s.seed, epoch as u64, 4)),
+                        ));
+                    }
+                    let at = replay_perm
+                        .as_ref()
+                        .map(|(_, p)| p[g % replay.len()])
+                        .unwrap_or(0);
+                    batch.push(&replay[at]);
+                }
+            }
             let (loss, n, g) = completion_nll_grads(
                 &policy.model,
                 &batch,

@@ -108,7 +108,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
     let sft_cfg: SftConfig = layered(
         SftConfig {
             seed: args.seed,
-            ..SftConfig::preset(preset, full)
+            ..SftConfig::preset(preset, system, full)
         },
         args.sft_config.as_deref(),
     )?;

@@ -177,16 +177,47 @@ pub fn sft_stage(
         out: out.to_path_buf(),
         log,
     };
+    let replay = replay_corpus(task, model, train, eval, cfg, progress)?;
     Ok(run_sft(
         &mut policy,
         task,
         train,
         eval,
+        &replay,
         cfg,
         &paths,
         resume,
         progress,
     )?)
+}
+
+/// The compact examples SFT replays (`cfg.replay` per micro-batch): the first of the
+/// pretraining corpus of the same seed, eval states excluded; none for a pretrained model.
+fn replay_corpus(
+    task: &Task,
+    model: &str,
+    train: &[Record],
+    eval: &[Record],
+    cfg: &SftConfig,
+    progress: bool,
+) -> anyhow::Result<Vec<llmctrl_tasks::CompactExample>> {
+    let _ = train;
+    if cfg.replay == 0 || model != "tiny" {
+        return Ok(Vec::new());
+    }
+    let exclude: Vec<Vec<f64>> = eval.iter().map(|r| r.initial_state.clone()).collect();
+    let wanted = (cfg.replay * cfg.grad_accumulation * cfg.steps).clamp(1, 4096);
+    let (examples, _) = llmctrl_tasks::corpus::generate(
+        task,
+        &llmctrl_tasks::CorpusOptions {
+            samples: wanted,
+            seed: cfg.seed,
+            progress,
+            ..llmctrl_tasks::CorpusOptions::default()
+        },
+        &exclude,
+    )?;
+    Ok(examples)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -195,7 +226,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (train, eval) = read_data(&args.data, task.name())?;
     let full = args.model == "tiny";
     let cfg: SftConfig = layered(
-        SftConfig::preset(parse_preset(&args.preset)?, full),
+        SftConfig::preset(parse_preset(&args.preset)?, task.name(), full),
         args.config.as_deref(),
     )?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
@@ -247,7 +278,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("sft.toml");
         std::fs::write(&file, "steps = 3\ncontrol_weight = 2.5\n").unwrap();
-        let preset = SftConfig::preset(Preset::Quick, true);
+        let preset = SftConfig::preset(Preset::Quick, "double_integrator", true);
         assert!(preset.lora.is_none());
         let cfg: SftConfig = layered(preset.clone(), Some(&file)).unwrap();
         assert!(cfg.lora.is_none(), "a file that does not name lora turned it on");
