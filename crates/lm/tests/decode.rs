@@ -269,7 +269,9 @@ fn the_full_forward_is_causal_at_every_length() {
         let ids = Tensor::from_vec(seq.clone(), (1, seq.len()), &Device::Cpu).unwrap();
         model.forward(&ids, None).unwrap().squeeze(0).unwrap()
     };
-    for n in [1usize, 8, 14, 15, 31, 32, 33, 40, 64, 70, 71, 100, 129, 255, 257, 300, 513, 700, 899] {
+    for n in [
+        1usize, 8, 14, 15, 31, 32, 33, 40, 64, 70, 71, 100, 129, 255, 257, 300, 513, 700, 899,
+    ] {
         let cut = last_logits(&model, &seq[..n], n - 1);
         let full: Vec<f32> = whole.get(n - 1).unwrap().to_vec1().unwrap();
         let err = max_diff(&cut, &full);
@@ -294,7 +296,11 @@ fn decode_matches_the_full_forward_at_tiny_shapes() {
         for step in 0..12 {
             let full = last_logits(&model, &seq, seq.len() - 1);
             let err = max_diff(&full, &logits);
-            assert!(err < 1e-3, "prompt {plen}, position {}: max |Δlogit| = {err}", seq.len() - 1);
+            assert!(
+                err < 1e-3,
+                "prompt {plen}, position {}: max |Δlogit| = {err}",
+                seq.len() - 1
+            );
             let next = (step as u32 * 11 + 3) % v;
             seq.push(next);
             logits = weights.step(&[next], &mut cache).unwrap();

@@ -199,7 +199,14 @@ fn long_rows_match_autograd() {
     let mut model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
     model.set_all_trainable(true);
     compare_rows(&model, 1.0, None, 0, true, "qwen3, long rows");
-    compare_rows(&model, 1.0, None, 40, true, "qwen3, long rows, shared prompt");
+    compare_rows(
+        &model,
+        1.0,
+        None,
+        40,
+        true,
+        "qwen3, long rows, shared prompt",
+    );
 }
 
 #[test]

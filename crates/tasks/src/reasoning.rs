@@ -725,6 +725,15 @@ fn law(variant: Variant, params: &[(String, f64)]) -> String {
 /// applied to, in one fixed form. The controls follow from exactly these numbers, so this
 /// line is also the whole input of the compact pretraining corpus ([`crate::corpus`]): the
 /// map from state to controls that pretraining teaches is used here unchanged.
-pub fn plan_line(sys: &dyn System, variant: Variant, params: &[(String, f64)], s0: &[f64]) -> String {
-    format!("Plan: {} from [{}].", law(variant, params), state_list(sys, s0))
+pub fn plan_line(
+    sys: &dyn System,
+    variant: Variant,
+    params: &[(String, f64)],
+    s0: &[f64],
+) -> String {
+    format!(
+        "Plan: {} from [{}].",
+        law(variant, params),
+        state_list(sys, s0)
+    )
 }

@@ -55,8 +55,7 @@ fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
         .find(|r| r.strategy == Strategy::Optimal)
         .expect("an optimal record");
     let (prompt, completion) =
-        corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat())
-            .unwrap();
+        corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat()).unwrap();
     // The prompt is the demonstration's; the answer is its plan line and controls.
     assert_eq!(prompt.text(), rec.prompt);
     let plan_at = completion.find("Plan: ").unwrap();
@@ -77,11 +76,17 @@ fn corpus_is_reproducible_and_excludes_eval_states() {
     let (c, _) = corpus::generate(&task, &opts(64, 6), &[]).unwrap();
     assert_ne!(a, c);
     // Exclude a third of the first corpus's starts: a corpus with the same seed redraws them.
-    let excluded: Vec<Vec<f64>> = a.iter().step_by(3).map(|e| e.initial_state.clone()).collect();
+    let excluded: Vec<Vec<f64>> = a
+        .iter()
+        .step_by(3)
+        .map(|e| e.initial_state.clone())
+        .collect();
     let (d, _) = corpus::generate(&task, &opts(64, 5), &excluded).unwrap();
     let keys: std::collections::HashSet<Vec<i64>> =
         excluded.iter().map(|s| written_key(s)).collect();
-    assert!(d.iter().all(|e| !keys.contains(&written_key(&e.initial_state))));
+    assert!(d
+        .iter()
+        .all(|e| !keys.contains(&written_key(&e.initial_state))));
     assert_eq!(d.len(), 64);
     // The starts that were not excluded are drawn exactly as before.
     assert_eq!(d[1], a[1]);

@@ -166,9 +166,16 @@ proptest! {
         let text = mutate(&valid, &ops);
         let d = task.decode(&text);
         assert_admissible(&task, &d.controls);
-        // Any damage to the tags or the value count is reported.
+        // Any damage to the tags or the value count is reported. Tags are read without
+        // regard to case or blanks inside the brackets (`</ ReASONING>` is the tag), so only
+        // other damage must be reported.
+        let upper: String = text
+            .to_ascii_uppercase()
+            .chars()
+            .filter(|c| !c.is_whitespace())
+            .collect();
         let tags_intact = ["<REASONING>", "</REASONING>", "<CONTROLS>", "</CONTROLS>"]
-            .iter().all(|t| text.contains(t));
+            .iter().all(|t| upper.contains(t));
         if !tags_intact {
             prop_assert!(!d.defects.is_empty());
         }

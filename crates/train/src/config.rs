@@ -190,7 +190,11 @@ impl PretrainConfig {
             return base;
         }
         // Orbit raising's expert takes 25 ms a start: its corpus is kept small.
-        let samples = if system == "orbit_raising" { 8_000 } else { 20_000 };
+        let samples = if system == "orbit_raising" {
+            8_000
+        } else {
+            20_000
+        };
         match preset {
             Preset::Smoke => Self {
                 steps: 4,
@@ -228,7 +232,8 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
     if !(c.lr > 0.0 && c.lr.is_finite()) {
         return bad("lr must be a positive number");
     }
-    if !(c.grad_clip >= 0.0) || !(c.weight_decay >= 0.0) {
+    let non_negative = |x: f64| x >= 0.0 && x.is_finite();
+    if !non_negative(c.grad_clip) || !non_negative(c.weight_decay) {
         return bad("grad_clip and weight_decay must be >= 0");
     }
     let m = &c.model;
@@ -237,9 +242,9 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
         || m.num_hidden_layers > 64
         || m.num_attention_heads == 0
         || m.num_key_value_heads == 0
-        || m.num_attention_heads % m.num_key_value_heads != 0
+        || !m.num_attention_heads.is_multiple_of(m.num_key_value_heads)
         || m.head_dim == 0
-        || m.head_dim % 2 != 0
+        || !m.head_dim.is_multiple_of(2)
         || m.hidden_size > 8192
         || m.intermediate_size == 0
         || m.intermediate_size > 32768
@@ -354,7 +359,11 @@ impl SftConfig {
                 },
                 // Detumbling's demonstrations (30 torques) run past 1024 tokens with the
                 // built-in tokenizer; skipping them biased its data to the short ones.
-                max_seq_len: if full_parameters { 1536 } else { base.max_seq_len },
+                max_seq_len: if full_parameters {
+                    1536
+                } else {
+                    base.max_seq_len
+                },
                 eval_max_new_tokens: 1024,
                 warmup_steps: 20,
                 eval_every: 200,

@@ -16,8 +16,8 @@ pub mod sft;
 pub mod step;
 
 pub use config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
-pub use pretrain::{run_pretrain, PretrainPaths, PretrainReport};
 pub use grpo::{run_grpo, GrpoPaths, GrpoReport};
 pub use policy::Policy;
+pub use pretrain::{run_pretrain, PretrainPaths, PretrainReport};
 pub use sft::{run_sft, SftPaths, SftReport};
 pub use step::TrainError;

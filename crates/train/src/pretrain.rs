@@ -248,7 +248,9 @@ pub fn run_pretrain(
     let device = policy.model.device().clone();
     let examples = tokenize_corpus(policy, train, true)?;
     if examples.is_empty() {
-        return Err(TrainError::Invalid("the pretraining corpus is empty".into()));
+        return Err(TrainError::Invalid(
+            "the pretraining corpus is empty".into(),
+        ));
     }
     let eval_examples = tokenize_corpus(policy, eval, false)?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
@@ -256,7 +258,12 @@ pub fn run_pretrain(
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
     let mut start_step = 0;
     let mut keep_lines = None;
-    if resume && paths.checkpoint().join(crate::checkpoint::MANIFEST).exists() {
+    if resume
+        && paths
+            .checkpoint()
+            .join(crate::checkpoint::MANIFEST)
+            .exists()
+    {
         let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
         start_step = pos.step;
         keep_lines = Some(pos.log_lines);

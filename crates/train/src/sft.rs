@@ -37,7 +37,12 @@ pub struct Example {
 
 impl Example {
     /// A prompt and a completion, tokenised apart and joined, then EOS.
-    pub fn new(prompt: Vec<u32>, completion: Vec<u32>, control_at: Option<usize>, eos: u32) -> Self {
+    pub fn new(
+        prompt: Vec<u32>,
+        completion: Vec<u32>,
+        control_at: Option<usize>,
+        eos: u32,
+    ) -> Self {
         let prompt_len = prompt.len();
         let mut ids = prompt;
         ids.extend(completion);
@@ -127,7 +132,14 @@ fn shared_prefix(examples: &[&Example]) -> usize {
     }
     // Keep at least one prompt token of each example outside the prefix, so that the first
     // scored token is predicted from a row of the example's own.
-    let n = n.min(examples.iter().map(|e| e.prompt_len).min().unwrap_or(0).saturating_sub(1));
+    let n = n.min(
+        examples
+            .iter()
+            .map(|e| e.prompt_len)
+            .min()
+            .unwrap_or(0)
+            .saturating_sub(1),
+    );
     if examples.len() > 1 && n >= 16 {
         n
     } else {
@@ -635,7 +647,8 @@ mod tests {
     use candle_core::Device;
 
     fn fixture_model() -> Model {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../lm/tests/fixtures/qwen3");
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../lm/tests/fixtures/qwen3");
         llmctrl_lm::weights::load_hf_model(&dir, &Device::Cpu).unwrap()
     }
 

@@ -50,6 +50,7 @@ const HELD_OUT: usize = 256;
 
 /// The pretraining stage: a fresh `tiny` (tokenizer from the demonstrations), the compact
 /// corpus (eval states excluded), and the run into `out`.
+#[allow(clippy::too_many_arguments)]
 pub fn pretrain_stage(
     task: &Task,
     train: &[Record],
@@ -68,14 +69,7 @@ pub fn pretrain_stage(
         toml::to_string(cfg)?.as_bytes(),
     )?;
     let mut policy: Policy = base_policy(
-        "tiny",
-        None,
-        &cfg.model,
-        train,
-        out,
-        cfg.seed,
-        resume,
-        &device,
+        "tiny", None, &cfg.model, train, out, cfg.seed, resume, &device,
     )?;
     policy.prepare_training(None, cfg.seed)?;
     let exclude: Vec<Vec<f64>> = eval.iter().map(|r| r.initial_state.clone()).collect();
@@ -102,7 +96,11 @@ pub fn pretrain_stage(
             }
         );
     }
-    let held = examples.split_off(examples.len().saturating_sub(HELD_OUT.min(examples.len() / 2)));
+    let held = examples.split_off(
+        examples
+            .len()
+            .saturating_sub(HELD_OUT.min(examples.len() / 2)),
+    );
     let paths = PretrainPaths {
         out: out.to_path_buf(),
         log,

@@ -101,6 +101,7 @@ pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
 /// The policy to fine-tune: a fresh `tiny` (kept in OUT/base so a resume finds the same
 /// tokenizer and initial weights), a `tiny` pretrained by `llmctrl pretrain` (`init`, its
 /// `model/` directory), or a pretrained model.
+#[allow(clippy::too_many_arguments)]
 pub fn base_policy(
     model: &str,
     init: Option<&Path>,
@@ -177,7 +178,7 @@ pub fn sft_stage(
         out: out.to_path_buf(),
         log,
     };
-    let replay = replay_corpus(task, model, train, eval, cfg, progress)?;
+    let replay = replay_corpus(task, model, eval, cfg, progress)?;
     Ok(run_sft(
         &mut policy,
         task,
@@ -196,12 +197,10 @@ pub fn sft_stage(
 fn replay_corpus(
     task: &Task,
     model: &str,
-    train: &[Record],
     eval: &[Record],
     cfg: &SftConfig,
     progress: bool,
 ) -> anyhow::Result<Vec<llmctrl_tasks::CompactExample>> {
-    let _ = train;
     if cfg.replay == 0 || model != "tiny" {
         return Ok(Vec::new());
     }
@@ -281,7 +280,10 @@ mod tests {
         let preset = SftConfig::preset(Preset::Quick, "double_integrator", true);
         assert!(preset.lora.is_none());
         let cfg: SftConfig = layered(preset.clone(), Some(&file)).unwrap();
-        assert!(cfg.lora.is_none(), "a file that does not name lora turned it on");
+        assert!(
+            cfg.lora.is_none(),
+            "a file that does not name lora turned it on"
+        );
         assert_eq!((cfg.steps, cfg.control_weight), (3, 2.5));
         assert_eq!(cfg.lr, preset.lr);
         std::fs::write(&file, "stepz = 3\n").unwrap();
