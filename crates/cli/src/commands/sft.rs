@@ -87,11 +87,27 @@ where
         _ => anyhow::bail!("a stage config serialises to a table"),
     };
     for (k, v) in overlay {
+        if let Some(bad) = non_finite(&v) {
+            return Err(input_error(format!(
+                "--config {}: {k} holds {bad}: numbers must be finite",
+                path.display()
+            )));
+        }
         let v = serde_json::to_value(v).context("converting the config")?;
         base.insert(k, v);
     }
     serde_json::from_value(serde_json::Value::Object(base))
         .map_err(|e| input_error(format!("--config {}: {e}", path.display())))
+}
+
+/// A NaN or infinite float anywhere in `v` (JSON, the merge's medium, has neither).
+fn non_finite(v: &toml::Value) -> Option<f64> {
+    match v {
+        toml::Value::Float(x) if !x.is_finite() => Some(*x),
+        toml::Value::Array(a) => a.iter().find_map(non_finite),
+        toml::Value::Table(t) => t.values().find_map(non_finite),
+        _ => None,
+    }
 }
 
 pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
@@ -286,6 +302,9 @@ mod tests {
         );
         assert_eq!((cfg.steps, cfg.control_weight), (3, 2.5));
         assert_eq!(cfg.lr, preset.lr);
+        std::fs::write(&file, "lr = nan\n").unwrap();
+        let err = layered(preset.clone(), Some(&file)).unwrap_err().to_string();
+        assert!(err.contains("lr") && err.contains("finite"), "{err}");
         std::fs::write(&file, "stepz = 3\n").unwrap();
         let err = layered(preset, Some(&file)).unwrap_err().to_string();
         assert!(err.contains("stepz"), "{err}");
