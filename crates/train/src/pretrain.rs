@@ -68,11 +68,12 @@ impl PretrainPaths {
     }
 }
 
-/// Where the scored part of a compact answer starts: the plan line. The `<REASONING>` tag
-/// before it goes with the prompt, so the corpus never teaches a one-line reasoning: trained
-/// on, it did (SFT with replay answered with the plan line alone, and GRPO's sampled answers
-/// shrank to 99 tokens).
-const SCORED_FROM: &str = "Plan: ";
+/// Where the scored part of a compact answer starts: after the plan line's first word. The
+/// `<REASONING>` tag and `Plan:` go with the prompt, so the corpus never teaches that a
+/// reasoning starts with the plan line: scored, it did (SFT with replay answered with the
+/// plan line alone, 98 tokens). Scoring from `Plan:` on was not enough, since the last prompt
+/// token's row predicts the first scored token, `Plan` itself.
+const SCORED_AFTER: &str = "Plan:";
 
 /// Tokenises corpus examples: the prompt as SFT tokenises a demonstration's, with the
 /// answer's opening tag, then the plan line and the controls, which are in the loss. Every
@@ -108,9 +109,11 @@ pub fn tokenize_corpus(
         .collect()
 }
 
-/// The answer's opening (up to the plan line) and the scored rest.
+/// The answer's opening (up to and with `Plan:`) and the scored rest.
 fn split_answer(completion: &str) -> (&str, &str) {
-    let at = completion.find(SCORED_FROM).unwrap_or(0);
+    let at = completion
+        .find(SCORED_AFTER)
+        .map_or(0, |i| i + SCORED_AFTER.len());
     completion.split_at(at)
 }
 
@@ -326,4 +329,20 @@ pub fn run_pretrain(
 /// Reads the report of a finished pretraining in `dir`.
 pub fn read_report(dir: &Path) -> Result<PretrainReport, TrainError> {
     crate::step::read_report(dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Nothing before the plan line's numbers is scored: not the opening tag, and not the
+    /// word `Plan`, which the row of the opening tag would learn to predict.
+    #[test]
+    fn the_scored_answer_starts_inside_the_plan_line() {
+        let text = "<REASONING>\nPlan: optimal from [x=0.1, v=0.2].\n</REASONING>\n<CONTROLS>\n0.1\n</CONTROLS>";
+        let (head, scored) = split_answer(text);
+        assert_eq!(head, "<REASONING>\nPlan:");
+        assert!(scored.starts_with(" optimal from [x=0.1"));
+        assert_eq!(format!("{head}{scored}"), text);
+    }
 }
