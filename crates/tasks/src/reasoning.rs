@@ -133,6 +133,16 @@ fn state_list(sys: &dyn System, s: &[f64]) -> String {
         .join(", ")
 }
 
+/// A predicted state: `x = 0.168, v = -0.010`.
+fn predicted_state(sys: &dyn System, s: &[f64]) -> String {
+    sys.states()
+        .iter()
+        .zip(s)
+        .map(|(c, x)| format!("{} = {}", c.symbol, fmt3(*x)))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn method_name(sys: &dyn System) -> &'static str {
     match sys.name() {
         "double_integrator" => "finite-horizon LQR",
@@ -519,8 +529,11 @@ fn prediction<R: rand::Rng + ?Sized>(
     let n = traj.steps();
     let mid = n / 2;
     let peak_step = peak_control(ctx).1;
-    let mid_state = state_list(sys, traj.state(mid));
-    let final_state = state_list(sys, traj.final_state());
+    // Predicted states are written `x = 0.168, v = -0.010`, unlike the start (`x=0.302`) that
+    // the plan line copies: with one form for both, the copy took the nearest bracket, a
+    // predicted state, instead of the start.
+    let mid_state = predicted_state(sys, traj.state(mid));
+    let final_state = predicted_state(sys, traj.final_state());
     let t_mid = f2(mid as f64 * sys.step_s());
     let m = ctx.metrics;
     let mut core = Vec::new();
@@ -539,9 +552,9 @@ fn prediction<R: rand::Rng + ?Sized>(
         format!("Input profile: {front}, peaking at step {peak_step}."),
     ]));
     core.push(w.pick(vec![
-        format!("By t = {t_mid} s the state is [{mid_state}], and at the end [{final_state}]."),
-        format!("Halfway (step {mid}) the simulation gives [{mid_state}]; the final state is [{final_state}]."),
-        format!("Predicted trajectory: [{mid_state}] after {mid} steps, [{final_state}] at t = {} s.", f2(sys.horizon_s())),
+        format!("By t = {t_mid} s the state is {mid_state}, and at the end {final_state}."),
+        format!("Halfway (step {mid}) the simulation gives {mid_state}; the final state is {final_state}."),
+        format!("Predicted trajectory: {mid_state} after {mid} steps, {final_state} at t = {} s.", f2(sys.horizon_s())),
     ]));
     core.push(w.pick(vec![
         format!(

@@ -303,7 +303,9 @@ mod tests {
         assert_eq!((cfg.steps, cfg.control_weight), (3, 2.5));
         assert_eq!(cfg.lr, preset.lr);
         std::fs::write(&file, "lr = nan\n").unwrap();
-        let err = layered(preset.clone(), Some(&file)).unwrap_err().to_string();
+        let err = layered(preset.clone(), Some(&file))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("lr") && err.contains("finite"), "{err}");
         std::fs::write(&file, "stepz = 3\n").unwrap();
         let err = layered(preset, Some(&file)).unwrap_err().to_string();
