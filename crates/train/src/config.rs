@@ -346,11 +346,12 @@ impl SftConfig {
             Preset::Paper => base,
             // A model trained from scratch needs a far larger rate than LoRA on a pretrained one.
             // The built-in model arrives pretrained on the compact corpus: SFT teaches the
-            // reasoning format on top, at half the from-scratch rate, with the plan line and
-            // the controls weighted 3:1 against the reasoning.
+            // reasoning format on top, with the plan line and the controls weighted 3:1
+            // against the reasoning and compact examples replayed (docs/control-quality.md:
+            // 300 steps at 5e-4 left half the answers out of format).
             Preset::Quick => Self {
-                steps: 300,
-                lr: if full_parameters { 5e-4 } else { base.lr },
+                steps: 400,
+                lr: if full_parameters { 1e-3 } else { base.lr },
                 control_weight: if full_parameters { 3.0 } else { 1.0 },
                 replay: match (full_parameters, system) {
                     (false, _) => 0,
