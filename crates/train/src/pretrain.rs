@@ -52,21 +52,9 @@ pub struct PretrainReport {
     pub policy_dir: PathBuf,
 }
 
-/// Where a pretraining run writes.
-#[derive(Debug, Clone)]
-pub struct PretrainPaths {
-    pub out: PathBuf,
-    pub log: PathBuf,
-}
-
-impl PretrainPaths {
-    pub fn checkpoint(&self) -> PathBuf {
-        self.out.join("checkpoint")
-    }
-    pub fn report(&self) -> PathBuf {
-        self.out.join("report.json")
-    }
-}
+/// Where a pretraining run writes: the stage layout of SFT (`checkpoint/`, `report.json`,
+/// the saved model, and the log).
+pub type PretrainPaths = crate::sft::SftPaths;
 
 /// Where the scored part of a compact answer starts: after the plan line's first word. The
 /// `<REASONING>` tag and `Plan:` go with the prompt, so the corpus never teaches that a
