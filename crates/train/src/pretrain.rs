@@ -14,8 +14,8 @@ use serde_json::json;
 use crate::config::PretrainConfig;
 use crate::logs::JsonlLog;
 use crate::policy::Policy;
-use crate::sft::{eval_loss, nll_loop, Example, NllLoop};
-use crate::step::{optimizer, progress_bar, restore_state, save_state, TrainError};
+use crate::sft::{checkpoint_at, eval_loss, nll_loop, resume_at, Example, NllLoop};
+use crate::step::{optimizer, progress_bar, TrainError};
 
 /// What an evaluation on held-out corpus examples measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -236,7 +236,6 @@ pub fn run_pretrain(
     crate::config::validate_pretrain(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let device = policy.model.device().clone();
     let examples = tokenize_corpus(policy, train, true)?;
     if examples.is_empty() {
         return Err(TrainError::Invalid(
@@ -247,19 +246,14 @@ pub fn run_pretrain(
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let (mut opt, schedule) =
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
-    let mut start_step = 0;
-    let mut keep_lines = None;
-    if resume
-        && paths
-            .checkpoint()
-            .join(crate::checkpoint::MANIFEST)
-            .exists()
-    {
-        let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
-        start_step = pos.step;
-        keep_lines = Some(pos.log_lines);
-        eprintln!("pretrain: resuming at step {start_step}");
-    }
+    let (start_step, keep_lines) = resume_at(
+        policy,
+        &mut opt,
+        &paths.checkpoint(),
+        cfg.seed,
+        resume,
+        "pretrain",
+    )?;
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
     let bar = progress_bar(show_progress, cfg.steps, start_step, "pretrain");
     let settings = NllLoop {
@@ -294,13 +288,7 @@ pub fn run_pretrain(
     )?;
     let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
     log.write(&eval_line(&final_eval))?;
-    let pos = crate::checkpoint::Position {
-        step: cfg.steps,
-        seed: cfg.seed,
-        log_lines: log.lines(),
-        extra: Default::default(),
-    };
-    save_state(policy, &opt, &paths.checkpoint(), &pos)?;
+    checkpoint_at(policy, &opt, &paths.checkpoint(), cfg.steps, cfg.seed, &log)?;
     let policy_dir = policy.save(&paths.out)?;
     let report = PretrainReport {
         steps: cfg.steps,

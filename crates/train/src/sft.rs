@@ -382,7 +382,6 @@ pub fn run_sft(
     crate::config::validate_sft(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let device = policy.model.device().clone();
     let (examples, skipped) = tokenize(policy, train, cfg.max_seq_len)?;
     if !skipped.is_empty() {
         eprintln!(
@@ -408,14 +407,14 @@ pub fn run_sft(
     let trainable_params: usize = vars.iter().map(|v| v.elem_count()).sum();
     let (mut opt, schedule) =
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
-    let mut start_step = 0;
-    let mut keep_lines = None;
-    if resume && paths.checkpoint().join(checkpoint::MANIFEST).exists() {
-        let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
-        start_step = pos.step;
-        keep_lines = Some(pos.log_lines);
-        eprintln!("sft: resuming at step {start_step}");
-    }
+    let (start_step, keep_lines) = resume_at(
+        policy,
+        &mut opt,
+        &paths.checkpoint(),
+        cfg.seed,
+        resume,
+        "sft",
+    )?;
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
     let bar = progress_bar(show_progress, cfg.steps, start_step, "sft");
     let mut last_eval = None;
@@ -452,13 +451,7 @@ pub fn run_sft(
     )?;
     let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
     log.write(&eval_line(&final_eval))?;
-    let pos = Position {
-        step: cfg.steps,
-        seed: cfg.seed,
-        log_lines: log.lines(),
-        extra: BTreeMap::new(),
-    };
-    save_state(policy, &opt, &paths.checkpoint(), &pos)?;
+    checkpoint_at(policy, &opt, &paths.checkpoint(), cfg.steps, cfg.seed, &log)?;
     let policy_dir = policy.save(&paths.out)?;
     let gate_passed = final_eval.format_compliance >= cfg.format_gate;
     let report = SftReport {
@@ -482,6 +475,42 @@ fn eval_line(e: &SftEval) -> serde_json::Value {
         "parse_success": e.parse_success, "final_error_mean": e.final_error_mean,
         "cost_ratio_mean": e.cost_ratio_mean, "answers": e.answers,
     })
+}
+
+/// Where a stage starts: step 0 with a fresh log, or, with `resume` and a checkpoint in
+/// `dir`, its step and the log lines it had written (weights and optimizer restored).
+pub fn resume_at(
+    policy: &Policy,
+    opt: &mut llmctrl_lm::AdamW,
+    dir: &Path,
+    seed: u64,
+    resume: bool,
+    stage: &str,
+) -> Result<(usize, Option<usize>), TrainError> {
+    if !(resume && dir.join(checkpoint::MANIFEST).exists()) {
+        return Ok((0, None));
+    }
+    let pos = restore_state(policy, opt, dir, seed, &policy.model.device().clone())?;
+    eprintln!("{stage}: resuming at step {}", pos.step);
+    Ok((pos.step, Some(pos.log_lines)))
+}
+
+/// Saves the checkpoint of step `step` (weights, optimizer, position, log length) in `dir`.
+pub fn checkpoint_at(
+    policy: &Policy,
+    opt: &llmctrl_lm::AdamW,
+    dir: &Path,
+    step: usize,
+    seed: u64,
+    log: &JsonlLog,
+) -> Result<(), TrainError> {
+    let pos = Position {
+        step,
+        seed,
+        log_lines: log.lines(),
+        extra: BTreeMap::new(),
+    };
+    save_state(policy, opt, dir, &pos)
 }
 
 /// The settings of a next-token training loop (SFT and pretraining share it).
@@ -618,13 +647,7 @@ where
         }
         let interrupted = crate::interrupt::requested();
         if (s.checkpoint_every > 0 && done % s.checkpoint_every == 0) || interrupted {
-            let pos = Position {
-                step: done,
-                seed: s.seed,
-                log_lines: log.lines(),
-                extra: BTreeMap::new(),
-            };
-            save_state(policy, opt, &s.checkpoint, &pos)?;
+            checkpoint_at(policy, opt, &s.checkpoint, done, s.seed, log)?;
         }
         if interrupted {
             return Err(TrainError::Interrupted(s.checkpoint.clone()));
