@@ -59,6 +59,8 @@ pub fn parse_state(
             sys.states()[i].symbol
         )));
     }
+    sys.check_state(&values)
+        .map_err(|why| input_error(format!("--state: {why}")))?;
     Ok(values)
 }
 

@@ -1,6 +1,7 @@
 //! `llmctrl`: train language models to act as reasoning controllers for dynamical systems.
 
 mod commands;
+mod exit;
 mod input;
 
 use clap::{Parser, Subcommand};
@@ -50,6 +51,15 @@ enum Command {
 }
 
 fn main() {
+    // A closed pipe (`llmctrl systems | head -3`) ends the process quietly, as Unix tools do,
+    // instead of a panic in `println!`. Rust ignores SIGPIPE by default; restoring the default
+    // action makes the write end the process with status 141 (sockets are unaffected: std
+    // writes to them with MSG_NOSIGNAL).
+    #[cfg(unix)]
+    // SAFETY: called first thing, before any thread exists; SIG_DFL is a valid action.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     llmctrl_lm::alloc::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
@@ -71,14 +81,7 @@ fn main() {
         Command::Run(args) => commands::run::run(args),
     };
     if let Err(err) = result {
-        // Input faults (a bad flag value, a malformed file) exit 2, as clap does for bad usage;
-        // anything else is a failure of the job itself and exits 1.
-        let code = if err.downcast_ref::<input::InputError>().is_some() {
-            2
-        } else {
-            1
-        };
         eprintln!("error: {err:#}");
-        std::process::exit(code);
+        std::process::exit(exit::code(&err));
     }
 }

@@ -118,7 +118,7 @@ fn grpo_resumed_after_sigkill_matches_an_uninterrupted_run() {
             "double_integrator",
             "--preset",
             "smoke",
-            "--force",
+            "--ignore-gate",
             "--json",
             "--adapter",
         ])

@@ -118,6 +118,14 @@ pub trait System: Send + Sync + 'static {
         vec![0.0; s0.len()]
     }
 
+    /// Why `s` is not a state this system can start from, if it is not: a number that is not
+    /// finite, a component a thousand times beyond its bound (far outside what the solvers,
+    /// the prompts and the 3-decimal answers are made for), or a physically impossible value
+    /// the system names (an orbit radius ≤ 0).
+    fn check_state(&self, s: &[f64]) -> Result<(), String> {
+        default_check_state(self, s)
+    }
+
     fn state_dim(&self) -> usize {
         self.states().len()
     }
@@ -128,6 +136,32 @@ pub trait System: Send + Sync + 'static {
     fn step_s(&self) -> f64 {
         self.horizon_s() / self.steps() as f64
     }
+}
+
+/// The checks every system's [`System::check_state`] makes: the count, finite numbers, and
+/// each component within a thousand times its bound.
+pub fn default_check_state<S: System + ?Sized>(sys: &S, s: &[f64]) -> Result<(), String> {
+    if s.len() != sys.state_dim() {
+        return Err(format!(
+            "{} has {} state values, got {}",
+            sys.name(),
+            sys.state_dim(),
+            s.len()
+        ));
+    }
+    for (c, &x) in sys.states().iter().zip(s) {
+        if !x.is_finite() {
+            return Err(format!("{} = {x} is not a finite number", c.symbol));
+        }
+        let reach = 1e3 * c.bounds.lo.abs().max(c.bounds.hi.abs()).max(1.0);
+        if !c.periodic && x.abs() > reach {
+            return Err(format!(
+                "{} = {x} {} is far outside the modelled range (|{}| <= {reach} {}; the bound is [{}, {}])",
+                c.symbol, c.unit, c.symbol, c.unit, c.bounds.lo, c.bounds.hi
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Central-difference Jacobians of `sys.dynamics` (step ∝ ∛ε, the optimum for central differences).

@@ -2,7 +2,6 @@
 //! reader never sees half a file and an interrupted run leaves no output that looks finished),
 //! and read back for plots and the report.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -16,26 +15,7 @@ pub const PER_STATE_FILE: &str = "per_state.jsonl";
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty());
-    if let Some(d) = dir {
-        std::fs::create_dir_all(d).map_err(|e| EvalError::io(d, e))?;
-    }
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "out".into());
-    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(EvalError::io(path, e));
-    }
-    Ok(())
+    llmctrl_tasks::atomic::write_atomic(path, bytes).map_err(|e| EvalError::io(path, e))
 }
 
 /// `value` as pretty JSON, written atomically.

@@ -411,14 +411,28 @@ impl Figure {
             path: path.display().to_string(),
             why,
         };
+        // Both files appear whole or not at all: the PNG is drawn to a temporary file (its
+        // extension tells the encoder the format) and renamed; the SVG is drawn in memory.
+        let tmp = dir.join(format!(
+            "{}.png",
+            llmctrl_tasks::atomic::temp_name(&format!("{name}.png"))
+        ));
+        let drawn = {
+            let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+            self.draw(&root).map_err(|w| fail(&png, w))
+        };
+        if let Err(e) =
+            drawn.and_then(|()| std::fs::rename(&tmp, &png).map_err(|e| EvalError::io(&png, e)))
         {
-            let root = BitMapBackend::new(&png, size).into_drawing_area();
-            self.draw(&root).map_err(|w| fail(&png, w))?;
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
         }
+        let mut text = String::new();
         {
-            let root = SVGBackend::new(&svg, size).into_drawing_area();
+            let root = SVGBackend::with_string(&mut text, size).into_drawing_area();
             self.draw(&root).map_err(|w| fail(&svg, w))?;
         }
+        crate::output::write_atomic(&svg, text.as_bytes())?;
         Ok(PlotFiles {
             name: name.to_string(),
             title: self.title.clone(),

@@ -164,14 +164,58 @@ impl Config {
 
     pub fn validate(&self) -> Result<()> {
         self.family()?;
+        // Sizes come from a file and are checked before anything is allocated from them: a
+        // `num_hidden_layers` of 1e15 used to abort on a 512 PB allocation. The limits are far
+        // above any model this CPU code can hold, and far below what overflows.
+        let sizes = [
+            ("vocab_size", self.vocab_size, 1 << 22),
+            ("hidden_size", self.hidden_size, 1 << 16),
+            ("intermediate_size", self.intermediate_size, 1 << 18),
+            ("num_hidden_layers", self.num_hidden_layers, 1 << 10),
+            ("num_attention_heads", self.num_attention_heads, 1 << 10),
+            ("num_key_value_heads", self.num_kv_heads(), 1 << 10),
+            (
+                "max_position_embeddings",
+                self.max_position_embeddings,
+                1 << 22,
+            ),
+        ];
+        for (name, v, max) in sizes {
+            if v == 0 || v > max {
+                return Err(LmError::Config(format!(
+                    "{name} = {v} is out of range (1..={max})"
+                )));
+            }
+        }
+        if let Some(d) = self.head_dim {
+            if d == 0 || d > 1 << 12 {
+                return Err(LmError::Config(format!(
+                    "head_dim = {d} is out of range (1..=4096)"
+                )));
+            }
+        } else if self.hidden_size < self.num_attention_heads {
+            return Err(LmError::Config(format!(
+                "hidden_size {} is smaller than num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            )));
+        }
+        if !(self.rms_norm_eps.is_finite() && self.rms_norm_eps > 0.0) {
+            return Err(LmError::Config(format!(
+                "rms_norm_eps = {} must be a positive number",
+                self.rms_norm_eps
+            )));
+        }
+        let theta = self.rope_theta();
+        if !(theta.is_finite() && theta > 1.0) {
+            return Err(LmError::Config(format!(
+                "rope_theta = {theta} must be a finite number above 1"
+            )));
+        }
         if self.hidden_act != "silu" {
             return Err(LmError::Config(format!(
                 "hidden_act `{}` is not supported; expected silu",
                 self.hidden_act
             )));
-        }
-        if self.num_attention_heads == 0 || self.num_kv_heads() == 0 {
-            return Err(LmError::Config("zero attention heads".into()));
         }
         if !self.num_attention_heads.is_multiple_of(self.num_kv_heads()) {
             return Err(LmError::Config(format!(

@@ -36,6 +36,8 @@ pub enum LmError {
     Tokenizer(String),
     #[error("generation: {0}")]
     Generation(String),
+    #[error("not finite: {0}")]
+    NonFinite(String),
     #[error("LoRA adapter: {0}")]
     Adapter(String),
 }

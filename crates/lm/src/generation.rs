@@ -56,6 +56,15 @@ pub enum FinishReason {
     Eos,
     StopString,
     MaxTokens,
+    /// The sequence filled the model's context (`max_position_embeddings`) before it ended.
+    ContextLimit,
+}
+
+impl FinishReason {
+    /// Whether the completion was cut off rather than ended by the model.
+    pub fn truncated(self) -> bool {
+        matches!(self, FinishReason::MaxTokens | FinishReason::ContextLimit)
+    }
 }
 
 /// One completion: the sampled ids (the EOS token included when it ended the sequence) and
@@ -68,7 +77,24 @@ pub struct Completion {
 }
 
 /// Draw one token from `logits` (V,); returns the token and its log-probability.
-pub fn sample_token(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (u32, f32) {
+///
+/// Logits that are not all finite are an error, not a draw: NaN compares false with every
+/// threshold, so the candidate set would come out empty (a model with corrupt weights used to
+/// panic here), and a greedy pick among NaNs is meaningless.
+pub fn sample_token(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> Result<(u32, f32)> {
+    if let Some(i) = logits.iter().position(|z| !z.is_finite()) {
+        return Err(LmError::NonFinite(format!(
+            "the model's logit for token {i} is {} (are its weights finite?)",
+            logits[i]
+        )));
+    }
+    if logits.is_empty() {
+        return Err(LmError::Generation("the model produced no logits".into()));
+    }
+    Ok(sample_finite(logits, cfg, rng))
+}
+
+fn sample_finite(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (u32, f32) {
     let t = if cfg.greedy {
         1.0
     } else {
@@ -188,6 +214,7 @@ pub fn generate(
     let mut cache = KvCache::default();
     let mut first = Vec::with_capacity(prompts.len());
     for p in prompts {
+        check_room(model, p)?;
         let (row, logits) = model.prefill(p)?;
         cache.rows.push(row);
         first.push(logits);
@@ -203,9 +230,22 @@ pub fn generate_group(
     cfg: &SamplingConfig,
     tok: Option<&Tokenizer>,
 ) -> Result<Vec<Completion>> {
+    check_room(model, prompt)?;
     let (row, logits) = model.prefill(prompt)?;
     let cache = KvCache::fork(&row, n);
     decode_loop(model, cache, vec![logits; n], cfg, tok)
+}
+
+/// A prompt must leave room for at least one new token in the model's context.
+fn check_room(model: &Model, prompt: &[u32]) -> Result<()> {
+    let max = model.cfg.max_position_embeddings;
+    if prompt.len() >= max {
+        return Err(LmError::Generation(format!(
+            "the prompt has {} tokens and leaves no room in the model's {max} positions",
+            prompt.len()
+        )));
+    }
+    Ok(())
 }
 
 fn decode_loop(
@@ -246,10 +286,10 @@ fn decode_loop(
     // `active[i]` = index into `out` of cache row i.
     let mut active: Vec<usize> = (0..n).collect();
     for step in 0..cfg.max_new_tokens {
-        let mut next = Vec::with_capacity(active.len());
+        let mut sampled = Vec::with_capacity(active.len());
         let mut keep = Vec::with_capacity(active.len());
         for (row, &i) in active.iter().enumerate() {
-            let (t, lp) = sample_token(&logits[row], cfg, &mut rng);
+            let (t, lp) = sample_token(&logits[row], cfg, &mut rng)?;
             let c = &mut out[i];
             c.tokens.push(t);
             c.logprobs.push(lp);
@@ -263,10 +303,21 @@ fn decode_loop(
                 false
             };
             keep.push(!done);
-            if !done {
-                next.push(t);
+            sampled.push(t);
+        }
+        // A row whose prompt and completion fill the context ends here with what it has (so
+        // that prompt + completion can still be scored in one pass); the others go on.
+        for (row, k) in keep.iter_mut().enumerate() {
+            if *k && cache.rows[row].len + 1 >= max_pos {
+                *k = false;
+                out[active[row]].finish = FinishReason::ContextLimit;
             }
         }
+        let next: Vec<u32> = sampled
+            .iter()
+            .zip(&keep)
+            .filter_map(|(&t, &k)| k.then_some(t))
+            .collect();
         cache.retain(&keep);
         active = active
             .into_iter()
@@ -275,11 +326,6 @@ fn decode_loop(
             .collect();
         if active.is_empty() || step + 1 == cfg.max_new_tokens {
             break;
-        }
-        if cache.rows.iter().any(|r| r.len >= max_pos) {
-            return Err(LmError::Generation(format!(
-                "sequence reached max_position_embeddings = {max_pos}"
-            )));
         }
         let flat = weights.step(&next, &mut cache)?;
         logits = flat.chunks(vocab).map(|c| c.to_vec()).collect();

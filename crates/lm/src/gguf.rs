@@ -82,6 +82,15 @@ pub fn load_gguf(path: &Path, device: &Device) -> Result<(Model, Tokenizer)> {
     let hidden = meta_u(&content, path, "llama.embedding_length")?;
     let heads = meta_u(&content, path, "llama.attention.head_count")?;
     let kv_heads = meta_u(&content, path, "llama.attention.head_count_kv").unwrap_or(heads);
+    if heads == 0 || kv_heads == 0 || hidden == 0 {
+        return Err(gg(
+            path,
+            format!(
+                "embedding_length {hidden}, head_count {heads} and head_count_kv {kv_heads} \
+                 must all be positive"
+            ),
+        ));
+    }
     let eos = meta_u(&content, path, "tokenizer.ggml.eos_token_id")
         .ok()
         .map(|x| x as u32);
@@ -114,6 +123,10 @@ pub fn load_gguf(path: &Path, device: &Device) -> Result<(Model, Tokenizer)> {
         pad_token_id: None,
         architectures: vec!["LlamaForCausalLM".into()],
     };
+
+    // The sizes are checked before any tensor is read from them.
+    cfg.validate()?;
+    check_tensor_extents(&content, &f, path)?;
 
     // GGUF name → HF name.
     let mut t = HashMap::new();
@@ -228,4 +241,52 @@ pub fn load_gguf(path: &Path, device: &Device) -> Result<(Model, Tokenizer)> {
         .get("tokenizer.chat_template")
         .and_then(|v| v.to_string().ok().cloned());
     Ok((model, tok))
+}
+
+/// Every tensor's declared extent (its element count, in checked arithmetic, times the bytes
+/// of its type) must lie inside the file: the reader allocates from these numbers, and a
+/// hostile shape such as [2^40, 2^40] overflows the product before any later check sees it.
+fn check_tensor_extents(content: &Content, f: &std::fs::File, path: &Path) -> Result<()> {
+    let file_len = f.metadata().map_err(|e| LmError::io(path, e))?.len();
+    for (name, info) in &content.tensor_infos {
+        let elems = info
+            .shape
+            .dims()
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
+            .ok_or_else(|| {
+                gg(
+                    path,
+                    format!("tensor `{name}`: shape {:?} overflows", info.shape.dims()),
+                )
+            })?;
+        // An empty tensor is no weight, and candle's reader would build a typed slice from the
+        // dangling pointer of an empty buffer (undefined behaviour; a panic in debug builds).
+        if elems == 0 {
+            return Err(gg(
+                path,
+                format!(
+                    "tensor `{name}` has no elements (shape {:?})",
+                    info.shape.dims()
+                ),
+            ));
+        }
+        let block = info.ggml_dtype.block_size() as u64;
+        let bytes = (elems / block.max(1)).checked_mul(info.ggml_dtype.type_size() as u64);
+        let end = content
+            .tensor_data_offset
+            .checked_add(info.offset)
+            .and_then(|start| start.checked_add(bytes?));
+        if end.is_none_or(|end| end > file_len) {
+            return Err(gg(
+                path,
+                format!(
+                    "tensor `{name}` (shape {:?}, {:?}) extends past the end of the file ({file_len} bytes)",
+                    info.shape.dims(),
+                    info.ggml_dtype
+                ),
+            ));
+        }
+    }
+    Ok(())
 }

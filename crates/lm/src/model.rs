@@ -77,7 +77,17 @@ fn expect(
             expected: shape.to_vec(),
         });
     }
-    Ok(x.to_dtype(DType::F32)?.to_device(dev)?)
+    let x = x.to_dtype(DType::F32)?;
+    // A NaN or inf weight poisons every logit downstream; say which tensor holds it here,
+    // where the name is still known, instead of failing later at a sampling step.
+    let values = x.flatten_all()?.to_vec1::<f32>()?;
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(LmError::NonFinite(format!(
+            "weight `{name}` holds {} at element {i}",
+            values[i]
+        )));
+    }
+    Ok(x.to_device(dev)?)
 }
 
 impl Model {
@@ -102,7 +112,9 @@ impl Model {
             Ok::<_, LmError>(Linear::new(w, b)?)
         };
         let embed = expect(&mut t, "model.embed_tokens.weight", &[v, c], dev)?;
-        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
+        // Not `with_capacity(num_hidden_layers)`: the count comes from a file, and a layer the
+        // file does not hold is a missing-tensor error below, not an allocation.
+        let mut layers = Vec::new();
         for l in 0..cfg.num_hidden_layers {
             let p = format!("model.layers.{l}");
             let (qn, kn) = if family == Family::Qwen3 {

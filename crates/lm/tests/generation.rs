@@ -202,7 +202,7 @@ fn min_p_sampling_draws_the_renormalised_distribution() {
         let n = 20_000;
         let mut counts = [0usize; 6];
         for _ in 0..n {
-            let (tok, lp) = llmctrl_lm::generation::sample_token(&logits, &cfg, &mut rng);
+            let (tok, lp) = llmctrl_lm::generation::sample_token(&logits, &cfg, &mut rng).unwrap();
             assert!((lp as f64 - p[tok as usize].ln()).abs() < 1e-5);
             counts[tok as usize] += 1;
         }
@@ -221,5 +221,69 @@ fn min_p_sampling_draws_the_renormalised_distribution() {
                 n as f64 * q
             );
         }
+    }
+}
+
+/// Issue 12, defect 1: logits that are not finite (a model with NaN weights) made the sampler
+/// index out of bounds. Each sampling path now returns an error instead.
+#[test]
+fn non_finite_logits_are_an_error_on_every_sampling_path() {
+    use llmctrl_lm::generation::sample_token;
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let configs = [
+        SamplingConfig {
+            greedy: true,
+            ..sampling(0)
+        },
+        SamplingConfig {
+            min_p: 0.1,
+            ..sampling(0)
+        },
+        SamplingConfig {
+            top_k: 3,
+            top_p: 0.9,
+            ..sampling(0)
+        },
+        sampling(0),
+    ];
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut logits = vec![0.5f32, 1.0, -2.0, 0.1];
+        logits[1] = bad;
+        for cfg in &configs {
+            let err = sample_token(&logits, cfg, &mut rng).unwrap_err();
+            assert!(err.to_string().contains("not finite"), "{err}");
+        }
+    }
+    assert!(sample_token(&[], &sampling(0), &mut rng).is_err());
+}
+
+#[test]
+fn a_prompt_that_fills_the_context_is_refused() {
+    let model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
+    let max = model.cfg.max_position_embeddings;
+    let err = generate(&model, &[vec![5u32; max]], &sampling(0), None).unwrap_err();
+    assert!(err.to_string().contains("no room"), "{err}");
+}
+
+/// Issue 12, defect 7: generation that reaches the context limit used to fail and discard
+/// everything it had generated. It now ends that row with `ContextLimit` and keeps its tokens.
+#[test]
+fn generation_stops_at_the_context_limit_with_what_it_has() {
+    let model = load_hf_model(&fixture("qwen3"), &Device::Cpu).unwrap();
+    let max = model.cfg.max_position_embeddings;
+    let cfg = SamplingConfig {
+        max_new_tokens: max + 50,
+        ..sampling(3)
+    };
+    // Two rows of different lengths: each stops when its own sequence fills the context.
+    let prompts = vec![vec![5u32; max - 10], vec![7u32; max - 4]];
+    let out = generate(&model, &prompts, &cfg, None).unwrap();
+    for (p, c) in prompts.iter().zip(&out) {
+        assert_eq!(c.finish, FinishReason::ContextLimit);
+        assert!(c.finish.truncated());
+        // Prompt and completion fill the context exactly, so they still fit one pass.
+        assert_eq!(p.len() + c.tokens.len(), max, "{}", c.tokens.len());
+        assert_eq!(c.logprobs.len(), c.tokens.len());
     }
 }

@@ -5,7 +5,7 @@
 //! collected in index order: the same seed gives the same bytes on any number of threads.
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufWriter, Write};
+use std::io::BufRead;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -335,17 +335,14 @@ pub fn write_jsonl(path: &Path, records: &[Record]) -> Result<(), TaskError> {
         path: path.display().to_string(),
         why: e.to_string(),
     };
-    let file = std::fs::File::create(path).map_err(io)?;
-    let mut out = BufWriter::new(file);
+    let mut out = Vec::new();
     for r in records {
-        let line = serde_json::to_string(r).map_err(|e| TaskError::Io {
-            path: path.display().to_string(),
-            why: e.to_string(),
-        })?;
-        out.write_all(line.as_bytes()).map_err(io)?;
-        out.write_all(b"\n").map_err(io)?;
+        serde_json::to_writer(&mut out, r).map_err(|e| io(e.into()))?;
+        out.push(b'\n');
     }
-    out.flush().map_err(io)
+    // Whole or not at all: a kill mid-write keeps the old file, and two writers to the same
+    // directory each rename a complete file of their own into place.
+    crate::atomic::write_atomic(path, &out).map_err(io)
 }
 
 /// Writes `train.jsonl` and `eval.jsonl` into `dir` (created if missing).

@@ -9,6 +9,7 @@
 //! - [`corpus`]: the compact pretraining corpus of expert solutions.
 
 pub mod answer;
+pub mod atomic;
 pub mod corpus;
 pub mod dataset;
 pub mod decoder;

@@ -618,6 +618,29 @@ fn prediction<R: rand::Rng + ?Sized>(
     (core, optional)
 }
 
+const RELAY_STRATEGY: &[&str] = &[
+    "The plan is computed from [{st}].",
+    "Everything that follows starts from [{st}].",
+    "The design starts from [{st}].",
+];
+const RELAY_PREDICTION: &[&str] = &[
+    "The plan is simulated from [{st}].",
+    "Rolling the plan out from [{st}] gives this.",
+    "The simulation starts again from [{st}].",
+];
+
+/// A sentence that restates the start in the plan line's own form, `[x=0.302, v=0.162]`.
+///
+/// The plan line copies the start just before the answer. Copied straight from the opening,
+/// across some 250 tokens of reasoning, the built-in model got it wrong in 100 of 100
+/// held-out answers (docs/control-quality.md, row 11), while the opening's copy from the
+/// prompt, some 60 tokens back, was right in 79. Restating the start in each section relays it
+/// in hops of that length.
+fn relay<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context, forms: &[&str]) -> String {
+    let st = state_list(ctx.sys, ctx.s0);
+    w.pick(forms.iter().map(|f| f.replace("{st}", &st)).collect())
+}
+
 /// Writes the reasoning for one demonstration.
 pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     let mut w = Writer { rng };
@@ -662,6 +685,7 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     let h = header(&mut w, &["Approach:", "Plan:", "Control design:"]);
     let mut strategy = Section::new(h, false);
     let mut s = strategy_section(&mut w, ctx);
+    s.insert(0, relay(&mut w, ctx, RELAY_STRATEGY));
     strategy.optional = s.split_off(1);
     strategy.core = s;
 
@@ -670,7 +694,8 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
         &["Predicted behaviour:", "Expected result:", "Prediction:"],
     );
     let mut predicted = Section::new(h, sectioned && w.coin(0.5));
-    let (core, optional) = prediction(&mut w, ctx);
+    let (mut core, optional) = prediction(&mut w, ctx);
+    core.insert(0, relay(&mut w, ctx, RELAY_PREDICTION));
     predicted.core = core;
     predicted.optional = optional;
 

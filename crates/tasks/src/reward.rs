@@ -1,9 +1,10 @@
 //! The rewards of DESIGN.md §6: R = w1·R_lqr + w2·R_terminal + w3·R_constraint + w4·R_format
 //! + w5·R_aux, with the paper's curriculum over GRPO progress and every component reported.
 //!
-//! Every component is a continuous function of the answer with no floor, so that the spread
-//! inside a group of completions survives group normalisation: a slightly better trajectory
-//! always earns a slightly larger reward.
+//! Every component is a continuous, strictly monotone function of the answer with no hard
+//! floor, so that the spread inside a group of completions survives group normalisation: a
+//! slightly better trajectory always earns a slightly larger reward. Far out, a soft floor
+//! ([`soft_floor`]) bounds each component, so that no answer, however absurd, scores −inf or NaN.
 
 use llmctrl_control::cost::{control_magnitude, evaluate, state_error, CostWeights, Metrics};
 use llmctrl_control::rollout::Simulator;
@@ -160,11 +161,12 @@ impl RewardConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RewardBreakdown {
     pub total: f64,
-    /// 1 at the expert's J, 0 at zero control's, continuous on a log scale beyond both.
+    /// 1 at the expert's J, 0 at zero control's, continuous on a log scale beyond both, with
+    /// a soft floor of −10 ([`soft_floor`]).
     pub lqr: f64,
     /// Exponential plus smoothed stepped bonus on the final error, in [0, 1].
     pub terminal: f64,
-    /// 1 when no bound is touched, decreasing without floor in the total excess.
+    /// 1 when no bound is touched, decreasing in the total excess towards a soft floor of −10.
     pub constraint: f64,
     /// 1 − Σ format penalties of the decoder's defects.
     pub format: f64,
@@ -181,6 +183,26 @@ pub struct RewardBreakdown {
     pub parsed: bool,
 }
 
+/// How far below its knee a component may fall: the lowest a component can score is
+/// `knee − FLOOR_DEPTH`.
+pub const FLOOR_DEPTH: f64 = 9.0;
+
+/// `x` above `knee`; below it, a soft floor `knee − D·tanh((knee − x)/D)` that meets the
+/// identity with the same slope at the knee and approaches `knee − D` (D = [`FLOOR_DEPTH`]).
+///
+/// Components keep growing without a floor in the range that matters (a worse answer scores
+/// lower), but are bounded: ten controls of 1.7e308 once gave a total of −inf, and one such
+/// completion turned a whole GRPO group's advantages into NaN. NaN scores as the floor.
+pub fn soft_floor(x: f64, knee: f64) -> f64 {
+    if x.is_nan() {
+        return knee - FLOOR_DEPTH;
+    }
+    if x >= knee {
+        return x;
+    }
+    knee - FLOOR_DEPTH * ((knee - x) / FLOOR_DEPTH).tanh()
+}
+
 fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -195,13 +217,16 @@ pub fn lqr_component(cost: f64, reference: &Reference) -> f64 {
         reference.zero_cost.max(0.0) + eps,
     );
     let span = (j0 / js).ln().max(std::f64::consts::LN_2);
-    1.0 - (j / js).ln() / span
+    // Above: at most 1 + ln((J* + ε)/ε)/span, reached at J = 0. Below: the soft floor from −1,
+    // twice zero control's distance from the expert on the log scale.
+    soft_floor(1.0 - (j / js).ln() / span, -1.0).min(1.0 + ((js / eps).ln() / span).min(1e3))
 }
 
 /// R_terminal on the final error `e`: exp(−e/σ) plus three bonuses that switch on smoothly
 /// (logistic in ln e) below σ, σ/3 and σ/10, normalised to 1 at e = 0.
 pub fn terminal_component(e: f64, cfg: &RewardConfig) -> f64 {
     let s = cfg.terminal_scale.max(1e-12);
+    let e = if e.is_nan() { f64::INFINITY } else { e };
     let le = (e.max(0.0) + 1e-12).ln();
     let bonus: f64 = [1.0, 3.0, 10.0]
         .iter()
@@ -214,7 +239,7 @@ pub fn terminal_component(e: f64, cfg: &RewardConfig) -> f64 {
 /// R_constraint = exp(−k·v) − v for the total normalised excess v: a validity bonus of 1 that
 /// fades as bounds are broken, and a penalty that keeps growing.
 pub fn constraint_component(v: f64, cfg: &RewardConfig) -> f64 {
-    (-cfg.violation_sharpness * v).exp() - v
+    soft_floor((-cfg.violation_sharpness * v).exp() - v, -1.0).min(1.0)
 }
 
 fn half_width(b: llmctrl_control::system::Interval) -> f64 {
@@ -310,13 +335,24 @@ pub fn reward_decoded(
     };
     // Excess per step boundary: a bound broken for the whole horizon costs about its depth,
     // not N times it.
-    let violation = (state_excess + clipped) / (sys.steps() + 1) as f64 + 0.0;
+    // Reported as a number: an overflow to inf (controls of 1e308) would be JSON null.
+    let violation = ((state_excess + clipped) / (sys.steps() + 1) as f64).min(f64::MAX);
+    let violation = if violation.is_nan() {
+        f64::MAX
+    } else {
+        violation
+    };
     let constraint = constraint_component(violation, cfg);
     let total = weights.lqr * lqr
         + weights.terminal * terminal
         + weights.constraint * constraint
         + weights.format * format
         + weights.aux * aux;
+    // Each component is finite and bounded (soft floors above; terminal, format and aux lie in
+    // fixed ranges), so the total is too; the guard keeps a NaN weight from leaking out.
+    let total = if total.is_finite() { total } else { -1e3 };
+    let cost = cost.map(|c| if c.is_finite() { c } else { f64::MAX });
+    let final_error = final_error.map(|e| if e.is_finite() { e } else { f64::MAX });
     RewardBreakdown {
         total,
         lqr,
@@ -375,7 +411,7 @@ mod tests {
     }
 
     #[test]
-    fn constraint_component_is_one_when_valid_and_has_no_floor() {
+    fn constraint_component_is_one_when_valid_and_has_no_hard_floor() {
         let cfg = RewardConfig {
             terminal_scale: 0.1,
             terminal_bonus: 0.2,
@@ -383,7 +419,34 @@ mod tests {
             curriculum: Curriculum::default(),
         };
         assert_eq!(constraint_component(0.0, &cfg), 1.0);
-        assert!(constraint_component(10.0, &cfg) < constraint_component(5.0, &cfg));
+        // Strictly decreasing through the soft floor's knee and well beyond it ...
+        let mut prev = f64::INFINITY;
+        for i in 0..200 {
+            let v = 0.05 * i as f64;
+            let r = constraint_component(v, &cfg);
+            assert!(r < prev, "not decreasing at v = {v}");
+            prev = r;
+        }
+        // ... and bounded however large the excess.
+        for v in [1e3, 1e300, f64::INFINITY, f64::NAN] {
+            let r = constraint_component(v, &cfg);
+            assert!(r.is_finite() && r >= -1.0 - FLOOR_DEPTH, "{v} -> {r}");
+        }
+    }
+
+    #[test]
+    fn the_soft_floor_meets_the_identity_smoothly_and_bounds_it() {
+        for knee in [-1.0, 0.0, 2.5] {
+            assert_eq!(soft_floor(knee + 0.3, knee), knee + 0.3);
+            // The slope at the knee is 1 from both sides.
+            let h = 1e-6;
+            let below = (soft_floor(knee, knee) - soft_floor(knee - h, knee)) / h;
+            assert!((below - 1.0).abs() < 1e-5);
+            for x in [-1e308, f64::NEG_INFINITY, f64::NAN] {
+                let y = soft_floor(x, knee);
+                assert!(y.is_finite() && y >= knee - FLOOR_DEPTH);
+            }
+        }
     }
 
     #[test]

@@ -125,3 +125,64 @@ fn groups_of_perturbed_answers_have_spread_in_every_component_that_varies() {
         }
     }
 }
+
+/// Issue 12, defect 3: ten controls of 1.7e308 gave a total of −inf, and one such completion
+/// turned a GRPO group's advantages into NaN. Every component of every answer is finite and
+/// bounded, and an absurd answer still scores below zero control.
+#[test]
+fn absurd_numbers_get_a_finite_bounded_reward_below_zero_control() {
+    use llmctrl_tasks::reward::FLOOR_DEPTH;
+    for name in NAMES {
+        let task = Task::new(name).unwrap();
+        let sys = task.system();
+        let mut rng = record_rng(3, 0);
+        let s0 = sample_initial_state(sys, &mut rng);
+        let sol = expert(sys, &s0).unwrap();
+        let reference = Reference::from_expert(sys, &s0, &sol.target, &sol.metrics).unwrap();
+        let n = sys.steps() * sys.control_dim();
+        let values = |v: &str| vec![v; n].join(", ");
+        let answers = [
+            values("1.7e308"),
+            values("-1.7e308"),
+            values("1e999"),
+            values("inf"),
+            values("NaN"),
+            values("-1e307"),
+            "1e308".to_string(),
+        ];
+        let zero_text = task.format_answer("Reasoning.", &zero_control(sys));
+        for progress in [0.0, 0.5, 1.0] {
+            let zero = task.reward(&s0, &reference, &zero_text, progress).total;
+            for a in &answers {
+                let text = format!("<REASONING>\nR.\n</REASONING>\n<CONTROLS>\n{a}\n</CONTROLS>");
+                let r = task.reward(&s0, &reference, &text, progress);
+                for (what, v) in [
+                    ("total", r.total),
+                    ("lqr", r.lqr),
+                    ("terminal", r.terminal),
+                    ("constraint", r.constraint),
+                    ("format", r.format),
+                    ("aux", r.aux),
+                    ("violation", r.violation),
+                ] {
+                    assert!(v.is_finite(), "{name} {a:.20}: {what} = {v}");
+                }
+                for v in [r.lqr, r.terminal, r.constraint, r.format, r.aux] {
+                    assert!(
+                        (-1.0 - FLOOR_DEPTH - 1e-9..=1e3).contains(&v),
+                        "{name}: {v}"
+                    );
+                }
+                // A huge angle wraps to a valid one (orbit raising steers by an angle), so
+                // only clipped channels must score below zero control.
+                if !sys.controls().iter().any(|c| c.periodic) {
+                    assert!(r.total < zero, "{name} {a:.20}: {} vs zero {zero}", r.total);
+                }
+                let json = serde_json::to_value(&r).unwrap();
+                for key in ["total", "lqr", "terminal", "constraint", "violation"] {
+                    assert!(json[key].is_number(), "{name}: {key} is {}", json[key]);
+                }
+            }
+        }
+    }
+}

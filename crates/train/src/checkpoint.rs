@@ -95,7 +95,7 @@ pub fn save(
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("checkpoint");
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = parent.join(llmctrl_tasks::atomic::temp_name(name));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
@@ -118,15 +118,36 @@ pub fn save(
     let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
     // The manifest goes last: a directory without one is never mistaken for a checkpoint.
     write_synced(&tmp.join(MANIFEST), &json).map_err(io(&tmp))?;
-    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+    // A directory cannot be renamed over another, so the old checkpoint steps aside to
+    // `<name>.prev` first. At every instant one of the two is complete: `dir` only ever
+    // appears by renaming a finished temporary directory, and `prev` is removed only once the
+    // new `dir` is in place. `load` falls back to `prev` when a crash left no `dir`.
+    let prev = previous(dir);
     if dir.exists() {
-        fs::rename(dir, &old).map_err(io(dir))?;
+        if prev.exists() {
+            fs::remove_dir_all(&prev).map_err(io(&prev))?;
+        }
+        fs::rename(dir, &prev).map_err(io(dir))?;
     }
     fs::rename(&tmp, dir).map_err(io(dir))?;
-    if old.exists() {
-        fs::remove_dir_all(&old).map_err(io(&old))?;
+    if prev.exists() {
+        fs::remove_dir_all(&prev).map_err(io(&prev))?;
     }
     Ok(())
+}
+
+/// Where the last checkpoint waits while a new one is renamed into `dir`.
+pub fn previous(dir: &Path) -> PathBuf {
+    let name = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("checkpoint");
+    dir.with_file_name(format!("{name}.prev"))
+}
+
+/// Whether `dir` (or, after a crash mid-rotation, its previous copy) holds a checkpoint.
+pub fn exists(dir: &Path) -> bool {
+    dir.join(MANIFEST).exists() || previous(dir).join(MANIFEST).exists()
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
@@ -137,16 +158,19 @@ fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 
 /// Writes one file atomically (temp file in the same directory, then rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    fs::create_dir_all(dir)?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    write_synced(&tmp, bytes)?;
-    fs::rename(&tmp, path)
+    llmctrl_tasks::atomic::write_atomic(path, bytes)
 }
 
-/// Reads and verifies a checkpoint: the position and every file's bytes.
+/// Reads and verifies a checkpoint: the position and every file's bytes. When `dir` is missing
+/// (a crash between the two renames of [`save`]), the previous checkpoint is read instead.
 pub fn load(dir: &Path) -> Result<(Position, BTreeMap<String, Vec<u8>>), CheckpointError> {
+    if !dir.exists() && previous(dir).join(MANIFEST).exists() {
+        return load_one(&previous(dir));
+    }
+    load_one(dir)
+}
+
+fn load_one(dir: &Path) -> Result<(Position, BTreeMap<String, Vec<u8>>), CheckpointError> {
     let text = fs::read(dir.join(MANIFEST)).map_err(|e| CheckpointError::NoManifest {
         dir: dir.to_path_buf(),
         why: e.to_string(),
@@ -186,6 +210,32 @@ mod tests {
         let d = std::env::temp_dir().join(format!("llmctrl-ckpt-{tag}-{}", std::process::id()));
         let _ = fs::remove_dir_all(&d);
         d
+    }
+
+    /// Issue 12, defect 10: the old rotation renamed the old checkpoint away before renaming
+    /// the new one in, so a crash between the two left no `checkpoint/`. A crash there now
+    /// leaves the previous checkpoint, which `load` and `exists` find.
+    #[test]
+    fn a_crash_between_the_renames_leaves_a_checkpoint() {
+        let root = tmpdir("rotate");
+        let dir = root.join("checkpoint");
+        let (files, pos) = sample();
+        save(&dir, &files, &pos).unwrap();
+        // The state a crash after the first rename of the next save leaves behind.
+        fs::rename(&dir, previous(&dir)).unwrap();
+        assert!(!dir.exists());
+        assert!(exists(&dir));
+        let (p, f) = load(&dir).unwrap();
+        assert_eq!((p, f), (pos.clone(), files.clone()));
+        // The next save goes through, and the stale copy is gone afterwards.
+        let newer = Position { step: 43, ..pos };
+        save(&dir, &files, &newer).unwrap();
+        assert_eq!(load(&dir).unwrap().0.step, 43);
+        assert!(!previous(&dir).exists());
+        // Two saves in a row never leave the directory without a complete checkpoint.
+        save(&dir, &files, &newer).unwrap();
+        assert!(dir.join(MANIFEST).exists() && !previous(&dir).exists());
+        fs::remove_dir_all(&root).unwrap();
     }
 
     fn sample() -> (BTreeMap<String, Vec<u8>>, Position) {

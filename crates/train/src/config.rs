@@ -448,6 +448,13 @@ pub fn validate_sft(c: &SftConfig) -> Result<(), ConfigError> {
     if !(c.control_weight > 0.0 && c.control_weight.is_finite()) {
         return bad("control_weight must be a positive number");
     }
+    let non_negative = |x: f64| x >= 0.0 && x.is_finite();
+    if !non_negative(c.grad_clip) || !non_negative(c.weight_decay) {
+        return bad("grad_clip and weight_decay must be numbers >= 0");
+    }
+    if !(0.0..=1.0).contains(&c.format_gate) {
+        return bad("format_gate must lie in [0, 1]");
+    }
     Ok(())
 }
 
@@ -462,8 +469,33 @@ pub fn validate_grpo(c: &GrpoConfig) -> Result<(), ConfigError> {
     if !(c.epsilon > 0.0 && c.epsilon < 1.0) {
         return bad("epsilon must lie in (0, 1)");
     }
-    if c.beta < 0.0 || c.temperature.is_nan() || c.temperature <= 0.0 {
-        return bad("beta must be ≥ 0 and temperature > 0");
+    let number = |x: f64| x.is_finite();
+    if !(number(c.lr) && c.lr > 0.0) {
+        return bad("lr must be a positive number");
+    }
+    if !(number(c.beta) && c.beta >= 0.0) {
+        return bad("beta must be a number ≥ 0");
+    }
+    if !(number(c.temperature) && c.temperature > 0.0) {
+        return bad("temperature must be a finite number > 0");
+    }
+    if !(number(c.top_p) && c.top_p > 0.0 && c.top_p <= 1.0) {
+        return bad("top_p must lie in (0, 1] (1 turns it off)");
+    }
+    if !(number(c.min_p) && (0.0..1.0).contains(&c.min_p)) {
+        return bad("min_p must lie in [0, 1) (0 turns it off)");
+    }
+    if !(number(c.grad_clip) && c.grad_clip >= 0.0) {
+        return bad("grad_clip must be a number ≥ 0 (0 turns it off)");
+    }
+    if !(number(c.weight_decay) && c.weight_decay >= 0.0) {
+        return bad("weight_decay must be a number ≥ 0");
+    }
+    if !(0.0..=1.0).contains(&c.format_gate) {
+        return bad("format_gate must lie in [0, 1]");
+    }
+    if c.max_new_tokens == 0 {
+        return bad("max_new_tokens must be at least 1");
     }
     Ok(())
 }

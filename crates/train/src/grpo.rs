@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
-use llmctrl_lm::{Completion, FinishReason, Model, PackedBatch, SamplingConfig, Tape};
+use llmctrl_lm::{Completion, Model, PackedBatch, SamplingConfig, Tape};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -282,7 +282,7 @@ pub fn run_grpo(
     let mut start_step = 0;
     let mut keep_lines = None;
     let mut before = None;
-    if resume && paths.checkpoint().join(checkpoint::MANIFEST).exists() {
+    if resume && checkpoint::exists(&paths.checkpoint()) {
         let pos = restore_state(policy, &mut opt, &paths.checkpoint(), cfg.seed, &device)?;
         start_step = pos.step;
         keep_lines = Some(pos.log_lines);
@@ -353,7 +353,7 @@ pub fn run_grpo(
                 for (j, &lp) in c.logprobs.iter().enumerate() {
                     old[row * l + j] = lp;
                 }
-                if cfg.mask_truncated && c.finish == FinishReason::MaxTokens {
+                if cfg.mask_truncated && c.finish.truncated() {
                     trunc[row * l..(row + 1) * l].fill(0.0);
                 }
             }

@@ -25,15 +25,15 @@ impl JsonlLog {
                 .collect::<Result<_, _>>()?,
             _ => Vec::new(),
         };
-        let mut file = OpenOptions::new()
-            .create(true)
-            .write(true)
-            .truncate(true)
-            .open(path)?;
+        // The kept lines replace the file atomically, so a kill here loses nothing; the steps
+        // to come are appended one whole line per write.
+        let mut text = String::new();
         for l in &kept {
-            writeln!(file, "{l}")?;
+            text.push_str(l);
+            text.push('\n');
         }
-        file.flush()?;
+        llmctrl_tasks::atomic::write_atomic(path, text.as_bytes())?;
+        let file = OpenOptions::new().append(true).open(path)?;
         Ok(Self {
             path: path.to_path_buf(),
             file,
@@ -42,8 +42,9 @@ impl JsonlLog {
     }
 
     pub fn write(&mut self, value: &serde_json::Value) -> std::io::Result<()> {
-        writeln!(self.file, "{value}")?;
-        self.file.flush()?;
+        // One write call per line: a concurrent reader or a kill never sees half a line.
+        let line = format!("{value}\n");
+        self.file.write_all(line.as_bytes())?;
         self.lines += 1;
         Ok(())
     }

@@ -487,7 +487,7 @@ pub fn resume_at(
     resume: bool,
     stage: &str,
 ) -> Result<(usize, Option<usize>), TrainError> {
-    if !(resume && dir.join(checkpoint::MANIFEST).exists()) {
+    if !(resume && checkpoint::exists(dir)) {
         return Ok((0, None));
     }
     let pos = restore_state(policy, opt, dir, seed, &policy.model.device().clone())?;

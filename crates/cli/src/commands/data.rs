@@ -21,10 +21,16 @@ pub struct Args {
     /// Output directory (created if missing).
     #[arg(long)]
     out: PathBuf,
+    /// Replace a dataset already in OUT.
+    #[arg(long)]
+    force: bool,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
 }
+
+/// More records than this are a typo, not a dataset (10 M demonstrations are tens of GB).
+const MAX_SAMPLES: usize = 10_000_000;
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.samples < 2 {
@@ -33,7 +39,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.samples
         )));
     }
+    if args.samples > MAX_SAMPLES {
+        return Err(input_error(format!(
+            "--samples: {} is more than the {MAX_SAMPLES} records a dataset may hold",
+            args.samples
+        )));
+    }
     let task = Task::from_system(parse_system(&args.system)?);
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(input_error(format!(
+            "--out {} is a file; `data` writes a directory (train.jsonl and eval.jsonl)",
+            args.out.display()
+        )));
+    }
+    let train = args.out.join("train.jsonl");
+    let eval = args.out.join("eval.jsonl");
+    if !args.force && (train.exists() || eval.exists()) {
+        return Err(input_error(format!(
+            "--out {} already holds a dataset: pass --force to replace it, or choose another --out",
+            args.out.display()
+        )));
+    }
     let opts = GenerateOptions {
         samples: args.samples,
         seed: args.seed,
@@ -44,8 +70,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let data = task.generate(&opts)?;
     let secs = start.elapsed().as_secs_f64();
     llmctrl_tasks::dataset::write_dataset(&args.out, &data)?;
-    let train = args.out.join("train.jsonl");
-    let eval = args.out.join("eval.jsonl");
     if args.json {
         let out = serde_json::json!({
             "system": task.name(),

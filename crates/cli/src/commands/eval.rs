@@ -62,6 +62,9 @@ pub struct Args {
     /// Also draw the trajectory and final-error plots into OUT/plots.
     #[arg(long)]
     pub plots: bool,
+    /// Replace an evaluation already in OUT (its summary.json).
+    #[arg(long)]
+    pub force: bool,
     /// Print the summary as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -146,6 +149,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.limit == Some(0) {
         return Err(input_error("--limit 0: expected at least one state"));
     }
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(input_error(format!(
+            "--out {} is a file; `eval` writes a directory (summary.json, per_state.jsonl)",
+            args.out.display()
+        )));
+    }
+    if args.out.join(llmctrl_eval::output::SUMMARY_FILE).exists() && !args.force {
+        return Err(input_error(format!(
+            "--out {} already holds an evaluation (summary.json): pass --force to replace it, or choose another --out",
+            args.out.display()
+        )));
+    }
     let path = eval_file(&args.data);
     if !path.is_file() {
         return Err(input_error(format!(
@@ -154,7 +169,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.system
         )));
     }
-    let records = read_jsonl(&path).map_err(|e| input_error(format!("--data: {e}")))?;
+    let records = read_jsonl(&path).map_err(|e| input_error(e.to_string()))?;
     if records.is_empty() {
         return Err(input_error(format!("{}: no records", path.display())));
     }

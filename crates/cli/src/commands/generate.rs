@@ -166,6 +166,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if ids.is_empty() {
         return Err(anyhow::Error::new(InputError("the prompt is empty".into())));
     }
+    let max = model.cfg.max_position_embeddings;
+    if ids.len() >= max {
+        return Err(anyhow::Error::new(InputError(format!(
+            "the prompt has {} tokens and leaves no room in the model's {max} positions",
+            ids.len()
+        ))));
+    }
     let cfg = SamplingConfig {
         greedy: args.greedy,
         temperature: args.temperature,
@@ -197,6 +204,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!("{text}");
+        if c.finish == llmctrl_lm::FinishReason::ContextLimit {
+            eprintln!("(stopped at the model's {max}-position context)");
+        }
     }
     Ok(())
 }

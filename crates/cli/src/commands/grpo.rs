@@ -32,9 +32,12 @@ pub struct Args {
     pub preset: String,
     #[arg(long)]
     pub resume: bool,
-    /// Train even if the SFT policy did not reach the format gate.
+    /// Start over in an OUT that holds a finished or interrupted GRPO run.
     #[arg(long)]
     pub force: bool,
+    /// Train even if the SFT policy did not reach the format gate.
+    #[arg(long)]
+    pub ignore_gate: bool,
     #[arg(long)]
     pub log: Option<PathBuf>,
     #[arg(long)]
@@ -42,7 +45,7 @@ pub struct Args {
 }
 
 /// The GRPO stage: the SFT policy in `sft_dir` (checked against the format gate unless
-/// `force`) improved into `out`, with the SFT policy as the frozen reference.
+/// `ignore_gate`) improved into `out`, with the SFT policy as the frozen reference.
 #[allow(clippy::too_many_arguments)]
 pub fn grpo_stage(
     task: &Task,
@@ -54,18 +57,19 @@ pub fn grpo_stage(
     out: &Path,
     log: PathBuf,
     resume: bool,
-    force: bool,
+    ignore_gate: bool,
     progress: bool,
 ) -> anyhow::Result<GrpoReport> {
+    config::validate_grpo(cfg).map_err(|e| input_error(e.to_string()))?;
     let sft = llmctrl_train::sft::read_report(sft_dir).map_err(|e| {
         input_error(format!(
             "--adapter: {e} (is it the output directory of `llmctrl sft`?)"
         ))
     })?;
     let compliance = sft.eval.as_ref().map_or(0.0, |e| e.format_compliance);
-    if compliance < cfg.format_gate && !force {
+    if compliance < cfg.format_gate && !ignore_gate {
         return Err(input_error(format!(
-            "the SFT policy's format compliance is {:.1} %, below the gate of {:.0} %; train SFT longer or pass --force",
+            "the SFT policy's format compliance is {:.1} %, below the gate of {:.0} %; train SFT longer or pass --ignore-gate",
             100.0 * compliance,
             100.0 * cfg.format_gate
         )));
@@ -109,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.config.as_deref(),
     )?;
     config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
+    let start = super::guard::stage_out(&args.out, "GRPO", &cfg, args.resume, args.force)?;
     let log = args
         .log
         .clone()
@@ -122,8 +127,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &cfg,
         &args.out,
         log,
-        args.resume,
-        args.force,
+        start == super::guard::Start::Resume,
+        args.ignore_gate,
         !args.json,
     )?;
     if args.json {

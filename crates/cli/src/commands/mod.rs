@@ -6,6 +6,7 @@ pub mod eval;
 pub mod expert;
 pub mod generate;
 pub mod grpo;
+pub mod guard;
 pub mod parse;
 pub mod pretrain;
 pub mod prompt;

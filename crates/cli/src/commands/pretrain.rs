@@ -37,7 +37,7 @@ pub struct Args {
     /// Where the JSONL log goes (default: OUT/logs/pretrain.jsonl).
     #[arg(long)]
     pub log: Option<PathBuf>,
-    /// Replace a finished pretraining in OUT.
+    /// Start over in an OUT that holds a finished or interrupted pretraining.
     #[arg(long)]
     pub force: bool,
     /// Print the report as JSON.
@@ -128,12 +128,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if cfg.steps == 0 {
         return Err(input_error("--config: steps = 0 means no pretraining"));
     }
-    if args.out.join("report.json").exists() && !args.resume && !args.force {
-        return Err(input_error(format!(
-            "{} holds a finished pretraining: pass --force to replace it",
-            args.out.display()
-        )));
-    }
+    config::validate_pretrain(&cfg).map_err(|e| input_error(e.to_string()))?;
+    let start = super::guard::stage_out(&args.out, "pretraining", &cfg, args.resume, args.force)?;
     let report = pretrain_stage(
         &task,
         &train,
@@ -143,7 +139,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.log
             .clone()
             .unwrap_or_else(|| args.out.join("logs").join("pretrain.jsonl")),
-        args.resume,
+        start == super::guard::Start::Resume,
         !args.json,
     )?;
     if args.json {

@@ -51,7 +51,7 @@ pub struct Args {
     pub seed: u64,
     /// Run GRPO even when SFT missed the format gate (implied by the smoke preset).
     #[arg(long)]
-    pub force: bool,
+    pub ignore_gate: bool,
 }
 
 /// Everything a run was made with, written to `config.toml`.
@@ -230,7 +230,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         let t = Instant::now();
         let resume = grpo_dir.join("checkpoint").exists();
         // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
-        let force = args.force || preset == Preset::Smoke;
+        let ignore_gate = args.ignore_gate || preset == Preset::Smoke;
         let r = grpo_stage(
             &task,
             &args.model,
@@ -241,7 +241,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
             &grpo_dir,
             logs.join("grpo.jsonl"),
             resume,
-            force,
+            ignore_gate,
             true,
         )?;
         eprintln!(

@@ -47,6 +47,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let lp: Vec<f32> = next_token_logprobs(&logits, &x)?.flatten_all()?.to_vec1()?;
     let n = lp.len();
     let nll = -lp.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+    if !nll.is_finite() {
+        // A NaN here is the model's, not the text's: its logits are not finite.
+        return Err(anyhow::Error::new(llmctrl_lm::LmError::NonFinite(format!(
+            "the mean NLL under {} is {nll}: the model's logits are not finite",
+            args.model
+        ))));
+    }
     if args.json {
         let v = serde_json::json!({
             "model": args.model,

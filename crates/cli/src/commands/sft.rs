@@ -38,6 +38,9 @@ pub struct Args {
     /// Continue from out/checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start over in an OUT that holds a finished or interrupted SFT run.
+    #[arg(long)]
+    pub force: bool,
     /// Where the JSONL log goes (default: OUT/logs/sft.jsonl).
     #[arg(long)]
     pub log: Option<PathBuf>,
@@ -56,7 +59,13 @@ pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<R
                 p.display()
             )));
         }
-        let recs = read_jsonl(&p).map_err(|e| input_error(format!("{}: {e}", p.display())))?;
+        let recs = read_jsonl(&p).map_err(|e| input_error(e.to_string()))?;
+        if recs.is_empty() {
+            return Err(input_error(format!(
+                "{}: no records (an empty dataset: run `llmctrl data` to make one)",
+                p.display()
+            )));
+        }
         if let Some(r) = recs.iter().find(|r| r.system != system) {
             return Err(input_error(format!(
                 "{}: record {} is for {}, not {system}",
@@ -175,10 +184,6 @@ pub fn sft_stage(
 ) -> anyhow::Result<SftReport> {
     let device = Device::Cpu;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    llmctrl_train::checkpoint::write_atomic(
-        &out.join("config.toml"),
-        toml::to_string(cfg)?.as_bytes(),
-    )?;
     let mut policy = base_policy(
         model,
         init,
@@ -188,6 +193,10 @@ pub fn sft_stage(
         cfg.seed,
         resume,
         &device,
+    )?;
+    llmctrl_train::checkpoint::write_atomic(
+        &out.join("config.toml"),
+        toml::to_string(cfg)?.as_bytes(),
     )?;
     policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
     let paths = SftPaths {
@@ -245,6 +254,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.config.as_deref(),
     )?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
+    let start = super::guard::stage_out(&args.out, "SFT", &cfg, args.resume, args.force)?;
     let log = args
         .log
         .clone()
@@ -258,7 +268,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &cfg,
         &args.out,
         log,
-        args.resume,
+        start == super::guard::Start::Resume,
         !args.json,
     )?;
     if args.json {

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::system::{Channel, Interval, System};
+use crate::system::{default_check_state, Channel, Interval, System};
 
 /// Parameters of the orbit-raising problem; `Default` holds the classic values (DESIGN.md §3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -169,6 +169,18 @@ impl System for OrbitRaising {
             -u / r,
         ]);
         dfda.copy_from_slice(&[0.0, acc * cos_phi, -acc * sin_phi]);
+    }
+    fn check_state(&self, s: &[f64]) -> Result<(), String> {
+        // The shared checks first (count, finite, range), then the physics: gravity is
+        // μ/r², so an orbit needs a positive radius.
+        default_check_state(self, s)?;
+        if s[0] <= 0.0 {
+            return Err(format!(
+                "r = {} DU: the orbital radius must be positive",
+                s[0]
+            ));
+        }
+        Ok(())
     }
     /// The circular orbit the maximum-radius expert reaches from `s0` (DESIGN.md §3).
     fn target(&self, s0: &[f64]) -> Vec<f64> {
