@@ -24,11 +24,14 @@ use rayon::prelude::*;
 
 use crate::answer::{format_response, written_controls};
 use crate::dataset::record_rng;
+use crate::decoder::zero_control;
 use crate::error::TaskError;
 use crate::prompt::Prompt;
-use crate::reasoning::plan_line;
-use crate::strategy::{self, Variant};
+use crate::reasoning::{self, plan_line, Context};
+use crate::strategy::{self, Strategy, Variant};
 use crate::task::Task;
+use llmctrl_control::cost::{evaluate, CostWeights};
+use llmctrl_control::rollout::Simulator;
 
 /// One solved start in the compact form.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,6 +44,10 @@ pub struct CompactExample {
     pub user_prompt: String,
     /// The one-line reasoning (the plan line) and the controls in their tags.
     pub completion: String,
+    /// The answer of an optimal demonstration from this start: its full reasoning (ending
+    /// with the same plan line) and the same controls, for examples that learn to carry the
+    /// state across the reasoning.
+    pub long_completion: String,
     /// The expert's controls as written (3 decimals), row-major N × m.
     pub controls: Vec<f64>,
     /// The target the final error is measured to (orbit raising: the expert's circular orbit).
@@ -93,6 +100,40 @@ pub fn compact_text(
     Ok((prompt, completion))
 }
 
+/// The reasoning of an optimal demonstration from `s0` whose written controls are `controls`.
+fn optimal_reasoning<R: rand::Rng + ?Sized>(
+    task: &Task,
+    s0: &[f64],
+    sol: &llmctrl_control::experts::Solution,
+    controls: &[f64],
+    rng: &mut R,
+) -> Result<String, TaskError> {
+    let sys = task.system();
+    let sim = Simulator::default();
+    let weights = CostWeights::for_system(sys);
+    let traj = sim
+        .rollout(sys, s0, controls)
+        .map_err(|e| TaskError::Simulation(e.to_string()))?;
+    let metrics = evaluate(sys, &traj, &sol.target, &weights);
+    let zero = sim
+        .rollout(sys, s0, &zero_control(sys))
+        .map_err(|e| TaskError::Simulation(e.to_string()))?;
+    let zero_metrics = evaluate(sys, &zero, &sol.target, &weights);
+    let ctx = Context {
+        sys,
+        s0,
+        target: &sol.target,
+        strategy: Strategy::Optimal,
+        variant: Variant::Expert,
+        params: &[],
+        trajectory: &traj,
+        metrics: &metrics,
+        zero: &zero_metrics,
+        expert: &sol.metrics,
+    };
+    Ok(reasoning::synthesize(&ctx, rng))
+}
+
 /// Example `index`: a start, its expert solution, and the text.
 pub fn compact_example(
     task: &Task,
@@ -126,11 +167,19 @@ pub fn compact_example(
         }
         let controls = written_controls(sys, &sol.controls);
         let (prompt, completion) = compact_text(task, &s0, &sol.target, &controls)?;
+        let long_completion = match optimal_reasoning(task, &s0, &sol, &controls, &mut rng) {
+            Ok(r) => format_response(sys, &r, &controls),
+            Err(e) => {
+                why = e.to_string();
+                continue;
+            }
+        };
         return Ok(CompactExample {
             initial_state: s0,
             prompt: prompt.text(),
             user_prompt: prompt.user,
             completion,
+            long_completion,
             controls,
             target: sol.target,
         });

@@ -159,6 +159,10 @@ pub struct PretrainConfig {
     pub eval_samples: usize,
     pub checkpoint_every: usize,
     pub seed: u64,
+    /// Every this many examples (0 = none) carries the full reasoning of an optimal
+    /// demonstration between the prompt and the plan line, so that the copy of the state into
+    /// the plan line is learned across the distance it has in an answer.
+    pub reasoning_every: usize,
     /// The size of the built-in model that pretraining builds.
     pub model: llmctrl_lm::TinySpec,
 }
@@ -177,6 +181,7 @@ impl Default for PretrainConfig {
             eval_samples: 64,
             checkpoint_every: 200,
             seed: 0,
+            reasoning_every: 0,
             model: llmctrl_lm::TinySpec::default(),
         }
     }

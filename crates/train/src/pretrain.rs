@@ -69,21 +69,33 @@ const SCORED_AFTER: &str = "Plan:";
 /// prompt alone, the copy of the state into the plan line was not found in 200 steps, and
 /// learned without it, it did not carry over to the full prompt. The mix learns it on the
 /// short form and keeps it on the long one.
+///
+/// With `reasoning_every` = k > 0, every k-th example is instead the full prompt and the
+/// whole reasoning of an optimal demonstration before the plan line: SFT alone never learned
+/// to carry the state across those ~300 tokens (row 11 of docs/control-quality.md: 0 of 100
+/// plan lines right), while the short copies above it learned.
 pub fn tokenize_corpus(
     policy: &Policy,
     corpus: &[CompactExample],
     user_only: bool,
+    reasoning_every: usize,
 ) -> Result<Vec<Example>, TrainError> {
     corpus
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let prompt = if user_only && i % 2 == 1 {
+            let long = reasoning_every > 0 && i % reasoning_every == 0;
+            let prompt = if user_only && !long && i % 2 == 1 {
                 &c.user_prompt
             } else {
                 &c.prompt
             };
-            let (head, answer) = split_answer(&c.completion);
+            let completion = if long {
+                &c.long_completion
+            } else {
+                &c.completion
+            };
+            let (head, answer) = split_answer(completion);
             let enc = |t: &str| {
                 policy
                     .tok
@@ -97,10 +109,11 @@ pub fn tokenize_corpus(
         .collect()
 }
 
-/// The answer's opening (up to and with `Plan:`) and the scored rest.
+/// The answer's opening (up to and with the last `Plan:`, the plan line's: a reasoning may
+/// also have a section headed `Plan:`) and the scored rest.
 fn split_answer(completion: &str) -> (&str, &str) {
     let at = completion
-        .find(SCORED_AFTER)
+        .rfind(SCORED_AFTER)
         .map_or(0, |i| i + SCORED_AFTER.len());
     completion.split_at(at)
 }
@@ -236,13 +249,13 @@ pub fn run_pretrain(
     crate::config::validate_pretrain(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let examples = tokenize_corpus(policy, train, true)?;
+    let examples = tokenize_corpus(policy, train, true, cfg.reasoning_every)?;
     if examples.is_empty() {
         return Err(TrainError::Invalid(
             "the pretraining corpus is empty".into(),
         ));
     }
-    let eval_examples = tokenize_corpus(policy, eval, false)?;
+    let eval_examples = tokenize_corpus(policy, eval, false, 0)?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let (mut opt, schedule) =
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;

@@ -397,7 +397,7 @@ pub fn run_sft(
         ));
     }
     let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
-    let replay_examples = crate::pretrain::tokenize_corpus(policy, replay, false)?;
+    let replay_examples = crate::pretrain::tokenize_corpus(policy, replay, false, 0)?;
     if cfg.replay > 0 && replay_examples.is_empty() {
         return Err(TrainError::Invalid(
             "replay > 0 needs a compact corpus (the built-in model's pretraining stage)".into(),

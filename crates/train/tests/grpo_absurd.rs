@@ -21,14 +21,14 @@ fn a_group_with_an_absurd_completion_takes_a_finite_step() {
     let reference = Reference::from_expert(sys, &s0, &sol.target, &sol.metrics).unwrap();
     let texts = [
         task.format_answer("Optimal.", &sol.controls),
-        task.format_answer("Zero.", &vec![0.0; 10]),
+        task.format_answer("Zero.", &[0.0; 10]),
         format!(
             "<REASONING>\nHuge.\n</REASONING>\n<CONTROLS>\n{}\n</CONTROLS>",
-            vec!["1.7e308"; 10].join(", ")
+            ["1.7e308"; 10].join(", ")
         ),
         format!(
             "<REASONING>\nHuge.\n</REASONING>\n<CONTROLS>\n{}\n</CONTROLS>",
-            vec!["-1e999"; 10].join(", ")
+            ["-1e999"; 10].join(", ")
         ),
     ];
     let spec = TinySpec {
@@ -42,7 +42,7 @@ fn a_group_with_an_absurd_completion_takes_a_finite_step() {
         max_position_embeddings: 512,
     };
     let device = Device::Cpu;
-    let corpus: Vec<String> = texts.iter().cloned().collect();
+    let corpus: Vec<String> = texts.to_vec();
     let mut policy = Policy::tiny_with(&corpus, &spec, 0, &device).unwrap();
     policy.prepare_training(None, 0).unwrap();
     let reference_model = policy.model.deep_clone().unwrap();

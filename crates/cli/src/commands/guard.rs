@@ -112,7 +112,7 @@ pub fn same_config<T: serde::Serialize>(saved: &Path, cfg: &T) -> anyhow::Result
         return Ok(());
     }
     Err(input_error(format!(
-        "{} was started with a different config: {} (resume with the original settings, or pass --force / choose another --out to start over)",
+        "{} was started with a different config: {} (continue it with the original settings, or start over in another --out)",
         saved.parent().unwrap_or(saved).display(),
         diffs.join("; ")
     )))

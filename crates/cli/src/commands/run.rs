@@ -139,6 +139,9 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
         sft: &sft_cfg,
         grpo: &grpo_cfg,
     };
+    // A run directory continues only the run it holds: other settings would mix two runs'
+    // stages in one report.
+    super::guard::same_config(&dir.join("config.toml"), &cfg)?;
     llmctrl_train::checkpoint::write_atomic(
         &dir.join("config.toml"),
         toml::to_string(&cfg)?.as_bytes(),
