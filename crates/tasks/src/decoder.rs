@@ -39,6 +39,8 @@ pub enum Defect {
     MissingTag { tag: Tag },
     /// The reasoning section is present but holds no text.
     EmptyReasoning,
+    /// The reasoning's length is outside the protocol's 150–250 words.
+    ReasoningLength { words: usize },
     /// No number could be read as a control: the safe fallback (zero control) is used.
     NoControls,
     /// The number of control steps differs from N: extra steps are dropped, missing steps are
@@ -83,6 +85,17 @@ impl Defect {
         match self {
             Defect::MissingTag { .. } => 0.25,
             Defect::EmptyReasoning => 0.25,
+            // Up to the empty reasoning's penalty for a one-word reasoning; a long one costs
+            // less (it still explains), up to 0.1 at twice the maximum.
+            Defect::ReasoningLength { words } => {
+                if *words < crate::reasoning::MIN_WORDS {
+                    let min = crate::reasoning::MIN_WORDS as f64;
+                    0.25 * (min - *words as f64) / min
+                } else {
+                    let max = crate::reasoning::MAX_WORDS as f64;
+                    0.1 * ((*words as f64 - max) / max).min(1.0)
+                }
+            }
             Defect::NoControls => 1.0,
             Defect::WrongCount { expected, got } => {
                 let off = (*got as f64 - *expected as f64).abs() / (*expected).max(1) as f64;
@@ -110,6 +123,12 @@ impl std::fmt::Display for Defect {
         match self {
             Defect::MissingTag { tag } => write!(f, "missing tag {}", tag.text()),
             Defect::EmptyReasoning => write!(f, "the reasoning section is empty"),
+            Defect::ReasoningLength { words } => write!(
+                f,
+                "the reasoning has {words} words; the protocol asks for {}-{}",
+                crate::reasoning::MIN_WORDS,
+                crate::reasoning::MAX_WORDS
+            ),
             Defect::NoControls => write!(f, "no control values found: using zero control"),
             Defect::WrongCount { expected, got } => {
                 write!(f, "expected {expected} control steps, found {got}")
@@ -365,8 +384,14 @@ pub fn decode(sys: &dyn System, text: &str) -> Decoded {
         (None, None) => None,
     };
     let reasoning = reasoning_span.map(|(s, e)| text[s..e].trim().to_string());
-    if reasoning.as_deref() == Some("") {
-        defects.push(Defect::EmptyReasoning);
+    match reasoning.as_deref().map(crate::answer::word_count) {
+        Some(0) => defects.push(Defect::EmptyReasoning),
+        Some(words)
+            if !(crate::reasoning::MIN_WORDS..=crate::reasoning::MAX_WORDS).contains(&words) =>
+        {
+            defects.push(Defect::ReasoningLength { words })
+        }
+        _ => {}
     }
 
     // The controls: between their tags; with one tag missing, to the end or from the

@@ -5,6 +5,7 @@ use llmctrl_control::cost::{evaluate, CostWeights};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_tasks::answer::written_controls;
 use llmctrl_tasks::corpus::{self, written_key};
+use llmctrl_tasks::decoder::Defect;
 use llmctrl_tasks::strategy;
 use llmctrl_tasks::{CorpusOptions, GenerateOptions, Strategy, Task};
 
@@ -32,10 +33,27 @@ fn corpus_controls_are_the_experts_and_read_back() {
                 .unwrap();
             let m = evaluate(sys, &traj, &sol.target, &CostWeights::for_system(sys));
             assert!(m.violations.is_empty(), "{name}: {:?}", m.violations);
-            // The text decodes to exactly these controls, with no defect.
+            // The compact text decodes to exactly these controls; its one-line reasoning is
+            // short of the protocol's 150 words on purpose, and nothing else is wrong.
             let d = task.decode(&e.completion);
+            assert!(
+                d.defects
+                    .iter()
+                    .all(|x| matches!(x, Defect::ReasoningLength { .. })),
+                "{name}: {:?}",
+                d.defects
+            );
+            assert_eq!(d.controls, e.controls);
+            // The long form is a whole demonstration answer: no defect at all, the same
+            // controls, and the same plan line last.
+            let d = task.decode(&e.long_completion);
             assert!(d.defects.is_empty(), "{name}: {:?}", d.defects);
             assert_eq!(d.controls, e.controls);
+            let plan = |t: &str| {
+                t.rfind("Plan:")
+                    .map(|i| t[i..].lines().next().unwrap().to_string())
+            };
+            assert_eq!(plan(&e.long_completion), plan(&e.completion), "{name}");
         }
     }
 }

@@ -7,6 +7,11 @@ use llmctrl_tasks::strategy::{expert, sample_initial_state};
 use llmctrl_tasks::{Defect, Task};
 use proptest::prelude::*;
 
+/// A reasoning of the protocol's length (150–250 words), for answers that must have no defect.
+fn reasoning() -> String {
+    "The state is read and the plan is made step by step. ".repeat(16)
+}
+
 fn assert_admissible(task: &Task, controls: &[f64]) {
     let sys = task.system();
     let m = sys.control_dim();
@@ -34,7 +39,7 @@ fn expert_answers_round_trip_to_three_decimals() {
         for _ in 0..states {
             let s0 = sample_initial_state(sys, &mut rng);
             let Ok(sol) = expert(sys, &s0) else { continue };
-            let text = format_response(sys, "Some reasoning.", &sol.controls);
+            let text = format_response(sys, &reasoning(), &sol.controls);
             let d = task.decode(&text);
             assert!(d.defects.is_empty(), "{name}: {:?}\n{text}", d.defects);
             assert!(!d.fallback);
@@ -57,8 +62,8 @@ fn expert_answers_round_trip_to_three_decimals() {
 #[test]
 fn tolerant_parsing_reads_odd_but_readable_answers() {
     let task = Task::new("double_integrator").unwrap();
-    let text = "<reasoning>ok</reasoning>\n<CONTROLS>\n1e-3,\n -0.5 ,+.25, 2,\n3.0, 0, 0, 0, 0, 0,\n</CONTROLS>";
-    let d = task.decode(text);
+    let text = format!("<reasoning>{}</reasoning>\n<CONTROLS>\n1e-3,\n -0.5 ,+.25, 2,\n3.0, 0, 0, 0, 0, 0,\n</CONTROLS>", reasoning());
+    let d = task.decode(&text);
     assert!(d.defects.is_empty(), "{:?}", d.defects);
     assert_eq!(&d.controls[..4], &[0.001, -0.5, 0.25, 2.0]);
 
@@ -84,8 +89,10 @@ fn tolerant_parsing_reads_odd_but_readable_answers() {
 fn angles_wrap_instead_of_clipping() {
     let task = Task::new("orbit_raising").unwrap();
     let tau = std::f64::consts::TAU;
-    let d = task
-        .decode("<REASONING>r</REASONING><CONTROLS>-0.5, 7.0, 0, 0, 0, 0, 0, 0, 0, 0</CONTROLS>");
+    let d = task.decode(&format!(
+        "<REASONING>{}</REASONING><CONTROLS>-0.5, 7.0, 0, 0, 0, 0, 0, 0, 0, 0</CONTROLS>",
+        reasoning()
+    ));
     assert!((d.controls[0] - (tau - 0.5)).abs() < 1e-12);
     assert!((d.controls[1] - (7.0 - tau)).abs() < 1e-12);
     assert!(d
@@ -93,6 +100,27 @@ fn angles_wrap_instead_of_clipping() {
         .iter()
         .all(|x| matches!(x, Defect::Wrapped { .. })));
     assert!(d.format_ok());
+}
+
+/// A one-line reasoning used to pass as format-compliant; the protocol asks for 150–250 words.
+#[test]
+fn a_reasoning_outside_150_to_250_words_is_a_format_defect() {
+    let task = Task::new("double_integrator").unwrap();
+    let controls = [0.0; 10];
+    let words = |n: usize| vec!["word"; n].join(" ");
+    let penalty = |n: usize| {
+        let d = task.decode(&task.format_answer(&words(n), &controls));
+        assert!(!d.fallback);
+        (d.format_ok(), d.format_penalty())
+    };
+    assert_eq!(penalty(150), (true, 0.0));
+    assert_eq!(penalty(250), (true, 0.0));
+    let (ok, short) = penalty(5);
+    assert!(!ok && short > 0.2 && short <= 0.25, "{short}");
+    let (ok, shorter) = penalty(100);
+    assert!(!ok && shorter < short && shorter > 0.0);
+    let (ok, long) = penalty(400);
+    assert!(!ok && long > 0.0 && long <= 0.1);
 }
 
 #[test]
@@ -162,7 +190,7 @@ proptest! {
     ) {
         let task = Task::new(NAMES[sys]).unwrap();
         let n = task.system().steps() * task.system().control_dim();
-        let valid = task.format_answer("Reasoning here.", &values[..n]);
+        let valid = task.format_answer(&reasoning(), &values[..n]);
         let text = mutate(&valid, &ops);
         let d = task.decode(&text);
         assert_admissible(&task, &d.controls);
