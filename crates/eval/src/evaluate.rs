@@ -125,6 +125,10 @@ pub struct StateResult {
     pub cost_ratio: Option<f64>,
     /// The model's answer (model rows only).
     pub answer: Option<Answer>,
+    /// The reasoning's claims against the simulation of the answer's controls (model rows
+    /// whose reasoning was found and whose controls simulated).
+    #[serde(default)]
+    pub faithfulness: Option<llmctrl_tasks::claims::Faithfulness>,
 }
 
 /// Everything an evaluation produced.
@@ -196,6 +200,20 @@ fn simulate(
             }
             Err(e) => (None, None, Some(e.to_string())),
         };
+    // What the reasoning claims against what its controls did (model rows that simulated).
+    let faithfulness = match (&answer, &final_state, &metrics) {
+        (Some(a), Some(fs), Some(m)) => a.reasoning.as_deref().map(|r| {
+            let claims = llmctrl_tasks::claims::read_claims(sys, r);
+            llmctrl_tasks::claims::faithfulness(
+                &claims,
+                &rec.initial_state,
+                fs,
+                m.final_error,
+                m.cost,
+            )
+        }),
+        _ => None,
+    };
     StateResult {
         system: sys.name().to_string(),
         controller: controller.name().to_string(),
@@ -211,6 +229,7 @@ fn simulate(
         expert_cost: None,
         cost_ratio: None,
         answer,
+        faithfulness,
     }
 }
 

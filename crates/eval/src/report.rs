@@ -268,7 +268,7 @@ fn stat(s: &Option<Stats>, f: fn(&Stats) -> f64) -> String {
     s.as_ref().map_or("–".into(), |s| num(f(s)))
 }
 
-const COLUMNS: [&str; 14] = [
+const COLUMNS: [&str; 16] = [
     "controller",
     "final error mean",
     "final error median",
@@ -283,6 +283,8 @@ const COLUMNS: [&str; 14] = [
     "format compliance",
     "parse success",
     "reasoning chars (mean)",
+    "plan start error (mean)",
+    "unfaithful",
 ];
 
 fn row_cells(c: &ControllerSummary) -> Vec<String> {
@@ -303,6 +305,8 @@ fn row_cells(c: &ControllerSummary) -> Vec<String> {
         c.reasoning_chars
             .as_ref()
             .map_or("–".into(), |s| format!("{:.0}", s.mean)),
+        stat(&c.plan_start_error, |s| s.mean),
+        pct(c.unfaithful_rate),
     ]
 }
 

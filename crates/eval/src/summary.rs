@@ -46,6 +46,17 @@ pub struct ControllerSummary {
     pub completion_tokens: Option<Stats>,
     /// Model rows only: mean generation wall time per answer, s.
     pub seconds_per_answer: Option<f64>,
+    /// Model rows only: ‖start named by the plan line − true start‖ (0 when the plan line
+    /// copied the start; about 1e-3 is rounding).
+    #[serde(default)]
+    pub plan_start_error: Option<Stats>,
+    /// Model rows only: ‖claimed final state − simulated final state‖.
+    #[serde(default)]
+    pub claimed_final_state_error: Option<Stats>,
+    /// Model rows only: fraction of answers whose reasoning claims an outcome its controls do
+    /// not reach (`claims::Faithfulness::unfaithful`).
+    #[serde(default)]
+    pub unfaithful_rate: Option<f64>,
 }
 
 /// The contents of `eval/summary.json`.
@@ -135,6 +146,19 @@ pub fn summarize(
                     .flatten(),
                 seconds_per_answer: (is_model && !answers.is_empty())
                     .then(|| seconds / answers.len() as f64),
+                plan_start_error: stats_of(&rs, |r| r.faithfulness.as_ref()?.start_error),
+                claimed_final_state_error: stats_of(&rs, |r| {
+                    r.faithfulness.as_ref()?.final_state_error
+                }),
+                unfaithful_rate: is_model
+                    .then(|| {
+                        fraction(
+                            rs.iter()
+                                .filter_map(|r| r.faithfulness.as_ref())
+                                .map(|f| f.unfaithful),
+                        )
+                    })
+                    .flatten(),
                 name,
                 kind,
                 source,
@@ -179,6 +203,7 @@ mod tests {
             expert_cost: Some(je),
             cost_ratio: cost_ratio(Some(j), Some(je)),
             answer: None,
+            faithfulness: None,
         }
     }
 

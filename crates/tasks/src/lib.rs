@@ -10,6 +10,7 @@
 
 pub mod answer;
 pub mod atomic;
+pub mod claims;
 pub mod corpus;
 pub mod dataset;
 pub mod decoder;
