@@ -26,6 +26,8 @@ pub struct EvalOptions {
     pub batch_size: usize,
     /// Print one line per batch on stderr.
     pub progress: bool,
+    /// Also evaluate each model behind the safety shield, as a row `<model>+shield`.
+    pub shield: Option<crate::shield::ShieldRule>,
 }
 
 impl Default for EvalOptions {
@@ -34,6 +36,7 @@ impl Default for EvalOptions {
             limit: None,
             batch_size: 8,
             progress: false,
+            shield: None,
         }
     }
 }
@@ -129,6 +132,16 @@ pub struct StateResult {
     /// whose reasoning was found and whose controls simulated).
     #[serde(default)]
     pub faithfulness: Option<llmctrl_tasks::claims::Faithfulness>,
+    /// Shielded rows only: whose plan was applied, and why the model's was rejected.
+    #[serde(default)]
+    pub shield: Option<ShieldNote>,
+}
+
+/// What the shield decided on one state (the applied controls are the row's `controls`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShieldNote {
+    pub acting: crate::shield::Acting,
+    pub reason: Option<String>,
 }
 
 /// Everything an evaluation produced.
@@ -230,6 +243,7 @@ fn simulate(
         cost_ratio: None,
         answer,
         faithfulness,
+        shield: None,
     }
 }
 
@@ -423,22 +437,63 @@ pub fn evaluate(
                     .collect()
             }
         };
+        // The same answers behind the shield: simulated first, replaced by the expert's plan
+        // when they break a bound or cost too much.
+        let shielded: Vec<StateResult> = match (c, &opts.shield) {
+            (Controller::Model(_), Some(rule)) => rows
+                .par_iter()
+                .zip(records.par_iter())
+                .map(|(r, rec)| {
+                    let plan: Vec<f64> = r.controls.iter().flatten().copied().collect();
+                    let d = crate::shield::shield(
+                        system,
+                        &rec.initial_state,
+                        &rec.target,
+                        &plan,
+                        &rec.expert_controls_flat(),
+                        rule,
+                    );
+                    let mut out = simulate(system, rec, r.index, c, &d.controls, r.answer.clone());
+                    out.controller = shielded_name(c.name());
+                    out.shield = Some(ShieldNote {
+                        acting: d.acting,
+                        reason: d.reason,
+                    });
+                    out
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        let mut shielded = shielded;
         for (r, je) in rows.iter_mut().zip(&expert_cost) {
             r.expert_cost = *je;
             r.cost_ratio = cost_ratio(r.metrics.as_ref().map(|m| m.cost), *je);
         }
+        for (r, je) in shielded.iter_mut().zip(&expert_cost) {
+            r.expert_cost = *je;
+            r.cost_ratio = cost_ratio(r.metrics.as_ref().map(|m| m.cost), *je);
+        }
         results.extend(rows);
+        results.extend(shielded);
     }
-    let summary = summarize(
-        system.name(),
-        records.len(),
-        controllers
-            .iter()
-            .map(|c| (c.name().to_string(), c.kind(), c.source()))
-            .collect(),
-        &results,
-    );
+    let mut names: Vec<(String, ControllerKind, String)> = Vec::new();
+    for c in controllers {
+        names.push((c.name().to_string(), c.kind(), c.source()));
+        if matches!(c, Controller::Model(_)) && opts.shield.is_some() {
+            names.push((
+                shielded_name(c.name()),
+                c.kind(),
+                format!("{} behind the safety shield", c.source()),
+            ));
+        }
+    }
+    let summary = summarize(system.name(), records.len(), names, &results);
     Ok(Evaluation { summary, results })
+}
+
+/// The summary row of `model` behind the shield.
+pub fn shielded_name(model: &str) -> String {
+    format!("{model}+shield")
 }
 
 /// J / J_expert of one state, when both exist and J_expert is not (numerically) zero.

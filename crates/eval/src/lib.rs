@@ -19,6 +19,7 @@ pub mod logs;
 pub mod output;
 pub mod plots;
 pub mod report;
+pub mod shield;
 pub mod smoke;
 pub mod stats;
 pub mod summary;

@@ -100,13 +100,14 @@ pub struct SystemEval {
     pub eval: Evaluation,
 }
 
-/// The controller whose answers the report shows: the last model row (GRPO in a full run).
+/// The controller whose answers the report shows: the last model row (GRPO in a full run),
+/// not counting the rows behind the shield (the same answers).
 pub fn featured_model(summary: &Summary) -> Option<&ControllerSummary> {
     summary
         .controllers
         .iter()
         .rev()
-        .find(|c| c.kind == ControllerKind::Model)
+        .find(|c| c.kind == ControllerKind::Model && c.shield_rate.is_none())
 }
 
 /// Draws every plot a run has data for into `plots_dir`.
@@ -132,13 +133,14 @@ pub fn write_plots(
     }
     for se in evals {
         let Some(sys) = &se.system else { continue };
-        // Trajectories of every model row; zero control when the run has no model.
+        // Trajectories of every model row (the shielded rows are in the table only); zero
+        // control when the run has no model.
         let mut rows: Vec<&str> = se
             .eval
             .summary
             .controllers
             .iter()
-            .filter(|c| c.kind == ControllerKind::Model)
+            .filter(|c| c.kind == ControllerKind::Model && c.shield_rate.is_none())
             .map(|c| c.name.as_str())
             .collect();
         if rows.is_empty() && se.eval.summary.controller("zero").is_some() {

@@ -57,6 +57,9 @@ pub struct ControllerSummary {
     /// not reach (`claims::Faithfulness::unfaithful`).
     #[serde(default)]
     pub unfaithful_rate: Option<f64>,
+    /// Shielded rows only: fraction of states where the shield replaced the model's plan.
+    #[serde(default)]
+    pub shield_rate: Option<f64>,
 }
 
 /// The contents of `eval/summary.json`.
@@ -159,6 +162,11 @@ pub fn summarize(
                         )
                     })
                     .flatten(),
+                shield_rate: fraction(
+                    rs.iter()
+                        .filter_map(|r| r.shield.as_ref())
+                        .map(|d| d.acting == crate::shield::Acting::Fallback),
+                ),
                 name,
                 kind,
                 source,
@@ -204,6 +212,7 @@ mod tests {
             cost_ratio: cost_ratio(Some(j), Some(je)),
             answer: None,
             faithfulness: None,
+            shield: None,
         }
     }
 

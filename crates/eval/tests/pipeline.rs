@@ -47,6 +47,7 @@ fn fixture() -> &'static (Vec<Record>, Evaluation) {
             limit: Some(3),
             batch_size: 2,
             progress: false,
+            shield: Some(llmctrl_eval::shield::ShieldRule::default()),
         };
         let eval = evaluate(sys.as_ref(), &recs, &controllers, &opts).unwrap();
         (recs, eval)
@@ -58,8 +59,23 @@ fn expert_ratio_is_one_and_zero_ratio_matches_the_records() {
     let (recs, eval) = fixture();
     let s = &eval.summary;
     assert_eq!(s.states, 3, "--limit 3 of 4 records");
-    assert_eq!(eval.controllers(), vec!["expert", "zero", "tiny"]);
-    assert_eq!(eval.results.len(), 9);
+    assert_eq!(
+        eval.controllers(),
+        vec!["expert", "zero", "tiny", "tiny+shield"]
+    );
+    assert_eq!(eval.results.len(), 12);
+    // Behind the shield the random model's plans never break a bound (the expert's do not),
+    // and every intervention says why.
+    let shielded = s.controller("tiny+shield").unwrap();
+    assert_eq!(shielded.constraint_satisfaction, Some(1.0));
+    assert!(shielded.shield_rate.is_some());
+    for r in eval.of("tiny+shield") {
+        let note = r.shield.as_ref().unwrap();
+        assert_eq!(
+            note.reason.is_some(),
+            note.acting == llmctrl_eval::shield::Acting::Fallback
+        );
+    }
     let expert = s.controller("expert").unwrap();
     let r = expert.cost_ratio.as_ref().unwrap();
     assert!((r.mean - 1.0).abs() < 1e-12 && (r.p90 - 1.0).abs() < 1e-12);
@@ -130,7 +146,7 @@ fn files_round_trip_and_the_report_references_every_plot() {
     let back = read(&run.join("eval")).unwrap();
     assert_eq!(&back, eval);
     let lines = std::fs::read_to_string(&files.per_state).unwrap();
-    assert_eq!(lines.lines().count(), 9);
+    assert_eq!(lines.lines().count(), 12);
     std::fs::write(run.join("config.toml"), "[sft]\nsteps = 2\n").unwrap();
     let logs = run.join("logs");
     std::fs::create_dir_all(&logs).unwrap();
@@ -187,7 +203,10 @@ fn files_round_trip_and_the_report_references_every_plot() {
     let smoke = smoke_check(&run).unwrap();
     assert_eq!(smoke.pngs.len(), 5);
     assert_eq!(smoke.svgs.len(), 5);
-    assert_eq!(smoke.evals[0].1, vec!["expert", "zero", "tiny"]);
+    assert_eq!(
+        smoke.evals[0].1,
+        vec!["expert", "zero", "tiny", "tiny+shield"]
+    );
     // A plot the report does not mention fails the check.
     std::fs::copy(&rep.plots[0].png, run.join("report/plots/stray.png")).unwrap();
     assert!(smoke_check(&run).is_err());

@@ -271,3 +271,23 @@ fn bad_rows_targets_and_temperature_are_errors() {
         .token_logprobs(&PackedBatch::new(), &[], 1.0, None, false)
         .is_err());
 }
+
+/// The built-in model's own shapes (hidden 256, 4 heads of 64, 2 KV heads, 1024 tokens) with
+/// SFT-length rows behind a shared prompt: the kernels split their work by shape, and a fault
+/// of that kind (the AVX-512 row blocks) hid at shapes the fixtures do not reach.
+#[test]
+fn long_rows_at_the_built_in_models_shapes_match_autograd() {
+    let spec = llmctrl_lm::TinySpec::default();
+    let cfg = llmctrl_lm::tiny_config(&spec, spec.vocab_size, 0, Some(1));
+    let mut model = Model::random(cfg, 3, &Device::Cpu).unwrap();
+    model.set_all_trainable(true);
+    compare_rows(&model, 1.0, None, 0, true, "tiny shapes, long rows");
+    compare_rows(
+        &model,
+        1.0,
+        None,
+        250,
+        true,
+        "tiny shapes, long rows, shared prompt",
+    );
+}

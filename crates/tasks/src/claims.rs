@@ -51,7 +51,9 @@ pub fn read_claims(sys: &dyn System, reasoning: &str) -> Claims {
     static PLAN: OnceLock<Regex> = OnceLock::new();
     static FINAL: OnceLock<Regex> = OnceLock::new();
     static ERROR_COST: OnceLock<Regex> = OnceLock::new();
-    let plan = re(&PLAN, r"Plan:[^\n]*? from \[([^\]\n]*)\]");
+    // The plan line's start follows its last " from ": `Plan: saturated PD (kp=0.94, kd=1.12)
+    // from position x=0.302 m and velocity v=0.162 m/s.`
+    let plan = re(&PLAN, r"Plan:[^\n]* from ([^\n]*)");
     let start = plan
         .captures_iter(reasoning)
         .last()

@@ -8,7 +8,7 @@
 //! instead of the 1,800 long demonstrations. Two skills are learned: reading the state out of
 //! the prompt into the plan line (a copy the SFT alone did not learn in 300 steps), and the
 //! map from the plan line to the controls. The plan line and what follows it are exactly the
-//! tail of a demonstration (`…Plan: optimal from [x=0.523, v=-0.300].\n</REASONING>\n
+//! tail of a demonstration (`…Plan: optimal from position x=0.523 m and velocity v=-0.300 m/s.\n</REASONING>\n
 //! <CONTROLS>\n…`), so both are used in the full answer unchanged.
 //!
 //! Example i draws its start from its own RNG (seed, i) on a stream apart from the

@@ -68,9 +68,9 @@ pub fn double_integrator(sys: &DoubleIntegrator, s0: &[f64]) -> Prompt {
         scalar_answer_format(n, "control inputs"),
     );
     let user = format!(
-        "Control a double integrator with initial {} x={} {} and {} v={} {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
+        "Control a double integrator with initial {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
          Keep {} within {} {}, {} within {} {} and the {} within {} {}.",
-        x.name, fmt3(s0[0]), x.unit, v.name, fmt3(s0[1]), v.unit,
+        state_words(sys, s0),
         x.name, interval(x), x.unit, v.name, interval(v), v.unit, u.name, interval(u), u.unit,
     );
     Prompt { system, user }
@@ -92,9 +92,9 @@ pub fn van_der_pol(sys: &VanDerPol, s0: &[f64]) -> Prompt {
         scalar_answer_format(n, "control inputs"),
     );
     let user = format!(
-        "Control a Van der Pol oscillator (mu = {mu}) with initial {} x={} {} and {} v={} {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
+        "Control a Van der Pol oscillator (mu = {mu}) with initial {} to reach the origin (x = 0, v = 0) in {t} seconds using {n} steps.\n\
          Keep {} within {} {}, {} within {} {} and the {} within {} {}.",
-        x.name, fmt3(s0[0]), x.unit, v.name, fmt3(s0[1]), v.unit,
+        state_words(sys, s0),
         x.name, interval(x), x.unit, v.name, interval(v), v.unit, u.name, interval(u), u.unit,
     );
     Prompt { system, user }
@@ -116,10 +116,10 @@ pub fn orbit_raising(sys: &OrbitRaising, s0: &[f64], target: &[f64]) -> Prompt {
         scalar_answer_format(n, "thrust angles in radians"),
     );
     let user = format!(
-        "Control a spacecraft orbit raising maneuver from initial {} r={} {}, {} u={} {} and {} v={} {} over {t} time units using {n} steps.\n\
+        "Control a spacecraft orbit raising maneuver from initial {} over {t} time units using {n} steps.\n\
          Target: circular orbit of radius r={} {} (u = {}, v = {} {}).\n\
          Keep the {} within {} {}, the {} within {} {} and the {} within {} {}; thrust angles are taken modulo 2*pi.",
-        r.name, fmt3(s0[0]), r.unit, u.name, fmt3(s0[1]), u.unit, v.name, fmt3(s0[2]), v.unit,
+        state_words(sys, s0),
         fmt3(target[0]), r.unit, fmt3(target[1]), fmt3(target[2]), v.unit,
         r.name, interval(r), r.unit, u.name, interval(u), u.unit, v.name, interval(v), v.unit,
     );
@@ -141,18 +141,45 @@ pub fn detumbling(sys: &Detumbling, s0: &[f64]) -> Prompt {
          Format each torque vector as [u1, u2, u3] with 3 decimal places.",
         fmt_bound(w.bounds.hi), w.unit, fmt_bound(u.bounds.hi), u.unit,
     );
-    let omegas = s0
-        .iter()
-        .enumerate()
-        .map(|(i, x)| format!("omega_{}={}", i + 1, fmt3(*x)))
-        .collect::<Vec<_>>()
-        .join(", ");
     let user = format!(
-        "Control a spacecraft detumbling maneuver with initial angular velocities [{omegas}] {} to bring the spacecraft to rest (omega = [0,0,0]) in {t} seconds using {n} steps. Inertia matrix: J = diag([{j}]) kg*m^2.\n\
+        "Control a spacecraft detumbling maneuver with initial {} to bring the spacecraft to rest (omega = [0,0,0]) in {t} seconds using {n} steps. Inertia matrix: J = diag([{j}]) kg*m^2.\n\
          Keep angular velocities within {} {} and torques within {} {}.",
-        w.unit, interval(w), w.unit, interval(u), u.unit,
+        state_words(sys, s0), interval(w), w.unit, interval(u), u.unit,
     );
     Prompt { system, user }
+}
+
+/// The state as the user prompt words it: `position x=0.302 m and velocity v=0.162 m/s`,
+/// `angular velocities [omega_1=0.300, omega_2=-0.100, omega_3=0.050] rad/s`.
+///
+/// The reasoning names the start in these same words wherever it restates it (the opening,
+/// before the strategy and the prediction, and in the plan line before the answer): the one
+/// copy the built-in model learns in pretraining is of this form, from the prompt.
+pub fn state_words(sys: &dyn System, s0: &[f64]) -> String {
+    let ch = sys.states();
+    // The three rates share a name and a unit: the paper's bracketed vector.
+    if ch.len() > 2
+        && ch
+            .iter()
+            .all(|c| c.unit == ch[0].unit && c.name.starts_with("angular velocity"))
+    {
+        let omegas = ch
+            .iter()
+            .zip(s0)
+            .map(|(c, x)| format!("{}={}", c.symbol, fmt3(*x)))
+            .collect::<Vec<_>>()
+            .join(", ");
+        return format!("angular velocities [{omegas}] {}", ch[0].unit);
+    }
+    let parts: Vec<String> = ch
+        .iter()
+        .zip(s0)
+        .map(|(c, x)| format!("{} {}={} {}", c.name, c.symbol, fmt3(*x), c.unit))
+        .collect();
+    match parts.split_last() {
+        Some((last, rest)) if !rest.is_empty() => format!("{} and {last}", rest.join(", ")),
+        _ => parts.join(""),
+    }
 }
 
 /// The prompt of any built-in system. `target` is only read by systems whose target depends on

@@ -124,15 +124,6 @@ fn fit(sections: &[Section], max_words: usize) -> String {
     text
 }
 
-fn state_list(sys: &dyn System, s: &[f64]) -> String {
-    sys.states()
-        .iter()
-        .zip(s)
-        .map(|(c, x)| format!("{}={}", c.symbol, fmt3(*x)))
-        .collect::<Vec<_>>()
-        .join(", ")
-}
-
 /// A predicted state: `x = 0.168, v = -0.010`.
 fn predicted_state(sys: &dyn System, s: &[f64]) -> String {
     sys.states()
@@ -174,7 +165,7 @@ fn opening<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> String {
     let sys = ctx.sys;
     let t = f2(sys.horizon_s());
     let n = sys.steps();
-    let st = state_list(sys, ctx.s0);
+    let st = crate::prompt::state_words(sys, ctx.s0);
     let label = match sys.name() {
         "double_integrator" => "double integrator",
         "van_der_pol" => "Van der Pol oscillator",
@@ -190,10 +181,10 @@ fn opening<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> String {
         _ => "bring the state to the origin".to_string(),
     };
     w.pick(vec![
-        format!("For this {label} starting at [{st}], the goal is to {goal} in {t} seconds with {n} held control steps."),
-        format!("The {label} begins at [{st}]. I need to {goal} within {t} s, using {n} zero-order-hold steps."),
-        format!("Initial state: [{st}]. Task: {goal} over a {t} s horizon split into {n} equal steps."),
-        format!("We start the {label} from [{st}] and have {t} seconds, {n} piecewise-constant inputs, to {goal}."),
+        format!("For this {label} starting at {st}, the goal is to {goal} in {t} seconds with {n} held control steps."),
+        format!("The {label} begins at {st}. I need to {goal} within {t} s, using {n} zero-order-hold steps."),
+        format!("Initial state: {st}. Task: {goal} over a {t} s horizon split into {n} equal steps."),
+        format!("We start the {label} from {st} and have {t} seconds, {n} piecewise-constant inputs, to {goal}."),
     ])
 }
 
@@ -619,25 +610,26 @@ fn prediction<R: rand::Rng + ?Sized>(
 }
 
 const RELAY_STRATEGY: &[&str] = &[
-    "The plan is computed from [{st}].",
-    "Everything that follows starts from [{st}].",
-    "The design starts from [{st}].",
+    "The plan is computed from {st}.",
+    "Everything that follows starts from {st}.",
+    "The design starts from {st}.",
 ];
 const RELAY_PREDICTION: &[&str] = &[
-    "The plan is simulated from [{st}].",
-    "Rolling the plan out from [{st}] gives this.",
-    "The simulation starts again from [{st}].",
+    "The plan is simulated from {st}.",
+    "Rolling the plan out from {st} gives this.",
+    "The simulation starts again from {st}.",
 ];
 
-/// A sentence that restates the start in the plan line's own form, `[x=0.302, v=0.162]`.
+/// A sentence that restates the start in the prompt's words
+/// ([`crate::prompt::state_words`]), as the opening and the plan line do.
 ///
-/// The plan line copies the start just before the answer. Copied straight from the opening,
-/// across some 250 tokens of reasoning, the built-in model got it wrong in 100 of 100
-/// held-out answers (docs/control-quality.md, row 11), while the opening's copy from the
-/// prompt, some 60 tokens back, was right in 79. Restating the start in each section relays it
-/// in hops of that length.
+/// The plan line copies the start just before the answer. Copied across some 250 tokens of
+/// reasoning, the built-in model got it wrong in 100 of 100 held-out answers
+/// (docs/control-quality.md, rows 11 and 14), while the opening's copy from the prompt, some 60
+/// tokens back, was right in 79. Restating the start in each section relays it in hops of that
+/// length, in the one form whose copy pretraining teaches.
 fn relay<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context, forms: &[&str]) -> String {
-    let st = state_list(ctx.sys, ctx.s0);
+    let st = crate::prompt::state_words(ctx.sys, ctx.s0);
     w.pick(forms.iter().map(|f| f.replace("{st}", &st)).collect())
 }
 
@@ -685,8 +677,9 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     let h = header(&mut w, &["Approach:", "Plan:", "Control design:"]);
     let mut strategy = Section::new(h, false);
     let mut s = strategy_section(&mut w, ctx);
-    s.insert(0, relay(&mut w, ctx, RELAY_STRATEGY));
     strategy.optional = s.split_off(1);
+    // The relay comes first and stays, like the sentence that names the strategy.
+    s.insert(0, relay(&mut w, ctx, RELAY_STRATEGY));
     strategy.core = s;
 
     let h = header(
@@ -770,8 +763,8 @@ pub fn plan_line(
     s0: &[f64],
 ) -> String {
     format!(
-        "Plan: {} from [{}].",
+        "Plan: {} from {}.",
         law(variant, params),
-        state_list(sys, s0)
+        crate::prompt::state_words(sys, s0)
     )
 }

@@ -37,9 +37,29 @@ pub struct Args {
     /// Wrap the prompt in the model's ChatML template.
     #[arg(long)]
     pub chat: bool,
+    /// Put the safety shield between the model and the plant: the plan is simulated first
+    /// and replaced by the expert's when it breaks a bound or costs more than
+    /// --shield-cost-ratio × the expert's J. Prints which plan acted, and why.
+    #[arg(long)]
+    pub shield: bool,
+    /// The shield's cost threshold, a multiple of the expert's J (`inf`: bounds only).
+    #[arg(long, default_value_t = 10.0)]
+    pub shield_cost_ratio: f64,
     /// Print one JSON object (prompt, answer, both outcomes).
     #[arg(long)]
     pub json: bool,
+}
+
+/// The shield rule of `--shield-cost-ratio`, checked.
+pub fn shield_rule(ratio: f64) -> anyhow::Result<llmctrl_eval::shield::ShieldRule> {
+    if ratio.is_nan() || ratio < 1.0 {
+        return Err(input_error(format!(
+            "--shield-cost-ratio {ratio}: expected a number >= 1 (or inf for bounds only)"
+        )));
+    }
+    Ok(llmctrl_eval::shield::ShieldRule {
+        max_cost_ratio: ratio.is_finite().then_some(ratio),
+    })
 }
 
 fn print_outcome(who: &str, o: &Outcome) {
@@ -121,9 +141,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             seed: args.seed,
         });
     }
+    let rule = shield_rule(args.shield_cost_ratio)?;
     let d = decide(sys.as_ref(), &s0, &policy)?;
+    let shielded = args.shield.then(|| {
+        let plan: Vec<f64> = d
+            .model
+            .as_ref()
+            .map(|o| o.controls.iter().flatten().copied().collect())
+            .unwrap_or_else(|| llmctrl_tasks::decoder::zero_control(sys.as_ref()));
+        let expert: Vec<f64> = d.expert.controls.iter().flatten().copied().collect();
+        llmctrl_eval::shield::shield(sys.as_ref(), &s0, &d.target, &plan, &expert, &rule)
+    });
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&d)?);
+        let mut v = serde_json::to_value(&d)?;
+        if let Some(sh) = &shielded {
+            v["shield"] = serde_json::to_value(sh)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
     let a = &d.answer;
@@ -178,6 +212,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     print_outcome("expert", &d.expert);
     if let Some(r) = d.cost_ratio {
         println!("J_model / J_expert = {r:.3}");
+    }
+    if let Some(sh) = shielded {
+        match sh.acting {
+            llmctrl_eval::shield::Acting::Model => println!(
+                "shield: the model's plan acts{}",
+                sh.reason.map(|r| format!(" ({r})")).unwrap_or_default()
+            ),
+            llmctrl_eval::shield::Acting::Fallback => println!(
+                "shield: the expert's plan acts instead of the model's: {}",
+                sh.reason.unwrap_or_default()
+            ),
+        }
     }
     Ok(())
 }

@@ -62,6 +62,14 @@ pub struct Args {
     /// Also draw the trajectory and final-error plots into OUT/plots.
     #[arg(long)]
     pub plots: bool,
+    /// Also evaluate each model behind the safety shield (a row `<name>+shield`): plans that
+    /// break a bound or cost more than --shield-cost-ratio × the expert's J are replaced by
+    /// the expert's.
+    #[arg(long)]
+    pub shield: bool,
+    /// The shield's cost threshold, a multiple of the expert's J (`inf`: bounds only).
+    #[arg(long, default_value_t = 10.0)]
+    pub shield_cost_ratio: f64,
     /// Replace an evaluation already in OUT (its summary.json).
     #[arg(long)]
     pub force: bool,
@@ -146,6 +154,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.temperature
         )));
     }
+    let rule = super::control::shield_rule(args.shield_cost_ratio)?;
     if args.limit == Some(0) {
         return Err(input_error("--limit 0: expected at least one state"));
     }
@@ -229,6 +238,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         limit: args.limit,
         batch_size: args.batch_size.max(1),
         progress: !args.json,
+        shield: args.shield.then_some(rule),
     };
     let eval = match evaluate(sys.as_ref(), &records, &controllers, &opts) {
         Err(e @ llmctrl_eval::EvalError::DuplicateController(_)) => {

@@ -274,6 +274,8 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
             &EvalOptions {
                 limit: Some(eval_states),
                 progress: true,
+                // Each model also behind the safety shield (rows `sft+shield`, `grpo+shield`).
+                shield: Some(llmctrl_eval::shield::ShieldRule::default()),
                 ..EvalOptions::default()
             },
         )?;
