@@ -28,6 +28,9 @@ pub struct EvalOptions {
     pub progress: bool,
     /// Also evaluate each model behind the safety shield, as a row `<model>+shield`.
     pub shield: Option<crate::shield::ShieldRule>,
+    /// Apply every controller's plan to this plant instead of the nominal model (the prompts
+    /// and the expert's plans stay nominal).
+    pub plant: Option<crate::plant::Plant>,
 }
 
 impl Default for EvalOptions {
@@ -37,6 +40,7 @@ impl Default for EvalOptions {
             batch_size: 8,
             progress: false,
             shield: None,
+            plant: None,
         }
     }
 }
@@ -191,8 +195,13 @@ fn rows(flat: &[f64], m: usize) -> Vec<Vec<f64>> {
 }
 
 /// Simulates `controls` from the record's state and fills a result (without the ratio).
+/// The plant controls act on: its dynamics and its actuator.
+type PlantRef<'a> = Option<(&'a dyn System, &'a crate::plant::Plant)>;
+
+#[allow(clippy::too_many_arguments)]
 fn simulate(
     sys: &dyn System,
+    plant: PlantRef<'_>,
     rec: &Record,
     index: usize,
     controller: &Controller,
@@ -201,10 +210,15 @@ fn simulate(
 ) -> StateResult {
     let sim = Simulator::default();
     let w = CostWeights::for_system(sys);
+    // The plan as the plant receives it, on the plant's dynamics (the nominal ones by default).
+    let (dynamics, applied) = match plant {
+        Some((p_sys, p)) => (p_sys, p.actuate(p_sys, controls, index)),
+        None => (sys, controls.to_vec()),
+    };
     let (final_state, metrics, simulation_error) =
-        match sim.rollout(sys, &rec.initial_state, controls) {
+        match sim.rollout(dynamics, &rec.initial_state, &applied) {
             Ok(traj) => {
-                let m = trajectory_metrics(sys, &traj, &rec.target, &w);
+                let m = trajectory_metrics(dynamics, &traj, &rec.target, &w);
                 (
                     Some(traj.final_state().to_vec()),
                     Some(StateMetrics::from(&m)),
@@ -388,6 +402,20 @@ pub fn evaluate(
             });
         }
     }
+    let plant_system = opts.plant.as_ref().map(|p| p.system());
+    if let Some(ps) = &plant_system {
+        if ps.name() != system.name() {
+            return Err(EvalError::Missing(format!(
+                "the perturbed plant is a {}, the evaluation is of {}",
+                ps.name(),
+                system.name()
+            )));
+        }
+    }
+    let plant: PlantRef<'_> = match (&plant_system, &opts.plant) {
+        (Some(ps), Some(p)) => Some((ps.as_ref(), p)),
+        _ => None,
+    };
     let mut seen = std::collections::HashSet::new();
     for c in controllers {
         if !seen.insert(c.name()) {
@@ -400,6 +428,7 @@ pub fn evaluate(
         .map(|rec| {
             let r = simulate(
                 system,
+                plant,
                 rec,
                 0,
                 &Controller::Expert,
@@ -416,12 +445,14 @@ pub fn evaluate(
             Controller::Expert => records
                 .par_iter()
                 .enumerate()
-                .map(|(i, rec)| simulate(system, rec, i, c, &rec.expert_controls_flat(), None))
+                .map(|(i, rec)| {
+                    simulate(system, plant, rec, i, c, &rec.expert_controls_flat(), None)
+                })
                 .collect(),
             Controller::Zero => records
                 .par_iter()
                 .enumerate()
-                .map(|(i, rec)| simulate(system, rec, i, c, &zero, None))
+                .map(|(i, rec)| simulate(system, plant, rec, i, c, &zero, None))
                 .collect(),
             Controller::Model(p) => {
                 let prompts: Vec<(&str, &str)> = records
@@ -433,7 +464,9 @@ pub fn evaluate(
                     .into_par_iter()
                     .zip(records.par_iter())
                     .enumerate()
-                    .map(|(i, ((d, a), rec))| simulate(system, rec, i, c, &d.controls, Some(a)))
+                    .map(|(i, ((d, a), rec))| {
+                        simulate(system, plant, rec, i, c, &d.controls, Some(a))
+                    })
                     .collect()
             }
         };
@@ -453,7 +486,15 @@ pub fn evaluate(
                         &rec.expert_controls_flat(),
                         rule,
                     );
-                    let mut out = simulate(system, rec, r.index, c, &d.controls, r.answer.clone());
+                    let mut out = simulate(
+                        system,
+                        plant,
+                        rec,
+                        r.index,
+                        c,
+                        &d.controls,
+                        r.answer.clone(),
+                    );
                     out.controller = shielded_name(c.name());
                     out.shield = Some(ShieldNote {
                         acting: d.acting,

@@ -17,6 +17,7 @@ pub mod error;
 pub mod evaluate;
 pub mod logs;
 pub mod output;
+pub mod plant;
 pub mod plots;
 pub mod report;
 pub mod shield;

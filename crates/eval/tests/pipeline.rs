@@ -48,6 +48,7 @@ fn fixture() -> &'static (Vec<Record>, Evaluation) {
             batch_size: 2,
             progress: false,
             shield: Some(llmctrl_eval::shield::ShieldRule::default()),
+            plant: None,
         };
         let eval = evaluate(sys.as_ref(), &recs, &controllers, &opts).unwrap();
         (recs, eval)
@@ -274,4 +275,46 @@ fn training_curves_survive_a_single_step() {
     let s = sft_loss_curve(&Default::default(), &dir, "sft").unwrap();
     assert!(is_png(&s.png));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Off-nominal plants: an empty perturbation file is the nominal plant exactly; a stronger
+/// oscillator, a weaker actuator and a delay make the nominal expert's plans miss.
+#[test]
+fn a_perturbed_plant_changes_the_outcome_and_the_nominal_one_does_not() {
+    use llmctrl_eval::plant::Plant;
+    let recs = records("van_der_pol", 6);
+    let sys = llmctrl_control::systems::by_name("van_der_pol").unwrap();
+    let run = |plant: Option<Plant>| {
+        let opts = EvalOptions {
+            plant,
+            ..EvalOptions::default()
+        };
+        evaluate(sys.as_ref(), &recs, &[Controller::Expert], &opts).unwrap()
+    };
+    let nominal = run(None);
+    let same = run(Some(Plant::from_toml("van_der_pol", "").unwrap()));
+    assert_eq!(nominal.results, same.results);
+    let fe = |e: &Evaluation| {
+        e.summary
+            .controller("expert")
+            .unwrap()
+            .final_error
+            .as_ref()
+            .unwrap()
+            .mean
+    };
+    for text in [
+        "[plant]\nmu = 2.0\n",
+        "[actuator]\ngain = 0.7\n",
+        "[actuator]\ndelay_steps = 1\n",
+        "[actuator]\nnoise = 0.2\nseed = 3\n",
+    ] {
+        let off = run(Some(Plant::from_toml("van_der_pol", text).unwrap()));
+        assert!(
+            fe(&off) > 3.0 * fe(&nominal),
+            "{text}: {} vs {}",
+            fe(&off),
+            fe(&nominal)
+        );
+    }
 }

@@ -70,6 +70,11 @@ pub struct Args {
     /// The shield's cost threshold, a multiple of the expert's J (`inf`: bounds only).
     #[arg(long, default_value_t = 10.0)]
     pub shield_cost_ratio: f64,
+    /// Apply every plan to an off-nominal plant described by this TOML file (`[plant]`
+    /// parameters, `[actuator]` gain, delay_steps, noise, seed); the prompts and the expert
+    /// still plan with the nominal model.
+    #[arg(long)]
+    pub perturb: Option<PathBuf>,
     /// Replace an evaluation already in OUT (its summary.json).
     #[arg(long)]
     pub force: bool,
@@ -155,6 +160,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )));
     }
     let rule = super::control::shield_rule(args.shield_cost_ratio)?;
+    let plant = args
+        .perturb
+        .as_deref()
+        .map(|p| llmctrl_eval::plant::Plant::from_file(sys.name(), p))
+        .transpose()
+        .map_err(|e| input_error(format!("--perturb {e}")))?;
     if args.limit == Some(0) {
         return Err(input_error("--limit 0: expected at least one state"));
     }
@@ -239,6 +250,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         batch_size: args.batch_size.max(1),
         progress: !args.json,
         shield: args.shield.then_some(rule),
+        plant,
     };
     let eval = match evaluate(sys.as_ref(), &records, &controllers, &opts) {
         Err(e @ llmctrl_eval::EvalError::DuplicateController(_)) => {
