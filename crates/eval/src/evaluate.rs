@@ -31,6 +31,8 @@ pub struct EvalOptions {
     /// Apply every controller's plan to this plant instead of the nominal model (the prompts
     /// and the expert's plans stay nominal).
     pub plant: Option<crate::plant::Plant>,
+    /// Replan from the measured state every K steps instead of planning once (open loop).
+    pub closed_loop: Option<crate::closed_loop::ClosedLoop>,
 }
 
 impl Default for EvalOptions {
@@ -41,6 +43,7 @@ impl Default for EvalOptions {
             progress: false,
             shield: None,
             plant: None,
+            closed_loop: None,
         }
     }
 }
@@ -441,33 +444,52 @@ pub fn evaluate(
     let zero = zero_control(system);
     let mut results = Vec::with_capacity(records.len() * controllers.len());
     for c in controllers {
-        let mut rows: Vec<StateResult> = match c {
-            Controller::Expert => records
-                .par_iter()
+        let mut rows: Vec<StateResult> = if let Some(lp) = &opts.closed_loop {
+            let nominal_plant;
+            let p = match &opts.plant {
+                Some(p) => p,
+                None => {
+                    nominal_plant =
+                        crate::plant::Plant::nominal(system.name()).map_err(EvalError::Missing)?;
+                    &nominal_plant
+                }
+            };
+            crate::closed_loop::plans(system, p, records, c, lp, opts.batch_size, opts.progress)?
+                .into_par_iter()
+                .zip(records.par_iter())
                 .enumerate()
-                .map(|(i, rec)| {
-                    simulate(system, plant, rec, i, c, &rec.expert_controls_flat(), None)
-                })
-                .collect(),
-            Controller::Zero => records
-                .par_iter()
-                .enumerate()
-                .map(|(i, rec)| simulate(system, plant, rec, i, c, &zero, None))
-                .collect(),
-            Controller::Model(p) => {
-                let prompts: Vec<(&str, &str)> = records
-                    .iter()
-                    .map(|r| (r.system_prompt.as_str(), r.user_prompt.as_str()))
-                    .collect();
-                let answers = answer_prompts(system, p, &prompts, opts.batch_size, opts.progress);
-                answers
-                    .into_par_iter()
-                    .zip(records.par_iter())
+                .map(|(i, ((u, a), rec))| simulate(system, plant, rec, i, c, &u, a))
+                .collect()
+        } else {
+            match c {
+                Controller::Expert => records
+                    .par_iter()
                     .enumerate()
-                    .map(|(i, ((d, a), rec))| {
-                        simulate(system, plant, rec, i, c, &d.controls, Some(a))
+                    .map(|(i, rec)| {
+                        simulate(system, plant, rec, i, c, &rec.expert_controls_flat(), None)
                     })
-                    .collect()
+                    .collect(),
+                Controller::Zero => records
+                    .par_iter()
+                    .enumerate()
+                    .map(|(i, rec)| simulate(system, plant, rec, i, c, &zero, None))
+                    .collect(),
+                Controller::Model(p) => {
+                    let prompts: Vec<(&str, &str)> = records
+                        .iter()
+                        .map(|r| (r.system_prompt.as_str(), r.user_prompt.as_str()))
+                        .collect();
+                    let answers =
+                        answer_prompts(system, p, &prompts, opts.batch_size, opts.progress);
+                    answers
+                        .into_par_iter()
+                        .zip(records.par_iter())
+                        .enumerate()
+                        .map(|(i, ((d, a), rec))| {
+                            simulate(system, plant, rec, i, c, &d.controls, Some(a))
+                        })
+                        .collect()
+                }
             }
         };
         // The same answers behind the shield: simulated first, replaced by the expert's plan

@@ -11,6 +11,7 @@
 //! - [`decision`]: one state, one answer, simulated next to the expert's.
 //! - [`smoke`]: a check that a run directory holds every output and that each parses.
 
+pub mod closed_loop;
 pub mod controller;
 pub mod decision;
 pub mod error;

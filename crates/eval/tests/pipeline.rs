@@ -49,6 +49,7 @@ fn fixture() -> &'static (Vec<Record>, Evaluation) {
             progress: false,
             shield: Some(llmctrl_eval::shield::ShieldRule::default()),
             plant: None,
+            closed_loop: None,
         };
         let eval = evaluate(sys.as_ref(), &recs, &controllers, &opts).unwrap();
         (recs, eval)
@@ -315,6 +316,73 @@ fn a_perturbed_plant_changes_the_outcome_and_the_nominal_one_does_not() {
             "{text}: {} vs {}",
             fe(&off),
             fe(&nominal)
+        );
+    }
+}
+
+/// Receding horizon: with K = N, a perfect sensor and the nominal plant, the closed loop is the
+/// open loop exactly; under a perturbation, the expert replanning every step does better than
+/// its open-loop plan.
+#[test]
+fn the_closed_loop_with_k_equal_n_is_the_open_loop_and_replanning_helps_off_nominal() {
+    use llmctrl_eval::closed_loop::ClosedLoop;
+    use llmctrl_eval::plant::Plant;
+    for name in ["double_integrator", "van_der_pol", "detumbling"] {
+        let recs = records(name, 4);
+        let sys = llmctrl_control::systems::by_name(name).unwrap();
+        let run = |plant: Option<Plant>, every: Option<usize>| {
+            let opts = EvalOptions {
+                plant,
+                closed_loop: every.map(|k| ClosedLoop {
+                    every: k,
+                    sensor_noise: 0.0,
+                    seed: 0,
+                }),
+                ..EvalOptions::default()
+            };
+            evaluate(
+                sys.as_ref(),
+                &recs,
+                &[Controller::Expert, Controller::Zero],
+                &opts,
+            )
+            .unwrap()
+        };
+        let open = run(None, None);
+        let closed = run(None, Some(sys.steps()));
+        for (a, b) in open.results.iter().zip(&closed.results) {
+            assert_eq!(a.controller, b.controller);
+            let (ma, mb) = (a.metrics.as_ref().unwrap(), b.metrics.as_ref().unwrap());
+            assert!(
+                (ma.cost - mb.cost).abs() <= 1e-9 * ma.cost.max(1.0),
+                "{name} {}: {} vs {}",
+                a.controller,
+                ma.cost,
+                mb.cost
+            );
+        }
+        let perturbation = match name {
+            "van_der_pol" => "[plant]\nmu = 2.0\n",
+            "detumbling" => "[plant]\ninertia_kg_m2 = [16.8, 8.0, 9.6]\n",
+            _ => "[actuator]\ngain = 0.7\n",
+        };
+        let plant = || Some(Plant::from_toml(name, perturbation).unwrap());
+        let fe = |e: &Evaluation| {
+            e.summary
+                .controller("expert")
+                .unwrap()
+                .final_error
+                .as_ref()
+                .unwrap()
+                .mean
+        };
+        let off_open = run(plant(), None);
+        let off_closed = run(plant(), Some(1));
+        assert!(
+            fe(&off_closed) < 0.5 * fe(&off_open),
+            "{name}: closed {} vs open {}",
+            fe(&off_closed),
+            fe(&off_open)
         );
     }
 }

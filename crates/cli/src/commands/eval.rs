@@ -75,6 +75,14 @@ pub struct Args {
     /// still plan with the nominal model.
     #[arg(long)]
     pub perturb: Option<PathBuf>,
+    /// Replan from the measured state every K steps (1: MPC-like; N: open loop). Each replan
+    /// prompts with the remaining time and steps; the expert is re-solved the same way.
+    #[arg(long)]
+    pub closed_loop: Option<usize>,
+    /// Closed loop only: measurement noise, a fraction of each state's half-range (seeded by
+    /// --seed).
+    #[arg(long, default_value_t = 0.0)]
+    pub sensor_noise: f64,
     /// Replace an evaluation already in OUT (its summary.json).
     #[arg(long)]
     pub force: bool,
@@ -160,6 +168,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )));
     }
     let rule = super::control::shield_rule(args.shield_cost_ratio)?;
+    if args.closed_loop == Some(0) {
+        return Err(input_error("--closed-loop 0: replan every K >= 1 steps"));
+    }
+    if !(args.sensor_noise.is_finite() && args.sensor_noise >= 0.0) {
+        return Err(input_error(format!(
+            "--sensor-noise {}: expected a number >= 0",
+            args.sensor_noise
+        )));
+    }
+    if args.closed_loop.is_none() && args.sensor_noise > 0.0 {
+        return Err(input_error(
+            "--sensor-noise needs --closed-loop: an open-loop plan never measures the state",
+        ));
+    }
     let plant = args
         .perturb
         .as_deref()
@@ -251,6 +273,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: !args.json,
         shield: args.shield.then_some(rule),
         plant,
+        closed_loop: args
+            .closed_loop
+            .map(|every| llmctrl_eval::closed_loop::ClosedLoop {
+                every,
+                sensor_noise: args.sensor_noise,
+                seed: args.seed,
+            }),
     };
     let eval = match evaluate(sys.as_ref(), &records, &controllers, &opts) {
         Err(e @ llmctrl_eval::EvalError::DuplicateController(_)) => {

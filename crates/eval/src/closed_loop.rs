@@ -1,0 +1,176 @@
+//! Receding horizon (issue 16): the controller replans from the measured state every K steps.
+//! Each replan sees the prompt of what is left (the remaining time and steps: the horizon
+//! shrinks to the end), plans the remaining steps on the nominal model, and the first K of its
+//! controls act on the plant. The expert is re-solved at each replan the same way, so the
+//! comparison with the model is fair.
+//!
+//! With K = N, a noise-free sensor and the nominal plant, the loop is the open loop exactly
+//! (tested).
+
+use llmctrl_control::rollout::Simulator;
+use llmctrl_control::system::System;
+use llmctrl_control::systems::SystemSpec;
+use llmctrl_tasks::decoder::zero_control;
+use llmctrl_tasks::Record;
+use rand::{RngExt, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::controller::Controller;
+use crate::error::EvalError;
+use crate::evaluate::{answer_prompts, Answer};
+use crate::plant::Plant;
+
+/// How the loop runs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClosedLoop {
+    /// Replan every this many steps (1: MPC-like; N: open loop).
+    pub every: usize,
+    /// Measurement noise: Gaussian, as a fraction of each state's half-range.
+    pub sensor_noise: f64,
+    pub seed: u64,
+}
+
+/// `spec`'s system with only `remaining` steps of `step_s` each.
+pub fn shortened(
+    spec: &SystemSpec,
+    step_s: f64,
+    remaining: usize,
+) -> Result<Box<dyn System>, EvalError> {
+    if matches!(spec, SystemSpec::OrbitRaising(_)) {
+        // Its thrust acceleration T/(m0 − ṁt) depends on the absolute time, which a shortened
+        // problem starting at t = 0 would get wrong.
+        return Err(EvalError::Missing(
+            "closed loop is not available for orbit_raising: its dynamics depend on the absolute time".into(),
+        ));
+    }
+    let mut v = serde_json::to_value(spec).map_err(|e| EvalError::Missing(e.to_string()))?;
+    v["steps"] = remaining.into();
+    v["horizon_s"] = (remaining as f64 * step_s).into();
+    let spec: SystemSpec =
+        serde_json::from_value(v).map_err(|e| EvalError::Missing(e.to_string()))?;
+    Ok(spec.build())
+}
+
+/// One state's planned controls and the answer of its first plan (model rows).
+pub type Plan = (Vec<f64>, Option<Answer>);
+
+/// The planned controls (row-major N × m) of `controller` in the loop, from every record's
+/// start, with the answer of its first (full-horizon) plan for model rows and the count of
+/// replans.
+#[allow(clippy::too_many_arguments)]
+pub fn plans(
+    nominal: &dyn System,
+    plant: &Plant,
+    records: &[Record],
+    controller: &Controller,
+    lp: &ClosedLoop,
+    batch_size: usize,
+    progress: bool,
+) -> Result<Vec<Plan>, EvalError> {
+    let n = nominal.steps();
+    let m = nominal.control_dim();
+    let every = lp.every.clamp(1, n);
+    let plant_sys = plant.system();
+    let dt = nominal.step_s();
+    let nominal_spec = SystemSpec::default_for(nominal.name()).ok_or_else(|| {
+        EvalError::Missing(format!(
+            "closed loop: {} is not a built-in system",
+            nominal.name()
+        ))
+    })?;
+    let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); records.len()];
+    let mut first: Vec<Option<Answer>> = vec![None; records.len()];
+    let mut k = 0;
+    while k < n {
+        let short = shortened(&nominal_spec, dt, n - k)?;
+        // Where each start stands after the controls so far, measured through the sensor.
+        let measured: Vec<Vec<f64>> = records
+            .iter()
+            .zip(&planned)
+            .enumerate()
+            .map(|(i, (rec, u))| {
+                let s = state_after(plant_sys.as_ref(), plant, &rec.initial_state, u, i, k)?;
+                Ok(measure(nominal, &s, lp, i, k))
+            })
+            .collect::<Result<_, EvalError>>()?;
+        let plans: Vec<Plan> = match controller {
+            Controller::Zero => (0..records.len())
+                .map(|_| (zero_control(short.as_ref()), None))
+                .collect(),
+            Controller::Expert => measured
+                .iter()
+                .map(|s| {
+                    // From a state the expert cannot solve, it holds zero control.
+                    let u = llmctrl_tasks::strategy::expert(short.as_ref(), s)
+                        .map(|sol| sol.controls)
+                        .unwrap_or_else(|_| zero_control(short.as_ref()));
+                    (u, None)
+                })
+                .collect(),
+            Controller::Model(p) => {
+                let prompts: Vec<llmctrl_tasks::prompt::Prompt> = measured
+                    .iter()
+                    .zip(records)
+                    .map(|(s, r)| llmctrl_tasks::prompt::encode(short.as_ref(), s, &r.target))
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| EvalError::Missing(e.to_string()))?;
+                let pairs: Vec<(&str, &str)> = prompts
+                    .iter()
+                    .map(|p| (p.system.as_str(), p.user.as_str()))
+                    .collect();
+                answer_prompts(short.as_ref(), p, &pairs, batch_size, progress)
+                    .into_iter()
+                    .map(|(d, a)| (d.controls, Some(a)))
+                    .collect()
+            }
+        };
+        let take = every.min(n - k);
+        for (i, (u, a)) in plans.into_iter().enumerate() {
+            planned[i].extend_from_slice(&u[..take * m]);
+            if k == 0 {
+                first[i] = a;
+            }
+        }
+        k += take;
+    }
+    Ok(planned.into_iter().zip(first).collect())
+}
+
+/// The plant's state after the first `k` planned steps `u` (actuated) from `s0`.
+fn state_after(
+    plant_sys: &dyn System,
+    plant: &Plant,
+    s0: &[f64],
+    u: &[f64],
+    index: usize,
+    k: usize,
+) -> Result<Vec<f64>, EvalError> {
+    if k == 0 {
+        return Ok(s0.to_vec());
+    }
+    let prefix = shortened(&plant.spec, plant_sys.step_s(), k)?;
+    // The actuator acts on the whole sequence so far (its delay and noise are causal).
+    let applied = plant.actuate(plant_sys, u, index);
+    let traj = Simulator::default()
+        .rollout(prefix.as_ref(), s0, &applied[..k * plant_sys.control_dim()])
+        .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?;
+    Ok(traj.final_state().to_vec())
+}
+
+/// The state as the sensor reports it at replan `k` of eval state `index`.
+fn measure(sys: &dyn System, s: &[f64], lp: &ClosedLoop, index: usize, k: usize) -> Vec<f64> {
+    if lp.sensor_noise <= 0.0 {
+        return s.to_vec();
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(
+        lp.seed ^ ((index as u64) << 20) ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+    );
+    s.iter()
+        .zip(sys.states())
+        .map(|(x, c)| {
+            let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+            let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+            x + lp.sensor_noise * 0.5 * (c.bounds.hi - c.bounds.lo) * z
+        })
+        .collect()
+}
