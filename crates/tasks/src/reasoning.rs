@@ -18,6 +18,8 @@ use crate::strategy::{Strategy, Variant};
 /// Shortest and longest reasoning, in words.
 pub const MIN_WORDS: usize = 150;
 pub const MAX_WORDS: usize = 250;
+/// Words the demonstrations stay below [`MAX_WORDS`].
+const WORD_MARGIN: usize = 15;
 
 /// Everything the reasoning may speak about.
 pub struct Context<'a> {
@@ -704,7 +706,9 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     sections.push(outro);
     let plan = plan_line(ctx.sys, ctx.variant, ctx.params, ctx.s0);
     let reserve = word_count(&plan);
-    let text = fit(&sections, MAX_WORDS - reserve);
+    // A margin below the 250-word maximum: trained on demonstrations that end right at it, the
+    // model wrote 251–257 words in 41 of 100 answers (docs/control-quality.md, row 16).
+    let text = fit(&sections, MAX_WORDS - reserve - WORD_MARGIN);
     if word_count(&text) + reserve >= MIN_WORDS {
         return format!("{text}\n{plan}");
     }
