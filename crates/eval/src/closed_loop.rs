@@ -107,6 +107,12 @@ pub fn plans(
                     (u, None)
                 })
                 .collect(),
+            Controller::Completions(c) => {
+                return Err(EvalError::Missing(format!(
+                    "{}: completions generated elsewhere cannot replan in a closed loop",
+                    c.name
+                )))
+            }
             Controller::Model(p) => {
                 let prompts: Vec<llmctrl_tasks::prompt::Prompt> = measured
                     .iter()

@@ -143,6 +143,53 @@ pub enum Controller {
     Expert,
     Zero,
     Model(Box<ModelPolicy>),
+    /// Answers another engine generated (vLLM, TRL's logged completions), by record id.
+    Completions(Box<CompletionSet>),
+}
+
+/// Completions read from a JSONL file: one object per line with the record's `record_id` (or
+/// `id`) and its `completion` (or `response`, `text`).
+pub struct CompletionSet {
+    pub name: String,
+    pub source: String,
+    pub answers: std::collections::HashMap<String, String>,
+}
+
+impl CompletionSet {
+    /// Reads `path`; a line without an id or a text, or an id given twice, is an error that
+    /// names the line.
+    pub fn read(name: &str, path: &Path) -> Result<Self, EvalError> {
+        let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+        let mut answers = std::collections::HashMap::new();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let bad = |why: String| EvalError::Parse {
+                path: path.display().to_string(),
+                line: i + 1,
+                why,
+            };
+            let v: serde_json::Value =
+                serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
+            let field = |keys: &[&str]| {
+                keys.iter()
+                    .find_map(|k| v.get(*k).and_then(|x| x.as_str()).map(str::to_string))
+            };
+            let id = field(&["record_id", "id"])
+                .ok_or_else(|| bad("no string `record_id` (or `id`)".into()))?;
+            let completion = field(&["completion", "response", "text"])
+                .ok_or_else(|| bad("no string `completion` (or `response`, `text`)".into()))?;
+            if answers.insert(id.clone(), completion).is_some() {
+                return Err(bad(format!("record {id} is answered twice")));
+            }
+        }
+        Ok(Self {
+            name: name.to_string(),
+            source: path.display().to_string(),
+            answers,
+        })
+    }
 }
 
 impl Controller {
@@ -155,6 +202,7 @@ impl Controller {
             Controller::Expert => "expert",
             Controller::Zero => "zero",
             Controller::Model(p) => &p.name,
+            Controller::Completions(c) => &c.name,
         }
     }
 
@@ -162,7 +210,7 @@ impl Controller {
         match self {
             Controller::Expert => ControllerKind::Expert,
             Controller::Zero => ControllerKind::Zero,
-            Controller::Model(_) => ControllerKind::Model,
+            Controller::Model(_) | Controller::Completions(_) => ControllerKind::Model,
         }
     }
 
@@ -177,6 +225,7 @@ impl Controller {
                     temperature, seed, ..
                 } => format!("{} (sampled, T = {temperature}, seed {seed})", p.source),
             },
+            Controller::Completions(c) => format!("{} (completions generated elsewhere)", c.source),
         }
     }
 }

@@ -474,6 +474,14 @@ pub fn evaluate(
                     .enumerate()
                     .map(|(i, rec)| simulate(system, plant, rec, i, c, &zero, None))
                     .collect(),
+                Controller::Completions(set) => records
+                    .par_iter()
+                    .enumerate()
+                    .map(|(i, rec)| {
+                        let (decoded, answer) = read_completion(system, rec, set);
+                        simulate(system, plant, rec, i, c, &decoded.controls, Some(answer))
+                    })
+                    .collect(),
                 Controller::Model(p) => {
                     let prompts: Vec<(&str, &str)> = records
                         .iter()
@@ -494,8 +502,8 @@ pub fn evaluate(
         };
         // The same answers behind the shield: simulated first, replaced by the expert's plan
         // when they break a bound or cost too much.
-        let shielded: Vec<StateResult> = match (c, &opts.shield) {
-            (Controller::Model(_), Some(rule)) => rows
+        let shielded: Vec<StateResult> = match (c.kind(), &opts.shield) {
+            (ControllerKind::Model, Some(rule)) => rows
                 .par_iter()
                 .zip(records.par_iter())
                 .map(|(r, rec)| {
@@ -542,7 +550,7 @@ pub fn evaluate(
     let mut names: Vec<(String, ControllerKind, String)> = Vec::new();
     for c in controllers {
         names.push((c.name().to_string(), c.kind(), c.source()));
-        if matches!(c, Controller::Model(_)) && opts.shield.is_some() {
+        if c.kind() == ControllerKind::Model && opts.shield.is_some() {
             names.push((
                 shielded_name(c.name()),
                 c.kind(),
@@ -552,6 +560,43 @@ pub fn evaluate(
     }
     let summary = summarize(system.name(), records.len(), names, &results);
     Ok(Evaluation { summary, results })
+}
+
+/// A completion from a [`crate::controller::CompletionSet`] for `rec`, decoded; a record it
+/// does not answer is an empty answer that says so (zero control is simulated).
+fn read_completion(
+    sys: &dyn System,
+    rec: &Record,
+    set: &crate::controller::CompletionSet,
+) -> (Decoded, Answer) {
+    let (response, error) = match set.answers.get(&rec.id) {
+        Some(t) => (t.clone(), None),
+        None => (
+            String::new(),
+            Some(format!("no completion for record {}", rec.id)),
+        ),
+    };
+    let decoded = decode(sys, &response);
+    let reasoning_chars = decoded
+        .reasoning
+        .as_deref()
+        .map(|r| r.trim().chars().count())
+        .unwrap_or(0);
+    let answer = Answer {
+        prompt: rec.prompt.clone(),
+        reasoning: decoded.reasoning.clone(),
+        reasoning_chars,
+        format_ok: decoded.format_ok(),
+        parsed: parse_succeeded(&decoded),
+        fallback: decoded.fallback,
+        defects: decoded.defects.clone(),
+        tokens: 0,
+        finish: None,
+        seconds: 0.0,
+        error,
+        response,
+    };
+    (decoded, answer)
 }
 
 /// The summary row of `model` behind the shield.

@@ -27,7 +27,8 @@ pub mod stats;
 pub mod summary;
 
 pub use controller::{
-    load_model, render_prompt, Controller, ControllerKind, Decoding, ModelPolicy, PromptStyle,
+    load_model, render_prompt, CompletionSet, Controller, ControllerKind, Decoding, ModelPolicy,
+    PromptStyle,
 };
 pub use decision::{decide, Decision, Outcome};
 pub use error::EvalError;

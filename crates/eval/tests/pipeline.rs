@@ -386,3 +386,50 @@ fn the_closed_loop_with_k_equal_n_is_the_open_loop_and_replanning_helps_off_nomi
         );
     }
 }
+
+/// Completions generated elsewhere get the same metrics as a local model: the demonstrations
+/// themselves, read back from a JSONL file, simulate to their own controls, follow the format
+/// and name the right start; a record the file does not answer is a defect of that state only.
+#[test]
+fn completions_from_a_file_are_evaluated_like_a_model() {
+    use llmctrl_eval::CompletionSet;
+    let recs = records("double_integrator", 5);
+    let dir = temp_dir("completions");
+    let path = dir.join("vllm.jsonl");
+    let mut lines = String::new();
+    for r in &recs[..4] {
+        lines.push_str(
+            &serde_json::json!({"record_id": r.id, "completion": r.completion}).to_string(),
+        );
+        lines.push('\n');
+    }
+    std::fs::write(&path, &lines).unwrap();
+    let set = CompletionSet::read("vllm", &path).unwrap();
+    let sys = llmctrl_control::systems::by_name("double_integrator").unwrap();
+    let eval = evaluate(
+        sys.as_ref(),
+        &recs,
+        &[Controller::Expert, Controller::Completions(Box::new(set))],
+        &EvalOptions::default(),
+    )
+    .unwrap();
+    let rows = eval.of("vllm");
+    for (row, rec) in rows.iter().zip(&recs).take(4) {
+        let a = row.answer.as_ref().unwrap();
+        assert!(a.format_ok && a.error.is_none(), "{:?}", a.defects);
+        assert_eq!(row.controls, rec.controls);
+        assert!(row.faithfulness.as_ref().unwrap().start_error.unwrap() < 1e-3);
+    }
+    let missing = rows[4].answer.as_ref().unwrap();
+    assert!(missing.fallback && missing.error.as_deref().unwrap().contains(&recs[4].id));
+    let s = eval.summary.controller("vllm").unwrap();
+    assert_eq!(s.format_compliance, Some(0.8));
+    // A bad line is an error that names it.
+    std::fs::write(&path, format!("{lines}{{\"record_id\": 3}}\n")).unwrap();
+    let err = CompletionSet::read("vllm", &path)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("line 5"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -25,6 +25,11 @@ pub struct Args {
     /// model directory (e.g. runs/x/sft) or a .gguf file.
     #[arg(long)]
     pub model: Vec<String>,
+    /// A JSONL file of completions another engine generated (vLLM, TRL's logged completions),
+    /// one object per line with `record_id` and `completion` (repeatable; the row is named by
+    /// the file stem). They get the same metrics, summary and report as a local model.
+    #[arg(long)]
+    pub completions: Vec<PathBuf>,
     /// A PEFT LoRA adapter directory for the model at the same position (repeatable; give one
     /// per --model, `-` for none).
     #[arg(long)]
@@ -216,6 +221,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Err(input_error(format!("{}: no records", path.display())));
     }
     let mut controllers = vec![Controller::Expert, Controller::Zero];
+    for path in &args.completions {
+        let name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "completions".into());
+        let set = llmctrl_eval::CompletionSet::read(&name, path)
+            .map_err(|e| input_error(format!("--completions {e}")))?;
+        controllers.push(Controller::Completions(Box::new(set)));
+    }
     let corpus: Vec<String> = records
         .iter()
         .map(|r| format!("{}\n{}", r.prompt, r.completion))
