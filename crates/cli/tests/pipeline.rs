@@ -1,24 +1,13 @@
 //! End-to-end checks of the `llmctrl` binary: the smoke pipeline, resume after SIGKILL, and
 //! the exit code of bad input.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_llmctrl"));
-    // One thread: the resume check compares bytes, and floating-point sums must not depend
-    // on how work is split between threads.
-    c.env("RAYON_NUM_THREADS", "1");
-    c
-}
+mod common;
 
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("llmctrl-e2e-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use common::{bin, tmp};
 
 fn ok(cmd: &mut Command) -> String {
     let out = cmd.output().expect("llmctrl runs");

@@ -12,7 +12,7 @@ use llmctrl_control::system::System;
 use llmctrl_control::systems::SystemSpec;
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::Record;
-use rand::{RngExt, SeedableRng};
+use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
@@ -174,9 +174,10 @@ fn measure(sys: &dyn System, s: &[f64], lp: &ClosedLoop, index: usize, k: usize)
     s.iter()
         .zip(sys.states())
         .map(|(x, c)| {
-            let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
-            let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-            x + lp.sensor_noise * 0.5 * (c.bounds.hi - c.bounds.lo) * z
+            x + lp.sensor_noise
+                * 0.5
+                * (c.bounds.hi - c.bounds.lo)
+                * crate::plant::standard_normal(&mut rng)
         })
         .collect()
 }

@@ -334,27 +334,9 @@ pub fn answer_prompts(
                     None => (String::new(), 0, None, Some("no token budget left".into())),
                 },
             };
-            let decoded = decode(sys, &response);
-            let reasoning_chars = decoded
-                .reasoning
-                .as_deref()
-                .map(|r| r.trim().chars().count())
-                .unwrap_or(0);
-            let answer = Answer {
-                prompt: text,
-                reasoning: decoded.reasoning.clone(),
-                reasoning_chars,
-                format_ok: decoded.format_ok(),
-                parsed: parse_succeeded(&decoded),
-                fallback: decoded.fallback,
-                defects: decoded.defects.clone(),
-                tokens,
-                finish,
-                seconds: secs,
-                error,
-                response,
-            };
-            out.push((decoded, answer));
+            out.push(read_answer(
+                sys, text, response, tokens, finish, secs, error,
+            ));
         }
         if progress {
             eprintln!(
@@ -576,6 +558,20 @@ fn read_completion(
             Some(format!("no completion for record {}", rec.id)),
         ),
     };
+    read_answer(sys, rec.prompt.clone(), response, 0, None, 0.0, error)
+}
+
+/// Decodes `response` and describes it as an [`Answer`]: the one place where a model's
+/// text (generated here or elsewhere) becomes the controls and the format metrics.
+fn read_answer(
+    sys: &dyn System,
+    prompt: String,
+    response: String,
+    tokens: usize,
+    finish: Option<FinishReason>,
+    seconds: f64,
+    error: Option<String>,
+) -> (Decoded, Answer) {
     let decoded = decode(sys, &response);
     let reasoning_chars = decoded
         .reasoning
@@ -583,16 +579,16 @@ fn read_completion(
         .map(|r| r.trim().chars().count())
         .unwrap_or(0);
     let answer = Answer {
-        prompt: rec.prompt.clone(),
+        prompt,
         reasoning: decoded.reasoning.clone(),
         reasoning_chars,
         format_ok: decoded.format_ok(),
         parsed: parse_succeeded(&decoded),
         fallback: decoded.fallback,
         defects: decoded.defects.clone(),
-        tokens: 0,
-        finish: None,
-        seconds: 0.0,
+        tokens,
+        finish,
+        seconds,
         error,
         response,
     };

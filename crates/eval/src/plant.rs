@@ -129,9 +129,7 @@ impl Plant {
                     ch.admit(0.0)
                 };
                 let noise = if a.noise > 0.0 {
-                    let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
-                    let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-                    a.noise * 0.5 * (ch.bounds.hi - ch.bounds.lo) * z
+                    a.noise * 0.5 * (ch.bounds.hi - ch.bounds.lo) * standard_normal(&mut rng)
                 } else {
                     0.0
                 };
@@ -139,6 +137,12 @@ impl Plant {
             })
             .collect()
     }
+}
+
+/// One draw of N(0, 1) (Box–Muller), for the actuator's and the sensor's noise.
+pub(crate) fn standard_normal<R: rand::Rng + ?Sized>(rng: &mut R) -> f64 {
+    let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 #[cfg(test)]
