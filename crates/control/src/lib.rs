@@ -9,6 +9,7 @@
 
 pub mod cost;
 pub mod experts;
+pub mod expr;
 pub mod integrators;
 pub mod rollout;
 pub mod system;
