@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::rollout::Trajectory;
 use crate::system::{Channel, System};
+use crate::systems::FileSystem;
 
 /// Diagonal weights of J = ‖e_N‖²_Qf + Σ_{t<N} (‖e_t‖²_Q + ‖a_t‖²_R), e_t = s_t − s*.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,7 +32,11 @@ impl CostWeights {
         }
     }
 
+    /// The weights of `sys`'s problem: a system file's own `[cost]`, the paper's otherwise.
     pub fn for_system(sys: &dyn System) -> Self {
+        if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+            return f.cost_weights().clone();
+        }
         Self::paper(sys.state_dim(), sys.control_dim())
     }
 

@@ -2,11 +2,13 @@
 
 mod detumbling;
 mod double_integrator;
+mod file;
 mod orbit_raising;
 mod van_der_pol;
 
 pub use detumbling::{Detumbling, DetumblingParams};
 pub use double_integrator::{DoubleIntegrator, DoubleIntegratorParams};
+pub use file::{FileErrorKind, FileSystem, PromptWords, SystemFileError};
 pub use orbit_raising::{OrbitRaising, OrbitRaisingParams};
 pub use van_der_pol::{VanDerPol, VanDerPolParams};
 

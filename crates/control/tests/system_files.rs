@@ -1,0 +1,582 @@
+//! System files (issue 17): the built-ins re-expressed as files behave like the built-in code,
+//! the automatic Jacobians agree with central differences for every example, and each kind of
+//! bad file gets its own clear error.
+
+use std::path::PathBuf;
+
+use llmctrl_control::cost::CostWeights;
+use llmctrl_control::experts;
+use llmctrl_control::rollout::Simulator;
+use llmctrl_control::system::{jacobians_by_differences, System};
+use llmctrl_control::systems::{by_name, FileErrorKind, FileSystem, SystemFileError};
+
+fn examples_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples/systems")
+}
+
+fn example(file: &str) -> FileSystem {
+    let path = examples_dir().join(file);
+    FileSystem::from_path(&path).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Every example file, loaded.
+fn all_examples() -> Vec<FileSystem> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(examples_dir())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    paths.sort();
+    assert!(
+        paths.len() >= 7,
+        "expected the seven example files, found {paths:?}"
+    );
+    paths
+        .iter()
+        .map(|p| FileSystem::from_path(p).unwrap_or_else(|e| panic!("{e}")))
+        .collect()
+}
+
+/// SplitMix64 (Steele, Lea & Flood 2014): a seeded source of test points, no dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn unit(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn in_range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.unit()
+    }
+    /// A state inside the bounds of `sys` (shrunk 10 % toward the middle).
+    fn state(&mut self, sys: &dyn System) -> Vec<f64> {
+        sys.states()
+            .iter()
+            .map(|c| {
+                let (mid, half) = (
+                    0.5 * (c.bounds.lo + c.bounds.hi),
+                    0.45 * (c.bounds.hi - c.bounds.lo),
+                );
+                self.in_range(mid - half, mid + half)
+            })
+            .collect()
+    }
+    fn controls(&mut self, sys: &dyn System, count: usize) -> Vec<f64> {
+        (0..count)
+            .flat_map(|_| sys.controls().to_vec())
+            .map(|c| self.in_range(c.bounds.lo, c.bounds.hi))
+            .collect()
+    }
+}
+
+/// The built-in each re-expressed file mirrors.
+const MIRRORS: [(&str, &str); 4] = [
+    ("double_integrator.toml", "double_integrator"),
+    ("van_der_pol.toml", "van_der_pol"),
+    ("detumbling.toml", "detumbling"),
+    ("orbit_raising.toml", "orbit_raising"),
+];
+
+fn assert_relative(got: &[f64], want: &[f64], rel: f64, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= rel * w.abs().max(g.abs()),
+            "{what}[{i}]: {g} vs {w} (relative tolerance {rel})"
+        );
+    }
+}
+
+#[test]
+fn builtins_as_files_describe_the_same_problem() {
+    for (file, name) in MIRRORS {
+        let f = example(file);
+        let b = by_name(name).unwrap();
+        assert_eq!(f.name(), format!("{name}_file"));
+        assert_eq!(f.states(), b.states(), "{file}");
+        assert_eq!(f.controls(), b.controls(), "{file}");
+        assert_eq!(f.parameters(), b.parameters(), "{file}");
+        assert_eq!(
+            (f.horizon_s(), f.steps()),
+            (b.horizon_s(), b.steps()),
+            "{file}"
+        );
+        assert_eq!(
+            CostWeights::for_system(&f),
+            CostWeights::for_system(b.as_ref()),
+            "{file}"
+        );
+    }
+}
+
+#[test]
+fn builtins_as_files_give_the_same_rollouts() {
+    let sim = Simulator::default();
+    let mut rng = Rng(17);
+    for (file, name) in MIRRORS {
+        let f = example(file);
+        let b = by_name(name).unwrap();
+        for _ in 0..20 {
+            let s0 = rng.state(b.as_ref());
+            let u = rng.controls(b.as_ref(), b.steps());
+            let tf = sim.rollout(&f, &s0, &u).unwrap();
+            let tb = sim.rollout(b.as_ref(), &s0, &u).unwrap();
+            assert_relative(&tf.states, &tb.states, 1e-12, file);
+            assert_eq!(
+                tf.stats, tb.stats,
+                "{file}: the integrator took other steps"
+            );
+        }
+    }
+}
+
+#[test]
+fn builtins_as_files_give_the_analytic_jacobians() {
+    let mut rng = Rng(1717);
+    for (file, name) in MIRRORS {
+        let f = example(file);
+        let b = by_name(name).unwrap();
+        let (n, m) = (b.state_dim(), b.control_dim());
+        for _ in 0..50 {
+            let s = rng.state(b.as_ref());
+            let a = rng.controls(b.as_ref(), 1);
+            let t = rng.in_range(0.0, b.horizon_s());
+            let (mut fs, mut fa) = (vec![0.0; n * n], vec![0.0; n * m]);
+            let (mut bs, mut ba) = (vec![0.0; n * n], vec![0.0; n * m]);
+            f.jacobians(t, &s, &a, &mut fs, &mut fa);
+            b.jacobians(t, &s, &a, &mut bs, &mut ba);
+            for (g, w) in fs.iter().chain(&fa).zip(bs.iter().chain(&ba)) {
+                assert!(
+                    (g - w).abs() <= 1e-10 * w.abs().max(1.0),
+                    "{file}: {g} vs {w}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn builtins_as_files_get_the_same_expert_cost() {
+    // The file systems get the generic expert (SQP warm-started by LQR at the target); the
+    // double integrator's built-in expert is the saturated LQR and Van der Pol's the same SQP.
+    let mut rng = Rng(99);
+    for (file, name) in [MIRRORS[0], MIRRORS[1]] {
+        let f = example(file);
+        let b = by_name(name).unwrap();
+        let mut starts = vec![vec![0.5, -0.3]];
+        starts.extend((0..4).map(|_| rng.state(b.as_ref())));
+        for s0 in starts {
+            let jf = experts::solve(&f, &s0, None, &CostWeights::for_system(&f))
+                .unwrap()
+                .metrics
+                .cost;
+            let jb = experts::solve(b.as_ref(), &s0, None, &CostWeights::for_system(b.as_ref()))
+                .unwrap()
+                .metrics
+                .cost;
+            assert!(
+                (jf - jb).abs() <= 1e-8,
+                "{file} from {s0:?}: J {jf} vs {jb}"
+            );
+        }
+    }
+    // The DESIGN.md §4 reference value.
+    let f = example("double_integrator.toml");
+    let j = experts::solve(&f, &[0.5, -0.3], None, &CostWeights::for_system(&f))
+        .unwrap()
+        .metrics
+        .cost;
+    assert!((j - 0.71087).abs() < 5e-6, "J = {j}");
+}
+
+#[test]
+fn automatic_jacobians_agree_with_central_differences_for_every_example() {
+    let mut rng = Rng(4242);
+    for sys in all_examples() {
+        let (n, m) = (sys.state_dim(), sys.control_dim());
+        for _ in 0..100 {
+            let s = rng.state(&sys);
+            let a = rng.controls(&sys, 1);
+            let t = rng.in_range(0.0, sys.horizon_s());
+            let (mut ads, mut ada) = (vec![0.0; n * n], vec![0.0; n * m]);
+            let (mut cds, mut cda) = (vec![0.0; n * n], vec![0.0; n * m]);
+            sys.jacobians(t, &s, &a, &mut ads, &mut ada);
+            jacobians_by_differences(&sys, t, &s, &a, &mut cds, &mut cda);
+            // Central differences are O(h²) accurate with h ∝ ∛ε: about 1e-10 relative to the
+            // function's scale, which for the satellite's wheel row is large.
+            let mut f = vec![0.0; n];
+            sys.dynamics(t, &s, &a, &mut f);
+            let scale = f.iter().fold(1.0f64, |acc, x| acc.max(x.abs()));
+            for (g, w) in ads.iter().chain(&ada).zip(cds.iter().chain(&cda)) {
+                assert!(
+                    (g - w).abs() <= 1e-6 * scale.max(w.abs()),
+                    "{}: AD {g} vs CD {w} at s = {s:?}, a = {a:?}",
+                    sys.name()
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_cart_pole_file_conserves_energy_unforced() {
+    // With F = 0 the cart-pole is conservative: E = ½(m_c + m_p)v² + m_p l v ω cos θ
+    // + ½ m_p l² ω² + m_p g l cos θ is constant, which checks the file's equations of motion.
+    let sys = example("cart_pole.toml");
+    let p: std::collections::HashMap<_, _> = sys.parameters().into_iter().collect();
+    let (mc, mp, l, g) = (p["m_c"], p["m_p"], p["l"], p["g"]);
+    let energy = |s: &[f64]| {
+        let (v, th, om) = (s[1], s[2], s[3]);
+        0.5 * (mc + mp) * v * v
+            + mp * l * v * om * th.cos()
+            + 0.5 * mp * l * l * om * om
+            + mp * g * l * th.cos()
+    };
+    let s0 = [0.1, -0.2, 0.15, 0.3];
+    let traj = Simulator::default().rollout(&sys, &s0, &[0.0; 10]).unwrap();
+    for k in 0..=10 {
+        let e = energy(traj.state(k));
+        assert!(
+            (e - energy(&s0)).abs() < 1e-7,
+            "step {k}: E = {e} vs {}",
+            energy(&s0)
+        );
+    }
+}
+
+#[test]
+fn the_reaction_wheel_file_exchanges_momentum_with_its_wheel() {
+    // The motor and the bearing friction are internal torques: the total pitch momentum
+    // H = (J_b + J_w) q + J_w w changes only by the gravity-gradient torque.
+    let sys = example("reaction_wheel_satellite.toml");
+    let p: std::collections::HashMap<_, _> = sys.parameters().into_iter().collect();
+    let mut rng = Rng(5);
+    for _ in 0..20 {
+        let s = rng.state(&sys);
+        let a = rng.controls(&sys, 1);
+        let mut ds = [0.0; 3];
+        sys.dynamics(0.0, &s, &a, &mut ds);
+        let dh = (p["Jb"] + p["Jw"]) * ds[1] + p["Jw"] * ds[2];
+        let gravity = -1.5 * p["n"].powi(2) * (p["Jx"] - p["Jz"]) * (2.0 * s[0]).sin();
+        assert!((dh - gravity).abs() < 1e-15, "dH/dt = {dh} vs {gravity}");
+    }
+}
+
+#[test]
+fn a_file_system_brings_its_own_weights_target_and_initial_box() {
+    let sys = example("cart_pole.toml");
+    let w = CostWeights::for_system(&sys);
+    assert_eq!(w.q, vec![1.0, 0.1, 10.0, 0.1]);
+    assert_eq!(w.r, vec![0.01]);
+    assert_eq!(sys.target(&[0.3, 0.0, 0.1, 0.0]), vec![0.0; 4]);
+    assert_eq!(sys.initial_box()[2].hi, 0.2);
+    assert_eq!(
+        sys.initial_state(&[0.5, 0.0, 1.0, 0.25]),
+        vec![0.0, -0.2, 0.2, -0.1]
+    );
+    let pend = example("pendulum.toml");
+    assert_eq!(pend.target(&[0.0, 0.0]), vec![std::f64::consts::PI, 0.0]);
+    assert!(pend.prompt_words().goal.contains("upright"));
+    assert_eq!(
+        pend.prompt_words().state_units,
+        vec!["radians", "radians per second"]
+    );
+    assert_eq!(
+        pend.dynamics_text()[0],
+        ("theta_dot".to_string(), "omega".to_string())
+    );
+    let orbit = example("orbit_raising.toml");
+    assert!(orbit.controls()[0].periodic);
+}
+
+// ---- bad files: one clear error each ----------------------------------------------------------
+
+/// A valid two-state file with `dynamics` and `extra` spliced in.
+fn pendulum_with(states: &str, dynamics: &str) -> String {
+    format!(
+        r#"name = "bad_pendulum"
+description = "pendulum"
+horizon_s = 5.0
+steps = 10
+
+[parameters]
+g = 9.81
+l = 1.0
+
+{states}
+[[controls]]
+symbol = "u"
+name = "torque"
+unit = "N*m"
+bounds = [-2.0, 2.0]
+
+[dynamics]
+{dynamics}
+"#
+    )
+}
+
+const STATES: &str = r#"[[states]]
+symbol = "theta"
+name = "angle"
+unit = "rad"
+bounds = [-4.0, 4.0]
+
+[[states]]
+symbol = "omega"
+name = "angular velocity"
+unit = "rad/s"
+bounds = [-8.0, 8.0]
+"#;
+
+fn load_err(text: &str) -> SystemFileError {
+    match FileSystem::from_toml(text, "bad.toml") {
+        Ok(_) => panic!("expected an error for\n{text}"),
+        Err(e) => e,
+    }
+}
+
+/// (line, column) of the first occurrence of `needle` in `text`, plus `extra` columns.
+fn position_of(text: &str, needle: &str, extra: usize) -> (usize, usize) {
+    let at = text.find(needle).unwrap();
+    let line = text[..at].matches('\n').count() + 1;
+    let col = at - text[..at].rfind('\n').map_or(0, |i| i + 1) + 1 + extra;
+    (line, col)
+}
+
+#[test]
+fn the_good_bad_pendulum_loads() {
+    // The template itself is valid, so every failure below is the one change it makes.
+    let text = pendulum_with(
+        STATES,
+        "theta_dot = \"omega\"\nomega_dot = \"-g/l*sin(theta) + u\"",
+    );
+    let sys = FileSystem::from_toml(&text, "ok.toml").unwrap();
+    assert_eq!(sys.state_dim(), 2);
+}
+
+#[test]
+fn a_syntax_error_names_line_column_and_expectation() {
+    let dynamics = "theta_dot = \"omega\"\nomega_dot = \"-g/l*sin(theta) + * u\"";
+    let text = pendulum_with(STATES, dynamics);
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "* u", 0)));
+    assert!(matches!(
+        &e.kind,
+        FileErrorKind::Expression { field, error: llmctrl_control::expr::ExprErrorKind::Syntax { .. } }
+            if field == "omega_dot"
+    ));
+    let msg = e.to_string();
+    assert!(msg.starts_with("bad.toml:"), "{msg}");
+    assert!(
+        msg.contains("syntax error: expected a number, a name or `(`, found `*`"),
+        "{msg}"
+    );
+    // The snippet quotes the line and puts a caret under the column.
+    assert!(
+        msg.contains("omega_dot = \"-g/l*sin(theta) + * u\""),
+        "{msg}"
+    );
+
+    // Broken TOML is reported with its position too.
+    let e = load_err("name = \"x\"\nhorizon_s = = 5\n");
+    assert!(matches!(e.kind, FileErrorKind::Toml(_)));
+    assert_eq!(e.line(), Some(2));
+}
+
+#[test]
+fn an_unknown_name_is_reported_with_a_suggestion() {
+    let dynamics = "theta_dot = \"omega\"\nomega_dot = \"-g/l*sin(theta) - 0.1*omgea + u\"";
+    let text = pendulum_with(STATES, dynamics);
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "omgea", 0)));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("in `omega_dot`: unknown name `omgea`"),
+        "{msg}"
+    );
+    assert!(msg.contains("did you mean `omega`?"), "{msg}");
+}
+
+#[test]
+fn an_arity_mismatch_is_reported_at_the_call() {
+    let dynamics = "theta_dot = \"omega\"\nomega_dot = \"-g/l*atan2(theta) + u\"";
+    let text = pendulum_with(STATES, dynamics);
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "atan2", 0)));
+    assert!(
+        e.to_string().contains("`atan2` takes 2 arguments, got 1"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_missing_bound_is_reported_at_its_channel() {
+    let states = STATES.replace("bounds = [-8.0, 8.0]\n", "");
+    let text = pendulum_with(&states, "theta_dot = \"omega\"\nomega_dot = \"u\"");
+    let e = load_err(&text);
+    assert_eq!(
+        e.kind,
+        FileErrorKind::MissingBound {
+            channel: "state",
+            symbol: "omega".into()
+        }
+    );
+    // The second [[states]] table.
+    let second = text.match_indices("[[states]]").nth(1).unwrap().0;
+    assert_eq!(e.line(), Some(text[..second].matches('\n').count() + 1));
+    assert!(
+        e.to_string().contains("expected `bounds = [lo, hi]`"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_state_count_mismatch_names_the_missing_or_extra_entry() {
+    let text = pendulum_with(STATES, "theta_dot = \"omega\"");
+    let e = load_err(&text);
+    assert!(matches!(
+        e.kind,
+        FileErrorKind::DynamicsMismatch {
+            states: 2,
+            entries: 1,
+            ..
+        }
+    ));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("[dynamics] has 1 entry for 2 states: `omega_dot` missing"),
+        "{msg}"
+    );
+    assert!(msg.contains("theta_dot, omega_dot"), "{msg}");
+
+    let text = pendulum_with(
+        STATES,
+        "theta_dot = \"omega\"\nomega_dot = \"u\"\nphi_dot = \"1\"",
+    );
+    let e = load_err(&text);
+    assert!(matches!(
+        e.kind,
+        FileErrorKind::DynamicsMismatch {
+            states: 2,
+            entries: 3,
+            ..
+        }
+    ));
+    assert_eq!(e.position, Some(position_of(&text, "phi_dot", 0)));
+}
+
+#[test]
+fn dynamics_that_are_nan_at_the_target_are_rejected() {
+    // log(theta) at theta = 0 is -inf and 0 * -inf is NaN; the error names the sub-expression.
+    let dynamics = "theta_dot = \"omega\"\nomega_dot = \"-g/l*sin(theta) + 0*log(theta) + u\"";
+    let text = pendulum_with(STATES, dynamics);
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "log(theta)", 0)));
+    let FileErrorKind::NonFiniteAtTarget {
+        field,
+        text: sub,
+        what,
+        at,
+    } = &e.kind
+    else {
+        panic!("{e}")
+    };
+    assert_eq!((field.as_str(), sub.as_str()), ("omega_dot", "log(theta)"));
+    assert!(what.contains("takes the log of 0"), "{what}");
+    assert_eq!(at, "theta = 0, omega = 0, u = 0, t = 0");
+}
+
+#[test]
+fn a_division_by_zero_at_the_target_is_rejected() {
+    let dynamics = "theta_dot = \"omega\"\nomega_dot = \"-g/(l*theta) + u\"";
+    let text = pendulum_with(STATES, dynamics);
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "-g/(l*theta)", 0)));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("`omega_dot` is not finite at the target (theta = 0, omega = 0, u = 0, t = 0): `-g/(l*theta)` divides by zero"),
+        "{msg}"
+    );
+    // Away from zero the same expression is fine once the target moves.
+    let text = text.replace("steps = 10\n", "steps = 10\ntarget = [1.0, 0.0]\n");
+    assert!(FileSystem::from_toml(&text, "ok.toml").is_ok());
+}
+
+#[test]
+fn other_mistakes_get_their_own_messages() {
+    let ok_dyn = "theta_dot = \"omega\"\nomega_dot = \"u\"";
+    let cases = [
+        (
+            pendulum_with(STATES, ok_dyn).replace("\"bad_pendulum\"", "\"van_der_pol\""),
+            "is a built-in system's",
+        ),
+        (
+            pendulum_with(
+                &STATES.replace("\"omega\"", "\"g\""),
+                "theta_dot = \"g\"\ng_dot = \"u\"",
+            ),
+            "the name is already a state",
+        ),
+        (
+            pendulum_with(
+                &STATES.replace("\"theta\"", "\"pi\""),
+                "pi_dot = \"omega\"\nomega_dot = \"u\"",
+            ),
+            "taken by the expression language",
+        ),
+        (
+            pendulum_with(&STATES.replace("[-8.0, 8.0]", "[8.0, -8.0]"), ok_dyn),
+            "expected [lo, hi] with finite lo < hi",
+        ),
+        (
+            pendulum_with(STATES, ok_dyn).replace("steps = 10", "steps = 0"),
+            "steps = 0",
+        ),
+        (
+            pendulum_with(STATES, &format!("{ok_dyn}\n[cost]\nq = [1.0]")),
+            "cost.q: 1 weights for 2 channels",
+        ),
+        (
+            pendulum_with(
+                STATES,
+                &format!("{ok_dyn}\n[cost]\nqf = [[1.0, 0.5], [0.5, 1.0]]"),
+            ),
+            "off-diagonal weights are not supported",
+        ),
+        (
+            pendulum_with(STATES, &format!("{ok_dyn}\n[initial]\nphi = [0.0, 1.0]")),
+            "initial.phi: not a state",
+        ),
+        (
+            pendulum_with(STATES, ok_dyn).replace("steps = 10\n", "steps = 10\ntarget = [0.0]\n"),
+            "expected 2 finite numbers",
+        ),
+        (
+            pendulum_with(STATES, ok_dyn).replace("horizon_s", "horizon"),
+            "unknown field `horizon`",
+        ),
+        (
+            pendulum_with(
+                STATES,
+                "theta_dot = \"omega\"\nomega_dot = \"sqrt(theta) + u\"",
+            ),
+            "derivative with respect to `theta` that is not finite",
+        ),
+    ];
+    for (text, want) in cases {
+        let e = load_err(&text);
+        assert!(e.position.is_some(), "{e}");
+        assert!(e.to_string().contains(want), "want `{want}` in: {e}");
+    }
+    let e = FileSystem::from_path("/nonexistent/system.toml").unwrap_err();
+    assert!(matches!(e.kind, FileErrorKind::Read(_)));
+    assert!(
+        e.to_string()
+            .starts_with("/nonexistent/system.toml: cannot read"),
+        "{e}"
+    );
+}
