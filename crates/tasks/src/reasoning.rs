@@ -18,8 +18,11 @@ use crate::strategy::{Strategy, Variant};
 /// Shortest and longest reasoning, in words.
 pub const MIN_WORDS: usize = 150;
 pub const MAX_WORDS: usize = 250;
-/// Words the demonstrations stay below [`MAX_WORDS`].
-const WORD_MARGIN: usize = 15;
+/// The length the demonstrations are written to, well inside 150–250 words: trained on
+/// demonstrations that end right at the maximum, the model wrote 251–257 words in 41 of 100
+/// answers (docs/control-quality.md, row 16), and every word between the plan line and the
+/// controls is distance the controls must look back across (row 20).
+const WRITTEN_WORDS: std::ops::RangeInclusive<usize> = (MIN_WORDS + 10)..=185;
 
 /// Everything the reasoning may speak about.
 pub struct Context<'a> {
@@ -611,30 +614,6 @@ fn prediction<R: rand::Rng + ?Sized>(
     (core, optional)
 }
 
-const RELAY_STRATEGY: &[&str] = &[
-    "The plan is computed from {st}.",
-    "Everything that follows starts from {st}.",
-    "The design starts from {st}.",
-];
-const RELAY_PREDICTION: &[&str] = &[
-    "The plan is simulated from {st}.",
-    "Rolling the plan out from {st} gives this.",
-    "The simulation starts again from {st}.",
-];
-
-/// A sentence that restates the start in the prompt's words
-/// ([`crate::prompt::state_words`]), as the opening and the plan line do.
-///
-/// The plan line copies the start just before the answer. Copied across some 250 tokens of
-/// reasoning, the built-in model got it wrong in 100 of 100 held-out answers
-/// (docs/control-quality.md, rows 11 and 14), while the opening's copy from the prompt, some 60
-/// tokens back, was right in 79. Restating the start in each section relays it in hops of that
-/// length, in the one form whose copy pretraining teaches.
-fn relay<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context, forms: &[&str]) -> String {
-    let st = crate::prompt::state_words(ctx.sys, ctx.s0);
-    w.pick(forms.iter().map(|f| f.replace("{st}", &st)).collect())
-}
-
 /// Writes the reasoning for one demonstration.
 pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     let mut w = Writer { rng };
@@ -676,12 +655,11 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     analysis.optional = facts.split_off(keep_core);
     analysis.core = facts;
 
-    let h = header(&mut w, &["Approach:", "Plan:", "Control design:"]);
+    // No section is headed `Plan:`: that word opens the plan line alone.
+    let h = header(&mut w, &["Approach:", "Method:", "Control design:"]);
     let mut strategy = Section::new(h, false);
     let mut s = strategy_section(&mut w, ctx);
     strategy.optional = s.split_off(1);
-    // The relay comes first and stays, like the sentence that names the strategy.
-    s.insert(0, relay(&mut w, ctx, RELAY_STRATEGY));
     strategy.core = s;
 
     let h = header(
@@ -689,8 +667,7 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
         &["Predicted behaviour:", "Expected result:", "Prediction:"],
     );
     let mut predicted = Section::new(h, sectioned && w.coin(0.5));
-    let (mut core, optional) = prediction(&mut w, ctx);
-    core.insert(0, relay(&mut w, ctx, RELAY_PREDICTION));
+    let (core, optional) = prediction(&mut w, ctx);
     predicted.core = core;
     predicted.optional = optional;
 
@@ -706,11 +683,9 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     sections.push(outro);
     let plan = plan_line(ctx.sys, ctx.variant, ctx.params, ctx.s0);
     let reserve = word_count(&plan);
-    // A margin below the 250-word maximum: trained on demonstrations that end right at it, the
-    // model wrote 251–257 words in 41 of 100 answers (docs/control-quality.md, row 16).
-    let text = fit(&sections, MAX_WORDS - reserve - WORD_MARGIN);
-    if word_count(&text) + reserve >= MIN_WORDS {
-        return format!("{text}\n{plan}");
+    let text = fit(&sections, WRITTEN_WORDS.end() - reserve);
+    if word_count(&text) + reserve >= *WRITTEN_WORDS.start() {
+        return format!("{plan}\n{text}");
     }
     // Short texts (terse phrasings) gain general remarks until they reach the minimum.
     let remarks = [
@@ -727,13 +702,13 @@ pub fn synthesize<R: rand::Rng + ?Sized>(ctx: &Context, rng: &mut R) -> String {
     ];
     let mut text = text;
     for r in remarks {
-        if word_count(&text) + reserve >= MIN_WORDS {
+        if word_count(&text) + reserve >= *WRITTEN_WORDS.start() {
             break;
         }
         text.push(' ');
         text.push_str(&r);
     }
-    format!("{text}\n{plan}")
+    format!("{plan}\n{text}")
 }
 
 /// The control law a plan line names: the expert's map for optimal and recovery
@@ -756,10 +731,16 @@ fn law(variant: Variant, params: &[(String, f64)]) -> String {
     format!("{name} ({numbers})")
 }
 
-/// The last line of every reasoning, just before the answer: the law and the start it is
-/// applied to, in one fixed form. The controls follow from exactly these numbers, so this
-/// line is also the whole input of the compact pretraining corpus ([`crate::corpus`]): the
-/// map from state to controls that pretraining teaches is used here unchanged.
+/// The first line of every reasoning: the law and the start it is applied to, in one fixed
+/// form. The controls follow from exactly these numbers, so this line is also the whole
+/// reasoning of the compact pretraining corpus ([`crate::corpus`]): the map from state to
+/// controls that pretraining teaches is used here unchanged.
+///
+/// It comes first because the built-in model copies the start from the prompt right only
+/// at the distance pretraining trains, just after the prompt. Written last, some 300 tokens
+/// on, the copy was wrong in 100 of 100 held-out answers (docs/control-quality.md, rows 11,
+/// 14 and 16), with or without restatements of the start in between. First, it leaves the
+/// controls one hop to make: to read the values of the one line that names the start.
 pub fn plan_line(
     sys: &dyn System,
     variant: Variant,

@@ -45,12 +45,12 @@ fn corpus_controls_are_the_experts_and_read_back() {
             );
             assert_eq!(d.controls, e.controls);
             // The long form is a whole demonstration answer: no defect at all, the same
-            // controls, and the same plan line last.
+            // controls, and the same plan line first.
             let d = task.decode(&e.long_completion);
             assert!(d.defects.is_empty(), "{name}: {:?}", d.defects);
             assert_eq!(d.controls, e.controls);
             let plan = |t: &str| {
-                t.rfind("Plan:")
+                t.find("Plan:")
                     .map(|i| t[i..].lines().next().unwrap().to_string())
             };
             assert_eq!(plan(&e.long_completion), plan(&e.completion), "{name}");
@@ -59,7 +59,7 @@ fn corpus_controls_are_the_experts_and_read_back() {
 }
 
 #[test]
-fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
+fn corpus_text_is_an_optimal_demonstration_cut_after_its_plan_line() {
     let task = Task::new("double_integrator").unwrap();
     let data = task
         .generate(&GenerateOptions {
@@ -74,15 +74,19 @@ fn corpus_text_is_the_tail_of_an_optimal_demonstration() {
         .expect("an optimal record");
     let (prompt, completion) =
         corpus::compact_text(&task, &rec.initial_state, &rec.target, &rec.controls_flat()).unwrap();
-    // The prompt is the demonstration's; the answer is its plan line and controls.
+    // The prompt is the demonstration's; the answer is its first line (the plan line) and
+    // its end from `</REASONING>` on: the demonstration without the rest of its reasoning.
     assert_eq!(prompt.text(), rec.prompt);
-    let plan_at = completion.find("Plan: ").unwrap();
-    assert!(completion.starts_with("<REASONING>\n"));
+    let plan_end = completion.find(".\n").unwrap() + 2;
+    assert!(completion.starts_with("<REASONING>\nPlan: optimal from position x="));
     assert!(
-        rec.completion.ends_with(&completion[plan_at..]),
+        rec.completion.starts_with(&completion[..plan_end]),
         "{}\n---\n{completion}",
         rec.completion
     );
+    let tail = completion.find("</REASONING>").unwrap();
+    assert_eq!(tail, plan_end);
+    assert!(rec.completion.ends_with(&completion[tail..]));
 }
 
 #[test]

@@ -137,19 +137,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut examples = Vec::new();
     for r in &sft {
         let p = policy.prompt_ids(r["prompt"].as_str().ok_or("sft prompt")?)?;
-        let mut ids = p.clone();
-        ids.extend(
-            policy
-                .tok
-                .encode(r["completion"].as_str().ok_or("sft completion")?)?,
-        );
-        ids.push(policy.eos());
-        let control_from = ids.len();
-        examples.push(Example {
-            ids,
-            prompt_len: p.len(),
-            control_from,
-        });
+        let completion = policy
+            .tok
+            .encode(r["completion"].as_str().ok_or("sft completion")?)?;
+        examples.push(Example::new(p, completion, None, policy.eos()));
     }
     let pad = policy.tok.pad_id.unwrap_or(policy.eos());
     let mut sft_times = Vec::new();

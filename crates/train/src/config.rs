@@ -163,6 +163,10 @@ pub struct PretrainConfig {
     /// demonstration between the prompt and the plan line, so that the copy of the state into
     /// the plan line is learned across the distance it has in an answer.
     pub reasoning_every: usize,
+    /// Share of the other examples written with no prompt at all: the plan line is read, not
+    /// scored, and the controls are scored. They teach the map from the plan line to the
+    /// controls at a third of the tokens of an example with a prompt.
+    pub bare_share: f64,
     /// The size of the built-in model that pretraining builds.
     pub model: llmctrl_lm::TinySpec,
 }
@@ -182,6 +186,7 @@ impl Default for PretrainConfig {
             checkpoint_every: 200,
             seed: 0,
             reasoning_every: 0,
+            bare_share: 0.0,
             model: llmctrl_lm::TinySpec::default(),
         }
     }
@@ -240,6 +245,9 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
     let non_negative = |x: f64| x >= 0.0 && x.is_finite();
     if !non_negative(c.grad_clip) || !non_negative(c.weight_decay) {
         return bad("grad_clip and weight_decay must be >= 0");
+    }
+    if !(0.0..=1.0).contains(&c.bare_share) {
+        return bad("bare_share must be within [0, 1]");
     }
     let m = &c.model;
     if m.hidden_size == 0

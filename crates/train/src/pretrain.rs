@@ -14,8 +14,10 @@ use serde_json::json;
 use crate::config::PretrainConfig;
 use crate::logs::JsonlLog;
 use crate::policy::Policy;
-use crate::sft::{checkpoint_at, eval_loss, nll_loop, resume_at, Example, NllLoop};
-use crate::step::{optimizer, progress_bar, TrainError};
+use crate::sft::{
+    checkpoint_at, eval_loss, nll_loop, resume_at, segment_ids, Example, NllLoop, Role,
+};
+use crate::step::{mix_seed, optimizer, progress_bar, TrainError};
 
 /// What an evaluation on held-out corpus examples measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -63,57 +65,165 @@ pub type PretrainPaths = crate::sft::SftPaths;
 /// token's row predicts the first scored token, `Plan` itself.
 const SCORED_AFTER: &str = "Plan:";
 
+/// What a tokenised corpus is for: pretraining scores the whole compact answer; SFT's
+/// replay leaves the step from the plan line to `</REASONING>` out of the loss, because in a
+/// demonstration the reasoning goes on after its plan line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CorpusUse {
+    Pretrain,
+    Replay,
+}
+
+/// How [`tokenize_corpus`] writes a corpus.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorpusForm {
+    pub usage: CorpusUse,
+    /// Every other example with the user prompt alone.
+    pub user_only: bool,
+    /// Every this many examples with a reasoning between the plan line and the controls.
+    pub reasoning_every: usize,
+    /// Share of the others with no prompt (`PretrainConfig::bare_share`).
+    pub bare_share: f64,
+    pub seed: u64,
+}
+
+impl CorpusForm {
+    /// The compact answers behind their full prompts, nothing else.
+    pub fn plain(usage: CorpusUse, seed: u64) -> Self {
+        Self {
+            usage,
+            user_only: false,
+            reasoning_every: 0,
+            bare_share: 0.0,
+            seed,
+        }
+    }
+}
+
 /// Tokenises corpus examples: the prompt as SFT tokenises a demonstration's, with the
-/// answer's opening tag, then the plan line and the controls, which are in the loss. Every
-/// other example carries the user prompt alone (`user_only`): behind the 250-token system
-/// prompt alone, the copy of the state into the plan line was not found in 200 steps, and
-/// learned without it, it did not carry over to the full prompt. The mix learns it on the
-/// short form and keeps it on the long one.
+/// answer's opening tag and `Plan:`, then the plan line and the controls, which are in the
+/// loss. Every other example carries the user prompt alone (`user_only`): behind the
+/// 250-token system prompt alone, the copy of the state into the plan line was not found in
+/// 200 steps, and learned without it, it did not carry over to the full prompt. The mix
+/// learns it on the short form and keeps it on the long one.
 ///
-/// With `reasoning_every` = k > 0, every k-th example is instead the full prompt and the
-/// whole reasoning of an optimal demonstration before the plan line: SFT alone never learned
-/// to carry the state across those ~300 tokens (row 11 of docs/control-quality.md: 0 of 100
-/// plan lines right), while the short copies above it learned.
+/// With `reasoning_every` = k > 0, every k-th example (full prompt) carries, between its plan
+/// line and its controls, the first lines of an optimal demonstration's reasoning (a random
+/// number of them, all to none: seeded by `seed` and the index), read but not scored. The
+/// controls then learn to find the plan line's start at every distance an answer puts
+/// between them, not only right before them.
 pub fn tokenize_corpus(
     policy: &Policy,
     corpus: &[CompactExample],
-    user_only: bool,
-    reasoning_every: usize,
+    form: &CorpusForm,
 ) -> Result<Vec<Example>, TrainError> {
     corpus
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let long = reasoning_every > 0 && i % reasoning_every == 0;
-            let prompt = if user_only && !long && i % 2 == 1 {
+            let long = form.reasoning_every > 0 && i % form.reasoning_every == 0;
+            let draw = (mix_seed(form.seed, i as u64, 13) >> 11) as f64 / (1u64 << 53) as f64;
+            let bare = !long && draw < form.bare_share;
+            let prompt = if form.user_only && !long && i % 2 == 1 {
                 &c.user_prompt
             } else {
                 &c.prompt
             };
-            let completion = if long {
-                &c.long_completion
-            } else {
-                &c.completion
-            };
-            let (head, answer) = split_answer(completion);
             let enc = |t: &str| {
                 policy
                     .tok
                     .encode(t)
                     .map_err(|e| TrainError::Policy(e.into()))
             };
-            let mut ids = policy.prompt_ids(prompt)?;
+            let (head, answer) = split_answer(&c.completion);
+            let mut ids = if bare {
+                Vec::new()
+            } else {
+                policy.prompt_ids(prompt)?
+            };
             ids.extend(enc(head)?);
-            Ok(Example::new(ids, enc(answer)?, None, policy.eos()))
+            let filler = if long {
+                let k = mix_seed(form.seed, i as u64, 11);
+                reasoning_prefix(&c.long_completion, k)
+            } else {
+                ""
+            };
+            let mut pieces = answer_pieces(answer, filler, form.usage);
+            if bare {
+                // With no prompt the plan line's start cannot be predicted, only read.
+                pieces[0].1 = Role::Context;
+            }
+            let text: String = pieces.iter().map(|(t, _)| *t).collect();
+            let mut ranges = Vec::with_capacity(pieces.len());
+            let mut at = 0;
+            for (t, role) in &pieces {
+                ranges.push((at..at + t.len(), *role));
+                at += t.len();
+            }
+            match segment_ids(policy, &text, &ranges)? {
+                Some(segments) => Ok(Example::from_segments(ids, segments, policy.eos())),
+                None => Ok(Example::new(ids, enc(answer)?, Some(0), policy.eos())),
+            }
         })
         .collect()
 }
 
-/// The answer's opening (up to and with the last `Plan:`, the plan line's: a reasoning may
-/// also have a section headed `Plan:`) and the scored rest.
+/// The pieces of a compact answer after `Plan:` (` optimal from … .\n</REASONING>\n<CONTROLS>\n
+/// 0.1, …\n</CONTROLS>`) with `filler` after the plan line, and the role of each.
+fn answer_pieces<'a>(
+    answer: &'a str,
+    filler: &'a str,
+    usage: CorpusUse,
+) -> Vec<(&'a str, Role)> {
+    let plan_end = answer.find('\n').map_or(answer.len(), |i| i + 1);
+    let controls = answer
+        .find(CONTROLS_OPEN)
+        .map_or(plan_end, |i| i + CONTROLS_OPEN.len())
+        .max(plan_end);
+    let (plan, rest) = answer.split_at(plan_end);
+    let (transition, values) = rest.split_at(controls - plan_end);
+    let step = match (usage, filler.is_empty()) {
+        (CorpusUse::Pretrain, true) => Role::Answer,
+        _ => Role::Context,
+    };
+    let mut pieces = vec![(plan, Role::Answer)];
+    if !filler.is_empty() {
+        pieces.push((filler, Role::Context));
+    }
+    pieces.push((transition, step));
+    pieces.push((values, Role::Answer));
+    pieces.retain(|(t, _)| !t.is_empty());
+    pieces
+}
+
+const CONTROLS_OPEN: &str = "<CONTROLS>\n";
+
+/// The first lines of the reasoning after the plan line of `long` (a whole optimal answer
+/// that opens with its plan line): all of them for half the draws `k` (the distance of a
+/// whole answer, the one that counts), otherwise as many as `k` picks from none to all.
+fn reasoning_prefix(long: &str, k: u64) -> &str {
+    let Some(start) = long.find('\n').and_then(|a| {
+        long[a + 1..].find('\n').map(|b| a + 1 + b + 1)
+    }) else {
+        return "";
+    };
+    let end = long.find("</REASONING>").unwrap_or(start).max(start);
+    let body = &long[start..end];
+    let cuts: Vec<usize> = std::iter::once(0)
+        .chain(body.match_indices('\n').map(|(i, _)| i + 1))
+        .collect();
+    let take = if (k >> 32) & 1 == 1 {
+        body.len()
+    } else {
+        cuts[(k % cuts.len() as u64) as usize]
+    };
+    &body[..take]
+}
+
+/// The answer's opening (up to and with the plan line's `Plan:`) and the scored rest.
 fn split_answer(completion: &str) -> (&str, &str) {
     let at = completion
-        .rfind(SCORED_AFTER)
+        .find(SCORED_AFTER)
         .map_or(0, |i| i + SCORED_AFTER.len());
     completion.split_at(at)
 }
@@ -249,13 +359,24 @@ pub fn run_pretrain(
     crate::config::validate_pretrain(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let examples = tokenize_corpus(policy, train, true, cfg.reasoning_every)?;
+    let form = CorpusForm {
+        usage: CorpusUse::Pretrain,
+        user_only: true,
+        reasoning_every: cfg.reasoning_every,
+        bare_share: cfg.bare_share,
+        seed: cfg.seed,
+    };
+    let examples = tokenize_corpus(policy, train, &form)?;
     if examples.is_empty() {
         return Err(TrainError::Invalid(
             "the pretraining corpus is empty".into(),
         ));
     }
-    let eval_examples = tokenize_corpus(policy, eval, false, 0)?;
+    let eval_examples = tokenize_corpus(
+        policy,
+        eval,
+        &CorpusForm::plain(CorpusUse::Pretrain, cfg.seed),
+    )?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let (mut opt, schedule) =
         optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
@@ -333,5 +454,38 @@ mod tests {
         assert_eq!(head, "<REASONING>\nPlan:");
         assert!(scored.starts_with(" optimal from [x=0.1"));
         assert_eq!(format!("{head}{scored}"), text);
+    }
+
+    const LONG: &str = "<REASONING>\nPlan: optimal from [x=0.1, v=0.2].\nWe start here.\nA second line.\n</REASONING>\n<CONTROLS>\n0.1, 0.2\n</CONTROLS>";
+
+    /// The filler is whole lines of the reasoning after the plan line: none, some or all.
+    #[test]
+    fn the_reasoning_prefix_is_whole_lines_after_the_plan_line() {
+        let picks: Vec<&str> = (0..3).map(|k| reasoning_prefix(LONG, k)).collect();
+        assert_eq!(picks, ["", "We start here.\n", "We start here.\nA second line.\n"]);
+        assert_eq!(reasoning_prefix(LONG, 3), "");
+        assert_eq!(reasoning_prefix(LONG, 1 << 32), "We start here.\nA second line.\n");
+        assert_eq!(reasoning_prefix("no lines", 1), "");
+    }
+
+    /// Pieces join back to a whole answer; only the plan line and the control values are
+    /// scored once a reasoning or SFT's replay sits between them.
+    #[test]
+    fn pieces_score_the_plan_line_and_the_controls() {
+        let compact = "<REASONING>\nPlan: optimal from [x=0.1, v=0.2].\n</REASONING>\n<CONTROLS>\n0.1, 0.2\n</CONTROLS>";
+        let (head, answer) = split_answer(compact);
+        let filler = reasoning_prefix(LONG, 2);
+        let long = answer_pieces(answer, filler, CorpusUse::Pretrain);
+        let text: String = long.iter().map(|(t, _)| *t).collect();
+        assert_eq!(format!("{head}{text}"), LONG);
+        let roles: Vec<Role> = long.iter().map(|(_, r)| *r).collect();
+        assert_eq!(roles, [Role::Answer, Role::Context, Role::Context, Role::Answer]);
+        assert_eq!(long[3].0, "0.1, 0.2\n</CONTROLS>");
+        let plain = answer_pieces(answer, "", CorpusUse::Pretrain);
+        assert!(plain.iter().all(|(_, r)| *r == Role::Answer));
+        let replay = answer_pieces(answer, "", CorpusUse::Replay);
+        let roles: Vec<Role> = replay.iter().map(|(_, r)| *r).collect();
+        assert_eq!(roles, [Role::Answer, Role::Context, Role::Answer]);
+        assert_eq!(replay[1].0, "</REASONING>\n<CONTROLS>\n");
     }
 }

@@ -23,64 +23,152 @@ use crate::step::{
     TrainError,
 };
 
+/// How a completion token counts in the loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Reasoning text: weight 1.
+    Text,
+    /// The plan line and the controls (the part that carries the answer): `control_weight`.
+    Answer,
+    /// Read, not predicted: no loss (a pretraining example's reasoning, kept only so that the
+    /// controls learn to find the plan line across it).
+    Context,
+}
+
 /// One tokenised demonstration.
 #[derive(Debug, Clone)]
 pub struct Example {
     pub ids: Vec<u32>,
     /// Tokens of the prompt (not in the loss).
     pub prompt_len: usize,
-    /// First token of the plan line (the reasoning's last line, which restates the start)
-    /// and the controls after it; `ids.len()` when there is none. Tokens from here on carry
-    /// the control weight in the loss.
-    pub control_from: usize,
+    /// The role of each token after the prompt, EOS included (`ids.len() - prompt_len`).
+    pub roles: Vec<Role>,
 }
 
 impl Example {
-    /// A prompt and a completion, tokenised apart and joined, then EOS.
+    /// A prompt and a completion, tokenised apart and joined, then EOS. With `control_at`,
+    /// the completion's tokens from there on (and EOS) are [`Role::Answer`], the rest text.
     pub fn new(
         prompt: Vec<u32>,
         completion: Vec<u32>,
         control_at: Option<usize>,
         eos: u32,
     ) -> Self {
+        let n = completion.len();
+        let at = control_at.map_or(n + 1, |c| c.min(n));
+        let roles = (0..=n)
+            .map(|j| if j >= at { Role::Answer } else { Role::Text })
+            .collect();
+        Self::from_parts(prompt, vec![(completion, Role::Text)], roles, eos)
+    }
+
+    /// A prompt and completion segments, each with one role; EOS takes the last one's.
+    pub fn from_segments(prompt: Vec<u32>, segments: Vec<(Vec<u32>, Role)>, eos: u32) -> Self {
+        let mut roles: Vec<Role> = segments
+            .iter()
+            .flat_map(|(ids, r)| std::iter::repeat_n(*r, ids.len()))
+            .collect();
+        roles.push(segments.last().map_or(Role::Text, |(_, r)| *r));
+        Self::from_parts(prompt, segments, roles, eos)
+    }
+
+    fn from_parts(
+        prompt: Vec<u32>,
+        segments: Vec<(Vec<u32>, Role)>,
+        roles: Vec<Role>,
+        eos: u32,
+    ) -> Self {
         let prompt_len = prompt.len();
         let mut ids = prompt;
-        ids.extend(completion);
+        for (seg, _) in segments {
+            ids.extend(seg);
+        }
         ids.push(eos);
-        let control_from = control_at.map_or(ids.len(), |c| prompt_len + c);
+        debug_assert_eq!(roles.len(), ids.len() - prompt_len);
         Self {
             ids,
             prompt_len,
-            control_from,
+            roles,
+        }
+    }
+
+    /// The role of token `j` of `ids` (prompt tokens are [`Role::Context`]).
+    pub fn role(&self, j: usize) -> Role {
+        if j < self.prompt_len {
+            Role::Context
+        } else {
+            self.roles[j - self.prompt_len]
         }
     }
 }
 
-/// The line before which the weighted part of a completion starts: the plan line.
+/// The line that opens the weighted part of a completion: the plan line.
 const PLAN_LINE: &str = "\nPlan: ";
+/// The line after the reasoning, from which the rest of a completion is weighted again.
+const REASONING_END: &str = "\n</REASONING>";
 
-/// Tokenises a completion and finds the token where its plan line starts: the tokens of the
-/// text up to that line's newline must be a prefix of the whole text's tokens (they are for
-/// the byte-level BPE, which never merges across a newline), otherwise no token is weighted.
-pub fn completion_ids(
+/// Tokenises `text` cut at `cuts` (byte offsets just after a newline), each piece with its
+/// role. The pieces' tokens must join to the whole text's (they do for the byte-level BPE,
+/// which never merges across a newline); where they do not, `None`.
+pub fn segment_ids(
     policy: &Policy,
-    completion: &str,
-) -> Result<(Vec<u32>, Option<usize>), TrainError> {
+    text: &str,
+    pieces: &[(std::ops::Range<usize>, Role)],
+) -> Result<Option<Vec<(Vec<u32>, Role)>>, TrainError> {
     let enc = |t: &str| {
         policy
             .tok
             .encode(t)
             .map_err(|e| TrainError::Policy(e.into()))
     };
-    let ids = enc(completion)?;
-    let at = match completion.rfind(PLAN_LINE) {
-        Some(i) => {
-            let head = enc(&completion[..i + 1])?;
-            ids.starts_with(&head).then_some(head.len())
-        }
-        None => None,
+    let whole = enc(text)?;
+    let mut out = Vec::with_capacity(pieces.len());
+    let mut joined = Vec::with_capacity(whole.len());
+    for (range, role) in pieces {
+        let ids = enc(&text[range.clone()])?;
+        joined.extend_from_slice(&ids);
+        out.push((ids, *role));
+    }
+    Ok((joined == whole).then_some(out))
+}
+
+/// Tokenises a completion into its roles: the plan line (wherever it stands) and everything
+/// from the end of the reasoning on are [`Role::Answer`], the rest reasoning text. A
+/// completion without a plan line is all text, and so is one whose pieces do not tokenise
+/// as the whole.
+pub fn completion_segments(
+    policy: &Policy,
+    completion: &str,
+) -> Result<Vec<(Vec<u32>, Role)>, TrainError> {
+    let all_text = |policy: &Policy| -> Result<Vec<(Vec<u32>, Role)>, TrainError> {
+        let ids = policy
+            .tok
+            .encode(completion)
+            .map_err(|e| TrainError::Policy(e.into()))?;
+        Ok(vec![(ids, Role::Text)])
     };
-    Ok((ids, at))
+    let Some(p) = completion.find(PLAN_LINE).map(|i| i + 1) else {
+        return all_text(policy);
+    };
+    let plan_end = completion[p..]
+        .find('\n')
+        .map_or(completion.len(), |i| p + i + 1);
+    let end = completion[plan_end.saturating_sub(1)..]
+        .find(REASONING_END)
+        .map_or(plan_end, |i| plan_end - 1 + i + 1)
+        .max(plan_end);
+    let n = completion.len();
+    let pieces = [
+        (0..p, Role::Text),
+        (p..plan_end, Role::Answer),
+        (plan_end..end, Role::Text),
+        (end..n, Role::Answer),
+    ];
+    let pieces: Vec<_> = pieces.into_iter().filter(|(r, _)| !r.is_empty()).collect();
+    match segment_ids(policy, completion, &pieces)? {
+        Some(s) => Ok(s),
+        None => all_text(policy),
+    }
 }
 
 /// Tokenises `records` as prompt ids then completion ids then EOS; records longer than
@@ -94,8 +182,8 @@ pub fn tokenize(
     let mut skipped = Vec::new();
     for (i, r) in records.iter().enumerate() {
         let p = policy.prompt_ids(&r.prompt)?;
-        let (c, at) = completion_ids(policy, &r.completion)?;
-        let e = Example::new(p, c, at, policy.eos());
+        let segments = completion_segments(policy, &r.completion)?;
+        let e = Example::from_segments(p, segments, policy.eos());
         if e.ids.len() > max_len {
             skipped.push(i);
             continue;
@@ -113,38 +201,45 @@ pub fn pack(examples: &[&Example]) -> (PackedBatch, Vec<(usize, u32)>) {
     (batch, scored)
 }
 
-/// Tokens that every example of a micro-batch starts with (the system prompt and the fixed
-/// start of the user prompt), at most each one's prompt; 0 when fewer than 16 are shared.
-fn shared_prefix(examples: &[&Example]) -> usize {
-    let Some(first) = examples.first() else {
-        return 0;
+/// The fewest shared tokens worth packing once.
+const MIN_SHARED: usize = 16;
+
+/// The prompt tokens that the examples of a micro-batch starting like its longest prompt
+/// share (the system prompt and the fixed start of the user prompt), at most each one's
+/// prompt less a token, and which examples share them. Examples that start otherwise (a
+/// pretraining example with the user prompt alone) are packed on their own. (0, none) when
+/// fewer than two examples share at least 16 tokens.
+fn shared_prefix(examples: &[&Example]) -> (usize, Vec<bool>) {
+    let none = (0, vec![false; examples.len()]);
+    let Some(reference) = examples.iter().max_by_key(|e| e.prompt_len) else {
+        return none;
     };
-    let mut n = examples.iter().map(|e| e.prompt_len).min().unwrap_or(0);
-    for e in &examples[1..] {
-        n = n.min(
-            first
+    // Keep at least one prompt token of each example outside the prefix, so that the first
+    // scored token is predicted from a row of the example's own.
+    let common: Vec<usize> = examples
+        .iter()
+        .map(|e| {
+            let same = reference
                 .ids
                 .iter()
                 .zip(&e.ids)
                 .take_while(|(a, b)| a == b)
-                .count(),
-        );
+                .count();
+            same.min(e.prompt_len.saturating_sub(1))
+        })
+        .collect();
+    let member: Vec<bool> = common.iter().map(|&c| c >= MIN_SHARED).collect();
+    if member.iter().filter(|&&m| m).count() < 2 {
+        return none;
     }
-    // Keep at least one prompt token of each example outside the prefix, so that the first
-    // scored token is predicted from a row of the example's own.
-    let n = n.min(
-        examples
-            .iter()
-            .map(|e| e.prompt_len)
-            .min()
-            .unwrap_or(0)
-            .saturating_sub(1),
-    );
-    if examples.len() > 1 && n >= 16 {
-        n
-    } else {
-        0
-    }
+    let n = common
+        .iter()
+        .zip(&member)
+        .filter(|(_, &m)| m)
+        .map(|(&c, _)| c)
+        .min()
+        .unwrap_or(0);
+    (n, member)
 }
 
 /// [`pack`] with each scored token's loss weight: `control_weight` for the plan line and
@@ -158,23 +253,28 @@ pub fn pack_weighted(
     let mut batch = PackedBatch::new();
     let mut scored = Vec::new();
     let mut weights = Vec::new();
-    let shared = shared_prefix(examples);
-    let prefix = (shared > 0).then(|| batch.push(&examples[0].ids[..shared]));
-    for e in examples {
-        let start = match prefix {
-            Some(p) => batch
-                .push_continuation(p, &e.ids[shared..])
-                .expect("the prefix row was pushed above"),
-            None => batch.push(&e.ids),
+    let (shared, member) = shared_prefix(examples);
+    let first = member.iter().position(|&m| m);
+    let prefix = first.map(|i| batch.push(&examples[i].ids[..shared]));
+    for (e, &m) in examples.iter().zip(&member) {
+        let (start, skip) = match prefix {
+            Some(p) if m => (
+                batch
+                    .push_continuation(p, &e.ids[shared..])
+                    .expect("the prefix row was pushed above"),
+                shared,
+            ),
+            _ => (batch.push(&e.ids), 0),
         };
         for j in e.prompt_len.max(1)..e.ids.len() {
+            let w = match e.role(j) {
+                Role::Context => continue,
+                Role::Text => 1.0,
+                Role::Answer => control_weight,
+            };
             // Row of token j − 1, the one that predicts token j (never in the prefix).
-            scored.push((start + j - 1 - shared, e.ids[j]));
-            weights.push(if j >= e.control_from {
-                control_weight
-            } else {
-                1.0
-            });
+            scored.push((start + j - 1 - skip, e.ids[j]));
+            weights.push(w);
         }
     }
     (batch, scored, weights)
@@ -397,7 +497,11 @@ pub fn run_sft(
         ));
     }
     let (eval_examples, _) = tokenize(policy, eval, cfg.max_seq_len)?;
-    let replay_examples = crate::pretrain::tokenize_corpus(policy, replay, false, 0)?;
+    let replay_examples = crate::pretrain::tokenize_corpus(
+        policy,
+        replay,
+        &crate::pretrain::CorpusForm::plain(crate::pretrain::CorpusUse::Replay, cfg.seed),
+    )?;
     if cfg.replay > 0 && replay_examples.is_empty() {
         return Err(TrainError::Invalid(
             "replay > 0 needs a compact corpus (the built-in model's pretraining stage)".into(),
@@ -691,7 +795,7 @@ mod tests {
             })
             .collect();
         let refs: Vec<&Example> = examples.iter().collect();
-        assert_eq!(shared_prefix(&refs), 20);
+        assert_eq!(shared_prefix(&refs), (20, vec![true; 3]));
         let (shared, scored, weights) = pack_weighted(&refs, 3.0);
         let mut separate = PackedBatch::new();
         let mut scored_sep = Vec::new();
@@ -711,13 +815,56 @@ mod tests {
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
         }
-        // The weights: 1 before each example's control_from, 3 from it on (EOS included).
+        // The weights: 1 for text, 3 for the answer's tokens (EOS included).
         let expect: Vec<f64> = refs
             .iter()
             .flat_map(|e| {
-                (e.prompt_len..e.ids.len()).map(|j| if j >= e.control_from { 3.0 } else { 1.0 })
+                (e.prompt_len..e.ids.len()).map(|j| match e.role(j) {
+                    Role::Answer => 3.0,
+                    _ => 1.0,
+                })
             })
             .collect();
         assert_eq!(weights, expect);
+    }
+
+    /// An example that starts otherwise (a user prompt alone) is packed on its own, and the
+    /// others still share their prefix: the scores equal one copy per example.
+    #[test]
+    fn examples_outside_the_shared_prompt_are_packed_alone() {
+        let model = fixture_model();
+        let v = model.cfg.vocab_size as u32;
+        let prefix: Vec<u32> = (0..20u32).map(|t| (t * 7 + 1) % v).collect();
+        let mut examples: Vec<Example> = (0..3u32)
+            .map(|r| {
+                let mut prompt = prefix.clone();
+                prompt.extend((0..3 + r).map(|t| (t * 5 + r * 11 + 2) % v));
+                let completion: Vec<u32> = (0..6 + r).map(|t| (t * 3 + r + 4) % v).collect();
+                Example::new(prompt, completion, Some(2), 0)
+            })
+            .collect();
+        let alone: Vec<u32> = (0..5u32).map(|t| (t * 13 + 3) % v).collect();
+        examples.insert(1, Example::new(alone, vec![5, 6, 7], None, 0));
+        let refs: Vec<&Example> = examples.iter().collect();
+        assert_eq!(shared_prefix(&refs), (20, vec![true, false, true, true]));
+        let (packed, scored, _) = pack_weighted(&refs, 1.0);
+        let mut separate = PackedBatch::new();
+        let mut scored_sep = Vec::new();
+        for e in &refs {
+            let start = separate.push(&e.ids);
+            for j in e.prompt_len..e.ids.len() {
+                scored_sep.push((start + j - 1, e.ids[j]));
+            }
+        }
+        let (a, _) = model
+            .token_logprobs(&packed, &scored, 1.0, None, false)
+            .unwrap();
+        let (b, _) = model
+            .token_logprobs(&separate, &scored_sep, 1.0, None, false)
+            .unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
     }
 }
