@@ -250,7 +250,7 @@ fn the_cart_pole_file_conserves_energy_unforced() {
 #[test]
 fn the_reaction_wheel_file_exchanges_momentum_with_its_wheel() {
     // The motor and the bearing friction are internal torques: the total pitch momentum
-    // H = (J_b + J_w) q + J_w w changes only by the gravity-gradient torque.
+    // H = J_b q + h changes only by the gravity-gradient torque.
     let sys = example("reaction_wheel_satellite.toml");
     let p: std::collections::HashMap<_, _> = sys.parameters().into_iter().collect();
     let mut rng = Rng(5);
@@ -259,9 +259,40 @@ fn the_reaction_wheel_file_exchanges_momentum_with_its_wheel() {
         let a = rng.controls(&sys, 1);
         let mut ds = [0.0; 3];
         sys.dynamics(0.0, &s, &a, &mut ds);
-        let dh = (p["Jb"] + p["Jw"]) * ds[1] + p["Jw"] * ds[2];
+        let dh = p["Jb"] * ds[1] + ds[2];
         let gravity = -1.5 * p["n"].powi(2) * (p["Jx"] - p["Jz"]) * (2.0 * s[0]).sin();
         assert!((dh - gravity).abs() < 1e-15, "dH/dt = {dh} vs {gravity}");
+    }
+}
+
+#[test]
+fn the_generic_expert_controls_the_new_examples() {
+    // SQP warm-started by the LQR at the target, on each file's own weights.
+    let cases: [(&str, Vec<f64>, Vec<f64>); 3] = [
+        ("pendulum.toml", vec![0.38, -0.45], vec![1e-3, 1e-3]),
+        (
+            "cart_pole.toml",
+            vec![0.3, 0.1, 0.15, -0.1],
+            vec![0.1, 0.3, 0.01, 0.3],
+        ),
+        (
+            "reaction_wheel_satellite.toml",
+            vec![0.25, 0.002, 0.1],
+            vec![1e-3, 1e-4, 1.0],
+        ),
+    ];
+    for (file, s0, tol) in cases {
+        let sys = example(file);
+        let sol = experts::solve(&sys, &s0, None, &CostWeights::for_system(&sys))
+            .unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert!(
+            sol.metrics.satisfies_constraints(),
+            "{file}: {:?}",
+            sol.metrics.violations
+        );
+        for ((x, t), tol) in sol.final_state().iter().zip(sys.target(&s0)).zip(tol) {
+            assert!((x - t).abs() < tol, "{file}: final {:?}", sol.final_state());
+        }
     }
 }
 
@@ -278,8 +309,8 @@ fn a_file_system_brings_its_own_weights_target_and_initial_box() {
         vec![0.0, -0.2, 0.2, -0.1]
     );
     let pend = example("pendulum.toml");
-    assert_eq!(pend.target(&[0.0, 0.0]), vec![std::f64::consts::PI, 0.0]);
     assert!(pend.prompt_words().goal.contains("upright"));
+    assert_eq!(pend.target(&[0.1, 0.0]), vec![0.0, 0.0]);
     assert_eq!(
         pend.prompt_words().state_units,
         vec!["radians", "radians per second"]
@@ -365,7 +396,7 @@ fn a_syntax_error_names_line_column_and_expectation() {
     let e = load_err(&text);
     assert_eq!(e.position, Some(position_of(&text, "* u", 0)));
     assert!(matches!(
-        &e.kind,
+        &*e.kind,
         FileErrorKind::Expression { field, error: llmctrl_control::expr::ExprErrorKind::Syntax { .. } }
             if field == "omega_dot"
     ));
@@ -383,7 +414,7 @@ fn a_syntax_error_names_line_column_and_expectation() {
 
     // Broken TOML is reported with its position too.
     let e = load_err("name = \"x\"\nhorizon_s = = 5\n");
-    assert!(matches!(e.kind, FileErrorKind::Toml(_)));
+    assert!(matches!(*e.kind, FileErrorKind::Toml(_)));
     assert_eq!(e.line(), Some(2));
 }
 
@@ -419,7 +450,7 @@ fn a_missing_bound_is_reported_at_its_channel() {
     let text = pendulum_with(&states, "theta_dot = \"omega\"\nomega_dot = \"u\"");
     let e = load_err(&text);
     assert_eq!(
-        e.kind,
+        *e.kind,
         FileErrorKind::MissingBound {
             channel: "state",
             symbol: "omega".into()
@@ -439,7 +470,7 @@ fn a_state_count_mismatch_names_the_missing_or_extra_entry() {
     let text = pendulum_with(STATES, "theta_dot = \"omega\"");
     let e = load_err(&text);
     assert!(matches!(
-        e.kind,
+        *e.kind,
         FileErrorKind::DynamicsMismatch {
             states: 2,
             entries: 1,
@@ -459,7 +490,7 @@ fn a_state_count_mismatch_names_the_missing_or_extra_entry() {
     );
     let e = load_err(&text);
     assert!(matches!(
-        e.kind,
+        *e.kind,
         FileErrorKind::DynamicsMismatch {
             states: 2,
             entries: 3,
@@ -481,7 +512,7 @@ fn dynamics_that_are_nan_at_the_target_are_rejected() {
         text: sub,
         what,
         at,
-    } = &e.kind
+    } = &*e.kind
     else {
         panic!("{e}")
     };
@@ -573,7 +604,7 @@ fn other_mistakes_get_their_own_messages() {
         assert!(e.to_string().contains(want), "want `{want}` in: {e}");
     }
     let e = FileSystem::from_path("/nonexistent/system.toml").unwrap_err();
-    assert!(matches!(e.kind, FileErrorKind::Read(_)));
+    assert!(matches!(*e.kind, FileErrorKind::Read(_)));
     assert!(
         e.to_string()
             .starts_with("/nonexistent/system.toml: cannot read"),

@@ -1,19 +1,23 @@
 //! The compiled form: a flat list of register instructions over f64, run as plain numbers for
 //! the integrator and as dual numbers for the Jacobians.
 //!
-//! Register file: `[t | s_0 … s_{n−1} | a_0 … a_{m−1} | constants | temporaries]`. Constant
-//! sub-expressions are folded at compile time; temporaries are allocated by tree depth, so a
-//! program needs only as many as its deepest expression.
+//! Register file: `[t | s_0 … s_{n−1} | a_0 … a_{m−1} | constants | outputs | temporaries]`.
+//! Constant sub-expressions are folded at compile time; temporaries are allocated by tree
+//! depth, so a program needs only as many as its deepest expression; each expression's last
+//! instruction writes its output register directly. `p*q + c`, `p*q - c` and `c - p*q` are one
+//! instruction each (rounded twice, as written: never a fused multiply-add, so a file
+//! reproduces Rust code that writes the same formula bit for bit).
 
 use std::ops::Range;
 
 use super::parse::{parse, BinOp, Node, NodeKind};
 use super::{Binding, ExprError, ExprErrorKind, Func, Scope};
 
-/// Register files up to this size live on the stack; larger programs allocate.
-const INLINE_REGS: usize = 48;
+/// Register-file sizes kept on the stack (powers of two: indices are masked, so the hot loop
+/// needs no bounds checks); larger programs use the heap.
+const INLINE_SIZES: [usize; 3] = [16, 32, 64];
 
-/// One instruction: `dst = f(a[, b])`, or `Store(out, src)`: output `out` = register `src`.
+/// One instruction `dst = f(operands)`; fields are register indices, `dst` first.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Op {
     Add(u16, u16, u16),
@@ -29,6 +33,13 @@ enum Op {
     Atan2(u16, u16, u16),
     Min(u16, u16, u16),
     Max(u16, u16, u16),
+    /// (dst, p, q, c): p*q + c.
+    MulAdd(u16, u16, u16, u16),
+    /// (dst, p, q, c): p*q − c.
+    MulSub(u16, u16, u16, u16),
+    /// (dst, p, q, c): c − p*q.
+    SubMul(u16, u16, u16, u16),
+    Mov(u16, u16),
     Neg(u16, u16),
     Sin(u16, u16),
     Cos(u16, u16),
@@ -38,14 +49,15 @@ enum Op {
     Sqrt(u16, u16),
     Abs(u16, u16),
     Tanh(u16, u16),
-    Store(u16, u16),
 }
 
-/// A register before layout: constants and temporaries get their indices once all are known.
+/// A register before layout: constants, outputs and temporaries get their indices once all
+/// are known.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Reg {
     Input(u16),
     Const(u16),
+    Out(u16),
     Temp(u16),
 }
 
@@ -79,12 +91,14 @@ pub struct NonFinite {
 pub struct Program {
     ops: Vec<Op>,
     origins: Vec<Origin>,
-    consts: Vec<f64>,
+    /// The register file before inputs are loaded: constants in place, zeros elsewhere;
+    /// padded to the inline size that holds it.
+    template: Vec<f64>,
     state_dim: usize,
     control_dim: usize,
     outputs: usize,
-    /// First constant register; temporaries follow the constants.
-    const_base: usize,
+    /// First output register.
+    out_base: usize,
     regs: usize,
 }
 
@@ -103,6 +117,7 @@ enum BinKind {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum UnKind {
+    Mov,
     Neg,
     Sin,
     Cos,
@@ -114,13 +129,20 @@ enum UnKind {
     Tanh,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TriKind {
+    MulAdd,
+    MulSub,
+    SubMul,
+}
+
 /// An instruction before register layout.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Ir {
     Bin(BinKind, Reg, Reg, Reg),
     Un(UnKind, Reg, Reg),
     Powi(Reg, Reg, i32),
-    Store(usize, Reg),
+    Tri(TriKind, Reg, Reg, Reg, Reg),
 }
 
 fn bin_value(k: BinKind, x: f64, y: f64) -> f64 {
@@ -138,6 +160,7 @@ fn bin_value(k: BinKind, x: f64, y: f64) -> f64 {
 
 fn un_value(k: UnKind, x: f64) -> f64 {
     match k {
+        UnKind::Mov => x,
         UnKind::Neg => -x,
         UnKind::Sin => x.sin(),
         UnKind::Cos => x.cos(),
@@ -159,29 +182,161 @@ fn powi_value(x: f64, n: i32) -> f64 {
     }
 }
 
-/// Runs one instruction on the register file `r`; `Store` writes `out`.
+/// Runs one instruction on the register file `r`. Every index is `& mask`: with a constant
+/// power-of-two mask below `r.len()` the compiler drops the bounds checks; `usize::MAX` keeps
+/// them (the heap path). Indices never exceed the mask: the compiler laid them out below it.
 #[inline(always)]
-fn exec(op: Op, r: &mut [f64], out: &mut [f64]) {
+fn exec(op: Op, r: &mut [f64], mask: usize) {
+    let i = |x: u16| x as usize & mask;
     match op {
-        Op::Add(d, x, y) => r[d as usize] = r[x as usize] + r[y as usize],
-        Op::Sub(d, x, y) => r[d as usize] = r[x as usize] - r[y as usize],
-        Op::Mul(d, x, y) => r[d as usize] = r[x as usize] * r[y as usize],
-        Op::Div(d, x, y) => r[d as usize] = r[x as usize] / r[y as usize],
-        Op::Pow(d, x, y) | Op::PowK(d, x, y) => r[d as usize] = r[x as usize].powf(r[y as usize]),
-        Op::Powi(d, x, n) => r[d as usize] = powi_value(r[x as usize], n),
-        Op::Atan2(d, x, y) => r[d as usize] = r[x as usize].atan2(r[y as usize]),
-        Op::Min(d, x, y) => r[d as usize] = r[x as usize].min(r[y as usize]),
-        Op::Max(d, x, y) => r[d as usize] = r[x as usize].max(r[y as usize]),
-        Op::Neg(d, x) => r[d as usize] = -r[x as usize],
-        Op::Sin(d, x) => r[d as usize] = r[x as usize].sin(),
-        Op::Cos(d, x) => r[d as usize] = r[x as usize].cos(),
-        Op::Tan(d, x) => r[d as usize] = r[x as usize].tan(),
-        Op::Exp(d, x) => r[d as usize] = r[x as usize].exp(),
-        Op::Log(d, x) => r[d as usize] = r[x as usize].ln(),
-        Op::Sqrt(d, x) => r[d as usize] = r[x as usize].sqrt(),
-        Op::Abs(d, x) => r[d as usize] = r[x as usize].abs(),
-        Op::Tanh(d, x) => r[d as usize] = r[x as usize].tanh(),
-        Op::Store(o, x) => out[o as usize] = r[x as usize],
+        Op::Add(d, x, y) => r[i(d)] = r[i(x)] + r[i(y)],
+        Op::Sub(d, x, y) => r[i(d)] = r[i(x)] - r[i(y)],
+        Op::Mul(d, x, y) => r[i(d)] = r[i(x)] * r[i(y)],
+        Op::Div(d, x, y) => r[i(d)] = r[i(x)] / r[i(y)],
+        Op::Pow(d, x, y) | Op::PowK(d, x, y) => r[i(d)] = r[i(x)].powf(r[i(y)]),
+        Op::Powi(d, x, n) => r[i(d)] = powi_value(r[i(x)], n),
+        Op::Atan2(d, x, y) => r[i(d)] = r[i(x)].atan2(r[i(y)]),
+        Op::Min(d, x, y) => r[i(d)] = r[i(x)].min(r[i(y)]),
+        Op::Max(d, x, y) => r[i(d)] = r[i(x)].max(r[i(y)]),
+        Op::MulAdd(d, p, q, c) => r[i(d)] = r[i(p)] * r[i(q)] + r[i(c)],
+        Op::MulSub(d, p, q, c) => r[i(d)] = r[i(p)] * r[i(q)] - r[i(c)],
+        Op::SubMul(d, p, q, c) => r[i(d)] = r[i(c)] - r[i(p)] * r[i(q)],
+        Op::Mov(d, x) => r[i(d)] = r[i(x)],
+        Op::Neg(d, x) => r[i(d)] = -r[i(x)],
+        Op::Sin(d, x) => r[i(d)] = r[i(x)].sin(),
+        Op::Cos(d, x) => r[i(d)] = r[i(x)].cos(),
+        Op::Tan(d, x) => r[i(d)] = r[i(x)].tan(),
+        Op::Exp(d, x) => r[i(d)] = r[i(x)].exp(),
+        Op::Log(d, x) => r[i(d)] = r[i(x)].ln(),
+        Op::Sqrt(d, x) => r[i(d)] = r[i(x)].sqrt(),
+        Op::Abs(d, x) => r[i(d)] = r[i(x)].abs(),
+        Op::Tanh(d, x) => r[i(d)] = r[i(x)].tanh(),
+    }
+}
+
+/// The destination and operand registers of an instruction.
+fn registers(op: Op) -> (u16, [Option<u16>; 3]) {
+    match op {
+        Op::Add(d, x, y)
+        | Op::Sub(d, x, y)
+        | Op::Mul(d, x, y)
+        | Op::Div(d, x, y)
+        | Op::Pow(d, x, y)
+        | Op::PowK(d, x, y)
+        | Op::Atan2(d, x, y)
+        | Op::Min(d, x, y)
+        | Op::Max(d, x, y) => (d, [Some(x), Some(y), None]),
+        Op::MulAdd(d, p, q, c) | Op::MulSub(d, p, q, c) | Op::SubMul(d, p, q, c) => {
+            (d, [Some(p), Some(q), Some(c)])
+        }
+        Op::Powi(d, x, _)
+        | Op::Mov(d, x)
+        | Op::Neg(d, x)
+        | Op::Sin(d, x)
+        | Op::Cos(d, x)
+        | Op::Tan(d, x)
+        | Op::Exp(d, x)
+        | Op::Log(d, x)
+        | Op::Sqrt(d, x)
+        | Op::Abs(d, x)
+        | Op::Tanh(d, x) => (d, [Some(x), None, None]),
+    }
+}
+
+/// The value of an instruction and its partial derivatives with respect to each operand
+/// (in the order of [`registers`]), for forward-mode differentiation.
+fn value_and_partials(op: Op, x: [f64; 3]) -> (f64, [f64; 3]) {
+    let [a, b, c] = x;
+    match op {
+        Op::Add(..) => (a + b, [1.0, 1.0, 0.0]),
+        Op::Sub(..) => (a - b, [1.0, -1.0, 0.0]),
+        Op::Mul(..) => (a * b, [b, a, 0.0]),
+        Op::Div(..) => {
+            let q = a / b;
+            (q, [1.0 / b, -q / b, 0.0])
+        }
+        Op::Pow(..) => {
+            // d(x^y) = y x^(y−1) dx + x^y ln x dy.
+            let p = a.powf(b);
+            (p, [b * a.powf(b - 1.0), p * a.ln(), 0.0])
+        }
+        // A constant exponent has no dy term: no ln x, which a negative x lacks.
+        Op::PowK(..) => (a.powf(b), [b * a.powf(b - 1.0), 0.0, 0.0]),
+        Op::Powi(_, _, k) => {
+            // d(x^k) = k x^(k−1) dx, finite for every x when k ≥ 1.
+            let fx = if k == 0 {
+                0.0
+            } else {
+                k as f64 * powi_value(a, k - 1)
+            };
+            (powi_value(a, k), [fx, 0.0, 0.0])
+        }
+        Op::Atan2(..) => {
+            // atan2(y, x) with y = a, x = b: d = (x dy − y dx)/(x² + y²).
+            let r2 = a * a + b * b;
+            (a.atan2(b), [b / r2, -a / r2, 0.0])
+        }
+        // Ties take the first argument's derivative: a one-sided derivative.
+        Op::Min(..) => {
+            if a <= b {
+                (a, [1.0, 0.0, 0.0])
+            } else {
+                (b, [0.0, 1.0, 0.0])
+            }
+        }
+        Op::Max(..) => {
+            if a >= b {
+                (a, [1.0, 0.0, 0.0])
+            } else {
+                (b, [0.0, 1.0, 0.0])
+            }
+        }
+        Op::MulAdd(..) => (a * b + c, [b, a, 1.0]),
+        Op::MulSub(..) => (a * b - c, [b, a, -1.0]),
+        Op::SubMul(..) => (c - a * b, [-b, -a, 1.0]),
+        Op::Mov(..) => (a, [1.0, 0.0, 0.0]),
+        Op::Neg(..) => (-a, [-1.0, 0.0, 0.0]),
+        Op::Sin(..) => {
+            let (s, co) = a.sin_cos();
+            (s, [co, 0.0, 0.0])
+        }
+        Op::Cos(..) => (a.cos(), [-a.sin(), 0.0, 0.0]),
+        Op::Tan(..) => {
+            let t = a.tan();
+            (t, [1.0 + t * t, 0.0, 0.0])
+        }
+        Op::Exp(..) => {
+            let e = a.exp();
+            (e, [e, 0.0, 0.0])
+        }
+        Op::Log(..) => (a.ln(), [1.0 / a, 0.0, 0.0]),
+        Op::Sqrt(..) => {
+            let r = a.sqrt();
+            (r, [0.5 / r, 0.0, 0.0])
+        }
+        // |x|' = sign x, and 0 at the kink (the subgradient's midpoint).
+        Op::Abs(..) => {
+            let s = if a > 0.0 {
+                1.0
+            } else if a < 0.0 {
+                -1.0
+            } else {
+                0.0
+            };
+            (a.abs(), [s, 0.0, 0.0])
+        }
+        Op::Tanh(..) => {
+            let t = a.tanh();
+            (t, [1.0 - t * t, 0.0, 0.0])
+        }
+    }
+}
+
+/// `p*q` as its factors.
+fn as_product(n: &Node) -> Option<(&Node, &Node)> {
+    match &n.kind {
+        NodeKind::Bin(BinOp::Mul, p, q) => Some((p, q)),
+        _ => None,
     }
 }
 
@@ -222,15 +377,20 @@ impl Compiler {
         }
     }
 
-    fn temp(&mut self, depth: usize) -> Reg {
-        self.temps = self.temps.max(depth + 1);
-        Reg::Temp(depth as u16)
+    /// Where an instruction at `depth` writes: the output register for an expression's root,
+    /// a temporary otherwise.
+    fn dest(&mut self, depth: usize, out: Option<Reg>) -> Reg {
+        out.unwrap_or_else(|| {
+            self.temps = self.temps.max(depth + 1);
+            Reg::Temp(depth as u16)
+        })
     }
 
-    /// Compiles `node` so that it uses temporaries `depth..` only; folds constant subtrees
-    /// whose value is finite (a non-finite one stays an instruction, so that the check at the
-    /// target can point at it).
-    fn compile(&mut self, node: &Node, depth: usize) -> Operand {
+    /// Compiles `node` so that it uses temporaries `depth..` only and, when `out` is given,
+    /// leaves its value there if it emits an instruction. Folds constant subtrees whose value
+    /// is finite (a non-finite one stays an instruction, so that the check at the target can
+    /// point at it).
+    fn compile(&mut self, node: &Node, depth: usize, out: Option<Reg>) -> Operand {
         match &node.kind {
             NodeKind::Num(x) => Operand::Const(*x),
             NodeKind::Var(b) => match *b {
@@ -240,22 +400,36 @@ impl Compiler {
                 Binding::Value(x) => Operand::Const(x),
             },
             NodeKind::Neg(x) => {
-                let x = self.compile(x, depth);
-                self.unary(UnKind::Neg, x, depth, &node.span)
+                let x = self.compile(x, depth, None);
+                self.unary(UnKind::Neg, x, depth, out, &node.span)
             }
             NodeKind::Bin(op, lhs, rhs) => {
-                let x = self.compile(lhs, depth);
-                let y = self.compile(rhs, depth + 1);
-                match op {
-                    BinOp::Add => self.binary(BinKind::Add, x, y, depth, &node.span),
-                    BinOp::Sub => self.binary(BinKind::Sub, x, y, depth, &node.span),
-                    BinOp::Mul => self.binary(BinKind::Mul, x, y, depth, &node.span),
-                    BinOp::Div => self.binary(BinKind::Div, x, y, depth, &node.span),
-                    BinOp::Pow => self.power(x, y, depth, &node.span),
+                let product = as_product;
+                let fused = match op {
+                    BinOp::Add => product(lhs)
+                        .map(|pq| (TriKind::MulAdd, pq, &**rhs, true))
+                        .or_else(|| product(rhs).map(|pq| (TriKind::MulAdd, pq, &**lhs, false))),
+                    BinOp::Sub => product(lhs)
+                        .map(|pq| (TriKind::MulSub, pq, &**rhs, true))
+                        .or_else(|| product(rhs).map(|pq| (TriKind::SubMul, pq, &**lhs, false))),
+                    _ => None,
+                };
+                if let Some((kind, (p, q), c, product_first)) = fused {
+                    return self.fused(kind, p, q, c, product_first, depth, out, &node.span);
                 }
+                let x = self.compile(lhs, depth, None);
+                let y = self.compile(rhs, depth + 1, None);
+                let kind = match op {
+                    BinOp::Add => BinKind::Add,
+                    BinOp::Sub => BinKind::Sub,
+                    BinOp::Mul => BinKind::Mul,
+                    BinOp::Div => BinKind::Div,
+                    BinOp::Pow => return self.power(x, y, depth, out, &node.span),
+                };
+                self.binary(kind, x, y, depth, out, &node.span)
             }
             NodeKind::Call(f, args) => {
-                let x = self.compile(&args[0], depth);
+                let x = self.compile(&args[0], depth, None);
                 let kind = match f {
                     Func::Sin => UnKind::Sin,
                     Func::Cos => UnKind::Cos,
@@ -266,21 +440,87 @@ impl Compiler {
                     Func::Abs => UnKind::Abs,
                     Func::Tanh => UnKind::Tanh,
                     Func::Atan2 | Func::Min | Func::Max => {
-                        let y = self.compile(&args[1], depth + 1);
+                        let y = self.compile(&args[1], depth + 1, None);
                         let kind = match f {
                             Func::Atan2 => BinKind::Atan2,
                             Func::Min => BinKind::Min,
                             _ => BinKind::Max,
                         };
-                        return self.binary(kind, x, y, depth, &node.span);
+                        return self.binary(kind, x, y, depth, out, &node.span);
                     }
                 };
-                self.unary(kind, x, depth, &node.span)
+                self.unary(kind, x, depth, out, &node.span)
             }
         }
     }
 
-    fn unary(&mut self, k: UnKind, x: Operand, depth: usize, span: &Range<usize>) -> Operand {
+    /// `p*q ± c` or `c − p*q` as one instruction; `product_first` says which side of the
+    /// sum the product was written on (evaluation order does not matter: no side effects).
+    #[allow(clippy::too_many_arguments)]
+    fn fused(
+        &mut self,
+        kind: TriKind,
+        p: &Node,
+        q: &Node,
+        c: &Node,
+        product_first: bool,
+        depth: usize,
+        out: Option<Reg>,
+        span: &Range<usize>,
+    ) -> Operand {
+        let (base, cd) = if product_first {
+            (depth, depth + 2)
+        } else {
+            (depth + 1, depth)
+        };
+        // The non-product side first when written first, so temporaries never overlap.
+        let cv = if product_first {
+            None
+        } else {
+            Some(self.compile(c, cd, None))
+        };
+        let pv = self.compile(p, base, None);
+        let qv = self.compile(q, base + 1, None);
+        let cv = match cv {
+            Some(v) => v,
+            None => self.compile(c, cd, None),
+        };
+        if let (Operand::Const(pc), Operand::Const(qc)) = (pv, qv) {
+            // A constant product: an ordinary sum or difference with its value.
+            let pq = pc * qc;
+            if pq.is_finite() {
+                let (k, x, y) = match kind {
+                    TriKind::MulAdd => (BinKind::Add, Operand::Const(pq), cv),
+                    TriKind::MulSub => (BinKind::Sub, Operand::Const(pq), cv),
+                    TriKind::SubMul => (BinKind::Sub, cv, Operand::Const(pq)),
+                };
+                return self.binary(k, x, y, depth, out, span);
+            }
+        }
+        if let (Operand::Const(pc), Operand::Const(qc), Operand::Const(cc)) = (pv, qv, cv) {
+            let v = match kind {
+                TriKind::MulAdd => pc * qc + cc,
+                TriKind::MulSub => pc * qc - cc,
+                TriKind::SubMul => cc - pc * qc,
+            };
+            if v.is_finite() {
+                return Operand::Const(v);
+            }
+        }
+        let (pr, qr, cr) = (self.register(pv), self.register(qv), self.register(cv));
+        let d = self.dest(depth, out);
+        self.push(Ir::Tri(kind, d, pr, qr, cr), span);
+        Operand::Reg(d)
+    }
+
+    fn unary(
+        &mut self,
+        k: UnKind,
+        x: Operand,
+        depth: usize,
+        out: Option<Reg>,
+        span: &Range<usize>,
+    ) -> Operand {
         if let Operand::Const(c) = x {
             let v = un_value(k, c);
             if v.is_finite() {
@@ -288,7 +528,7 @@ impl Compiler {
             }
         }
         let a = self.register(x);
-        let d = self.temp(depth);
+        let d = self.dest(depth, out);
         self.push(Ir::Un(k, d, a), span);
         Operand::Reg(d)
     }
@@ -299,6 +539,7 @@ impl Compiler {
         x: Operand,
         y: Operand,
         depth: usize,
+        out: Option<Reg>,
         span: &Range<usize>,
     ) -> Operand {
         if let (Operand::Const(cx), Operand::Const(cy)) = (x, y) {
@@ -308,14 +549,21 @@ impl Compiler {
             }
         }
         let (a, b) = (self.register(x), self.register(y));
-        let d = self.temp(depth);
+        let d = self.dest(depth, out);
         self.push(Ir::Bin(k, d, a, b), span);
         Operand::Reg(d)
     }
 
     /// x^y: an integer constant exponent becomes `Powi` (exact repeated multiplication, and a
     /// derivative that exists for negative x); another constant `PowK`; a varying one `Pow`.
-    fn power(&mut self, x: Operand, y: Operand, depth: usize, span: &Range<usize>) -> Operand {
+    fn power(
+        &mut self,
+        x: Operand,
+        y: Operand,
+        depth: usize,
+        out: Option<Reg>,
+        span: &Range<usize>,
+    ) -> Operand {
         match y {
             Operand::Const(k) if k.fract() == 0.0 && k.abs() <= 1024.0 => {
                 let n = k as i32;
@@ -326,12 +574,12 @@ impl Compiler {
                     }
                 }
                 let a = self.register(x);
-                let d = self.temp(depth);
+                let d = self.dest(depth, out);
                 self.push(Ir::Powi(d, a, n), span);
                 Operand::Reg(d)
             }
-            Operand::Const(_) => self.binary(BinKind::PowK, x, y, depth, span),
-            Operand::Reg(_) => self.binary(BinKind::Pow, x, y, depth, span),
+            Operand::Const(_) => self.binary(BinKind::PowK, x, y, depth, out, span),
+            Operand::Reg(_) => self.binary(BinKind::Pow, x, y, depth, out, span),
         }
     }
 }
@@ -354,14 +602,21 @@ impl Program {
                 offset: e.offset,
                 kind: e.kind,
             })?;
-            let out = c.compile(&node, 0);
-            let src_reg = c.register(out);
-            c.push(Ir::Store(i, src_reg), &node.span);
+            let out = Reg::Out(i as u16);
+            match c.compile(&node, 0, Some(out)) {
+                Operand::Reg(r) if r == out => {}
+                // A bare name or a constant: copy it into the output.
+                v => {
+                    let r = c.register(v);
+                    c.push(Ir::Un(UnKind::Mov, out, r), &node.span);
+                }
+            }
         }
         let const_base = 1 + scope.state_dim() + scope.control_dim();
-        let temp_base = const_base + c.consts.len();
+        let out_base = const_base + c.consts.len();
+        let temp_base = out_base + sources.len();
         let regs = temp_base + c.temps;
-        if regs > u16::MAX as usize || sources.len() > u16::MAX as usize {
+        if regs > u16::MAX as usize {
             return Err(ExprError {
                 expr: sources.len().saturating_sub(1),
                 offset: 0,
@@ -372,6 +627,7 @@ impl Program {
             (match r {
                 Reg::Input(i) => i as usize,
                 Reg::Const(i) => const_base + i as usize,
+                Reg::Out(i) => out_base + i as usize,
                 Reg::Temp(i) => temp_base + i as usize,
             }) as u16
         };
@@ -395,6 +651,7 @@ impl Program {
                     Ir::Un(k, d, a) => {
                         let (d, a) = (at(d), at(a));
                         match k {
+                            UnKind::Mov => Op::Mov(d, a),
                             UnKind::Neg => Op::Neg(d, a),
                             UnKind::Sin => Op::Sin(d, a),
                             UnKind::Cos => Op::Cos(d, a),
@@ -407,17 +664,30 @@ impl Program {
                         }
                     }
                     Ir::Powi(d, a, n) => Op::Powi(at(d), at(a), n),
-                    Ir::Store(out, src) => Op::Store(out as u16, at(src)),
+                    Ir::Tri(k, d, p, q, r) => {
+                        let (d, p, q, r) = (at(d), at(p), at(q), at(r));
+                        match k {
+                            TriKind::MulAdd => Op::MulAdd(d, p, q, r),
+                            TriKind::MulSub => Op::MulSub(d, p, q, r),
+                            TriKind::SubMul => Op::SubMul(d, p, q, r),
+                        }
+                    }
                 })
                 .collect();
+        let size = INLINE_SIZES
+            .into_iter()
+            .find(|&s| regs <= s)
+            .unwrap_or(regs);
+        let mut template = vec![0.0; size];
+        template[const_base..out_base].copy_from_slice(&c.consts);
         Ok(Program {
             ops,
             origins: c.origins,
-            consts: c.consts,
+            template,
             state_dim: scope.state_dim(),
             control_dim: scope.control_dim(),
             outputs: sources.len(),
-            const_base,
+            out_base,
             regs,
         })
     }
@@ -436,37 +706,54 @@ impl Program {
         self.ops.is_empty()
     }
 
-    /// Fills the input and constant registers.
-    fn load(&self, r: &mut [f64], t: f64, s: &[f64], a: &[f64]) {
-        let (n, m) = (self.state_dim, self.control_dim);
+    /// Fills the input registers of a register file that starts as the template.
+    #[inline(always)]
+    fn load(&self, r: &mut [f64], mask: usize, t: f64, s: &[f64], a: &[f64]) {
         r[0] = t;
-        r[1..1 + n].copy_from_slice(s);
-        r[1 + n..1 + n + m].copy_from_slice(a);
-        r[self.const_base..self.const_base + self.consts.len()].copy_from_slice(&self.consts);
+        for (i, &x) in s.iter().enumerate() {
+            r[(1 + i) & mask] = x;
+        }
+        for (i, &x) in a.iter().enumerate() {
+            r[(1 + self.state_dim + i) & mask] = x;
+        }
     }
 
     /// Evaluates every expression at (t, s, a) into `out`.
     ///
     /// Panics if `s`, `a` or `out` has the wrong length (a caller bug, as with slices).
     pub fn eval(&self, t: f64, s: &[f64], a: &[f64], out: &mut [f64]) {
-        assert_eq!(
-            (s.len(), a.len(), out.len()),
-            (self.state_dim, self.control_dim, self.outputs)
+        assert!(
+            s.len() == self.state_dim && a.len() == self.control_dim && out.len() == self.outputs,
+            "expected {} states, {} controls, {} outputs",
+            self.state_dim,
+            self.control_dim,
+            self.outputs
         );
-        if self.regs <= INLINE_REGS {
-            let mut r = [0.0; INLINE_REGS];
-            self.run(&mut r, t, s, a, out);
-        } else {
-            let mut r = vec![0.0; self.regs];
-            self.run(&mut r, t, s, a, out);
+        match self.template.len() {
+            16 => self.run_inline::<16>(t, s, a, out),
+            32 => self.run_inline::<32>(t, s, a, out),
+            64 => self.run_inline::<64>(t, s, a, out),
+            _ => {
+                let mut r = self.template.clone();
+                self.run(&mut r, usize::MAX, t, s, a, out);
+            }
         }
     }
 
+    fn run_inline<const N: usize>(&self, t: f64, s: &[f64], a: &[f64], out: &mut [f64]) {
+        let mut r = [0.0; N];
+        r.copy_from_slice(&self.template[..N]);
+        self.run(&mut r, N - 1, t, s, a, out);
+    }
+
     #[inline(always)]
-    fn run(&self, r: &mut [f64], t: f64, s: &[f64], a: &[f64], out: &mut [f64]) {
-        self.load(r, t, s, a);
+    fn run(&self, r: &mut [f64], mask: usize, t: f64, s: &[f64], a: &[f64], out: &mut [f64]) {
+        self.load(r, mask, t, s, a);
         for &op in &self.ops {
-            exec(op, r, out);
+            exec(op, r, mask);
+        }
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = r[(self.out_base + i) & mask];
         }
     }
 
@@ -476,7 +763,7 @@ impl Program {
     ///
     /// Each register is a dual number v + Σ_k d_k ε_k with ε_k ε_l = 0, one ε per state and
     /// control; an instruction maps its operands' duals by the chain rule
-    /// d(f(x, y)) = f_x dx + f_y dy.
+    /// d f(x, y, z) = f_x dx + f_y dy + f_z dz.
     pub fn eval_jacobian(
         &self,
         t: f64,
@@ -487,154 +774,43 @@ impl Program {
         dfda: &mut [f64],
     ) {
         let (n, m, p) = (self.state_dim, self.control_dim, self.outputs);
-        assert_eq!(
-            (s.len(), a.len(), out.len(), dfds.len(), dfda.len()),
-            (n, m, p, p * n, p * m)
+        assert!(
+            s.len() == n
+                && a.len() == m
+                && out.len() == p
+                && dfds.len() == p * n
+                && dfda.len() == p * m,
+            "expected {n} states, {m} controls, {p} outputs and {p}x{n}, {p}x{m} Jacobians"
         );
         let w = n + m;
-        let mut v = vec![0.0; self.regs];
+        let mut v = self.template.clone();
+        self.load(&mut v, usize::MAX, t, s, a);
         // Row r of `d` holds the infinitesimal parts of register r.
-        let mut d = vec![0.0; self.regs * w];
-        self.load(&mut v, t, s, a);
+        let mut d = vec![0.0; v.len() * w];
         for k in 0..w {
             d[(1 + k) * w + k] = 1.0;
         }
-        // d_dst = fx d_x + fy d_y, element by element (dst may equal x: each element is read
-        // before it is written).
-        let chain = |d: &mut [f64], dst: u16, x: u16, fx: f64, y: Option<(u16, f64)>| {
-            let (dst, x) = (dst as usize * w, x as usize * w);
-            match y {
-                Some((y, fy)) => {
-                    let y = y as usize * w;
-                    for k in 0..w {
-                        d[dst + k] = fx * d[x + k] + fy * d[y + k];
-                    }
-                }
-                None => {
-                    for k in 0..w {
-                        d[dst + k] = fx * d[x + k];
-                    }
+        let mut row = vec![0.0; w];
+        for &op in &self.ops {
+            let (dst, regs) = registers(op);
+            let x = regs.map(|r| r.map_or(0.0, |r| v[r as usize]));
+            let (val, partials) = value_and_partials(op, x);
+            // Into a scratch row first: dst may be one of the operands.
+            row.iter_mut().for_each(|e| *e = 0.0);
+            for (r, f) in regs.iter().zip(partials) {
+                if let Some(r) = r {
+                    let src = &d[*r as usize * w..(*r as usize + 1) * w];
+                    row.iter_mut().zip(src).for_each(|(e, s)| *e += f * s);
                 }
             }
-        };
-        for op in &self.ops {
-            match *op {
-                Op::Store(o, x) => {
-                    let (o, x) = (o as usize, x as usize);
-                    out[o] = v[x];
-                    dfds[o * n..(o + 1) * n].copy_from_slice(&d[x * w..x * w + n]);
-                    dfda[o * m..(o + 1) * m].copy_from_slice(&d[x * w + n..(x + 1) * w]);
-                }
-                Op::Powi(dst, x, k) => {
-                    let xv = v[x as usize];
-                    // d(x^k) = k x^(k−1) dx, finite for every x when k ≥ 1.
-                    let fx = if k == 0 {
-                        0.0
-                    } else {
-                        k as f64 * powi_value(xv, k - 1)
-                    };
-                    v[dst as usize] = powi_value(xv, k);
-                    chain(&mut d, dst, x, fx, None);
-                }
-                Op::Add(dst, x, y)
-                | Op::Sub(dst, x, y)
-                | Op::Mul(dst, x, y)
-                | Op::Div(dst, x, y)
-                | Op::Pow(dst, x, y)
-                | Op::PowK(dst, x, y)
-                | Op::Atan2(dst, x, y)
-                | Op::Min(dst, x, y)
-                | Op::Max(dst, x, y) => {
-                    let (xv, yv) = (v[x as usize], v[y as usize]);
-                    let (val, fx, fy) = match *op {
-                        Op::Add(..) => (xv + yv, 1.0, Some(1.0)),
-                        Op::Sub(..) => (xv - yv, 1.0, Some(-1.0)),
-                        Op::Mul(..) => (xv * yv, yv, Some(xv)),
-                        Op::Div(..) => {
-                            let q = xv / yv;
-                            (q, 1.0 / yv, Some(-q / yv))
-                        }
-                        Op::Pow(..) => {
-                            // d(x^y) = y x^(y−1) dx + x^y ln x dy.
-                            let p = xv.powf(yv);
-                            (p, yv * xv.powf(yv - 1.0), Some(p * xv.ln()))
-                        }
-                        // A constant exponent has no dy: no ln x, which a negative x lacks.
-                        Op::PowK(..) => (xv.powf(yv), yv * xv.powf(yv - 1.0), None),
-                        Op::Atan2(..) => {
-                            // atan2(y, x) with y = xv, x = yv: d = (x dy − y dx)/(x² + y²).
-                            let r2 = xv * xv + yv * yv;
-                            (xv.atan2(yv), yv / r2, Some(-xv / r2))
-                        }
-                        // Ties take the first argument's derivative: a one-sided derivative.
-                        Op::Min(..) => {
-                            if xv <= yv {
-                                (xv, 1.0, Some(0.0))
-                            } else {
-                                (yv, 0.0, Some(1.0))
-                            }
-                        }
-                        _ => {
-                            if xv >= yv {
-                                (xv, 1.0, Some(0.0))
-                            } else {
-                                (yv, 0.0, Some(1.0))
-                            }
-                        }
-                    };
-                    v[dst as usize] = val;
-                    chain(&mut d, dst, x, fx, fy.map(|fy| (y, fy)));
-                }
-                Op::Neg(dst, x)
-                | Op::Sin(dst, x)
-                | Op::Cos(dst, x)
-                | Op::Tan(dst, x)
-                | Op::Exp(dst, x)
-                | Op::Log(dst, x)
-                | Op::Sqrt(dst, x)
-                | Op::Abs(dst, x)
-                | Op::Tanh(dst, x) => {
-                    let xv = v[x as usize];
-                    let (val, fx) = match *op {
-                        Op::Neg(..) => (-xv, -1.0),
-                        Op::Sin(..) => {
-                            let (s, c) = xv.sin_cos();
-                            (s, c)
-                        }
-                        Op::Cos(..) => (xv.cos(), -xv.sin()),
-                        Op::Tan(..) => {
-                            let tv = xv.tan();
-                            (tv, 1.0 + tv * tv)
-                        }
-                        Op::Exp(..) => {
-                            let e = xv.exp();
-                            (e, e)
-                        }
-                        Op::Log(..) => (xv.ln(), 1.0 / xv),
-                        Op::Sqrt(..) => {
-                            let r = xv.sqrt();
-                            (r, 0.5 / r)
-                        }
-                        // |x|' = sign x, and 0 at the kink (the subgradient's midpoint).
-                        Op::Abs(..) => (
-                            xv.abs(),
-                            if xv > 0.0 {
-                                1.0
-                            } else if xv < 0.0 {
-                                -1.0
-                            } else {
-                                0.0
-                            },
-                        ),
-                        _ => {
-                            let th = xv.tanh();
-                            (th, 1.0 - th * th)
-                        }
-                    };
-                    v[dst as usize] = val;
-                    chain(&mut d, dst, x, fx, None);
-                }
-            }
+            v[dst as usize] = val;
+            d[dst as usize * w..(dst as usize + 1) * w].copy_from_slice(&row);
+        }
+        for o in 0..p {
+            let x = self.out_base + o;
+            out[o] = v[x];
+            dfds[o * n..(o + 1) * n].copy_from_slice(&d[x * w..x * w + n]);
+            dfda[o * m..(o + 1) * m].copy_from_slice(&d[x * w + n..(x + 1) * w]);
         }
     }
 
@@ -642,63 +818,30 @@ impl Program {
     /// not finite although its operands are: a division by zero, the log of a non-positive
     /// number, an overflow. `None` when every output is finite.
     pub fn find_non_finite(&self, t: f64, s: &[f64], a: &[f64]) -> Option<NonFinite> {
-        let mut r = vec![0.0; self.regs];
-        self.load(&mut r, t, s, a);
-        for (op, origin) in self.ops.iter().zip(&self.origins) {
-            let (dst, operands): (usize, Vec<f64>) = match *op {
-                Op::Store(_, x) => {
-                    if r[x as usize].is_finite() {
-                        continue;
-                    }
-                    return Some(NonFinite {
-                        expr: origin.expr,
-                        span: origin.span.clone(),
-                        what: format!("is {}", r[x as usize]),
-                    });
-                }
-                Op::Add(d, x, y)
-                | Op::Sub(d, x, y)
-                | Op::Mul(d, x, y)
-                | Op::Div(d, x, y)
-                | Op::Pow(d, x, y)
-                | Op::PowK(d, x, y)
-                | Op::Atan2(d, x, y)
-                | Op::Min(d, x, y)
-                | Op::Max(d, x, y) => (d as usize, vec![r[x as usize], r[y as usize]]),
-                Op::Powi(d, x, _)
-                | Op::Neg(d, x)
-                | Op::Sin(d, x)
-                | Op::Cos(d, x)
-                | Op::Tan(d, x)
-                | Op::Exp(d, x)
-                | Op::Log(d, x)
-                | Op::Sqrt(d, x)
-                | Op::Abs(d, x)
-                | Op::Tanh(d, x) => (d as usize, vec![r[x as usize]]),
-            };
-            exec(*op, &mut r, &mut []);
-            let value = r[dst];
+        let mut r = self.template.clone();
+        self.load(&mut r, usize::MAX, t, s, a);
+        for (&op, origin) in self.ops.iter().zip(&self.origins) {
+            let (dst, regs) = registers(op);
+            let operands: Vec<f64> = regs.iter().flatten().map(|&x| r[x as usize]).collect();
+            exec(op, &mut r, usize::MAX);
+            let value = r[dst as usize];
             if value.is_finite() || operands.iter().any(|x| !x.is_finite()) {
                 continue;
             }
-            let what = match *op {
+            let what = match op {
                 Op::Div(..) if operands[1] == 0.0 => "divides by zero".to_string(),
                 Op::Log(..) => format!("takes the log of {} (log needs x > 0)", operands[0]),
                 Op::Sqrt(..) => format!(
                     "takes the square root of {} (sqrt needs x >= 0)",
                     operands[0]
                 ),
-                Op::Pow(..) | Op::PowK(..) | Op::Powi(..) => format!(
+                Op::Pow(..) | Op::PowK(..) => format!(
                     "raises {} to the power {} and gets {value}",
-                    operands[0],
-                    operands.get(1).map_or_else(
-                        || match *op {
-                            Op::Powi(_, _, k) => k.to_string(),
-                            _ => String::new(),
-                        },
-                        |y| y.to_string()
-                    )
+                    operands[0], operands[1]
                 ),
+                Op::Powi(_, _, k) => {
+                    format!("raises {} to the power {k} and gets {value}", operands[0])
+                }
                 _ => format!("overflows to {value}"),
             };
             return Some(NonFinite {
@@ -786,14 +929,22 @@ mod tests {
     }
 
     #[test]
-    fn constants_and_parameters_are_folded_away() {
-        // k*pi/2 + g^2 is one constant: the program is a single store.
+    fn constants_are_folded_and_products_fused() {
+        // k*pi/2 + g^2 is one constant, copied into the output.
         assert_eq!(compile1("k*pi/2 + g^2").len(), 1);
-        // (k - 1)*x: one multiply and one store.
-        assert_eq!(compile1("(k - 1)*x").len(), 2);
+        // (k - 1)*x: one multiply, straight into the output.
+        assert_eq!(compile1("(k - 1)*x").len(), 1);
+        // Detumbling's form: a product, a multiply-add, a division.
+        assert_eq!(compile1("((k - g)*x*y + u)/g").len(), 3);
         // A non-finite constant is kept as an instruction for the target check to point at.
-        let p = compile1("x + 1/(k - 2)");
-        assert!(p.len() > 2);
+        assert!(compile1("x + 1/(k - 2)").len() >= 2);
+        // Fused or not, the same roundings: (x*y) + u, not fma(x, y, u).
+        let (x, y, u) = (0.1, 0.7, -0.07);
+        assert_eq!(value("x*y + u", x, y, u).to_bits(), (x * y + u).to_bits());
+        assert_eq!(value("u + x*y", x, y, u).to_bits(), (u + x * y).to_bits());
+        assert_eq!(value("x*y - u", x, y, u).to_bits(), (x * y - u).to_bits());
+        assert_eq!(value("u - x*y", x, y, u).to_bits(), (u - x * y).to_bits());
+        assert_eq!(value("2*k + u", x, y, u), 4.0 + u);
     }
 
     #[test]
@@ -801,6 +952,12 @@ mod tests {
         let (x, y, u) = (0.4, -0.9, 1.3);
         let cases: Vec<(&str, [f64; 4])> = vec![
             ("x*y + u", [x * y + u, y, x, 1.0]),
+            ("u - x*y", [u - x * y, -y, -x, 1.0]),
+            ("x*y - u", [x * y - u, y, x, -1.0]),
+            (
+                "sin(x)*y + x*u",
+                [x.sin() * y + x * u, x.cos() * y + u, x.sin(), x],
+            ),
             ("x/y", [x / y, 1.0 / y, -x / (y * y), 0.0]),
             (
                 "sin(x)*cos(y)",
@@ -875,7 +1032,7 @@ mod tests {
         // Deep right-nested sums need one temporary per level: past the inline register file.
         let src = (0..60).fold("x".to_string(), |acc, _| format!("sin(y + {acc})"));
         let p = compile1(&src);
-        assert!(p.regs > INLINE_REGS);
+        assert!(p.regs > 64);
         let mut want = 0.3f64;
         for _ in 0..60 {
             want = (-0.2 + want).sin();

@@ -89,7 +89,8 @@ pub struct SystemFileError {
     /// 1-based line and column (in characters); `None` when the error has no place in the
     /// text (an unreadable file).
     pub position: Option<(usize, usize)>,
-    pub kind: FileErrorKind,
+    /// Boxed: errors travel in `Result`s that are otherwise small.
+    pub kind: Box<FileErrorKind>,
     /// The line at fault and a caret under the column, for the terminal.
     snippet: String,
 }
@@ -236,7 +237,7 @@ impl Source<'_> {
         SystemFileError {
             path: self.path.to_string(),
             position: Some((line, column)),
-            kind,
+            kind: Box::new(kind),
             snippet,
         }
     }
@@ -304,7 +305,7 @@ impl FileSystem {
         let text = std::fs::read_to_string(path).map_err(|e| SystemFileError {
             path: shown.clone(),
             position: None,
-            kind: FileErrorKind::Read(e.to_string()),
+            kind: Box::new(FileErrorKind::Read(e.to_string())),
             snippet: String::new(),
         })?;
         Self::from_toml(&text, &shown)
@@ -398,61 +399,7 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
 
     // 3. Names: states, controls and parameters share one namespace with t, pi, e and the
     //    function names.
-    let mut taken: BTreeMap<String, &'static str> = BTreeMap::new();
-    let mut claim = |sym: &Spanned<String>, what: &'static str| -> Result<(), SystemFileError> {
-        let s = sym.get_ref();
-        let at = sym.span().start;
-        if !is_identifier(s) {
-            return Err(src.invalid(
-                at,
-                format!("{what} `{s}`: expected a name of letters, digits and `_`, starting with a letter"),
-            ));
-        }
-        if RESERVED.contains(&s.as_str()) || Func::by_name(s).is_some() {
-            return Err(src.invalid(
-                at,
-                format!("{what} `{s}`: the name is taken by the expression language (t, pi, e and the functions); choose another"),
-            ));
-        }
-        if let Some(prev) = taken.insert(s.clone(), what) {
-            return Err(src.invalid(at, format!("{what} `{s}`: the name is already a {prev}")));
-        }
-        Ok(())
-    };
-    let channel = |c: &Spanned<RawChannel>,
-                   kind: &'static str,
-                   claim: &mut dyn FnMut(
-        &Spanned<String>,
-        &'static str,
-    ) -> Result<(), SystemFileError>|
-     -> Result<Channel, SystemFileError> {
-        let rc = c.get_ref();
-        claim(&rc.symbol, kind)?;
-        let symbol = rc.symbol.get_ref().clone();
-        let Some(bounds) = &rc.bounds else {
-            return Err(src.error(
-                c.span().start,
-                FileErrorKind::MissingBound {
-                    channel: kind,
-                    symbol,
-                },
-            ));
-        };
-        let b = bounds.get_ref();
-        if b.len() != 2 || !b.iter().all(|x| x.is_finite()) || b[0] >= b[1] {
-            return Err(src.invalid(
-                bounds.span().start,
-                format!("{kind} `{symbol}`: bounds = {b:?}; expected [lo, hi] with finite lo < hi"),
-            ));
-        }
-        Ok(Channel {
-            symbol,
-            name: rc.name.clone(),
-            unit: rc.unit.clone(),
-            bounds: Interval::new(b[0], b[1]),
-            periodic: rc.periodic,
-        })
-    };
+    let mut names = Names::default();
     if raw.states.is_empty() || raw.controls.is_empty() {
         return Err(src.invalid(
             0,
@@ -461,17 +408,17 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
     }
     let mut states = Vec::new();
     for c in &raw.states {
-        states.push(channel(c, "state", &mut claim)?);
+        states.push(channel(src, &mut names, c, "state")?);
     }
     let mut controls = Vec::new();
     for c in &raw.controls {
-        controls.push(channel(c, "control", &mut claim)?);
+        controls.push(channel(src, &mut names, c, "control")?);
     }
     // Parameters in file order (the map is sorted by name; the spans know the order).
     let mut params: Vec<(&Spanned<String>, &Spanned<f64>)> = raw.parameters.iter().collect();
     params.sort_by_key(|(k, _)| k.span().start);
     for (k, v) in &params {
-        claim(k, "parameter")?;
+        names.claim(src, k, "parameter")?;
         if !v.get_ref().is_finite() {
             return Err(src.invalid(
                 v.span().start,
@@ -731,6 +678,76 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
         target,
         initial,
         prompt,
+    })
+}
+
+/// The one namespace of states, controls and parameters, which also excludes `t`, `pi`, `e`
+/// and the function names.
+#[derive(Default)]
+struct Names {
+    taken: BTreeMap<String, &'static str>,
+}
+
+impl Names {
+    fn claim(
+        &mut self,
+        src: &Source,
+        sym: &Spanned<String>,
+        what: &'static str,
+    ) -> Result<(), SystemFileError> {
+        let s = sym.get_ref();
+        let at = sym.span().start;
+        if !is_identifier(s) {
+            return Err(src.invalid(
+                at,
+                format!("{what} `{s}`: expected a name of letters, digits and `_`, starting with a letter"),
+            ));
+        }
+        if RESERVED.contains(&s.as_str()) || Func::by_name(s).is_some() {
+            return Err(src.invalid(
+                at,
+                format!("{what} `{s}`: the name is taken by the expression language (t, pi, e and the functions); choose another"),
+            ));
+        }
+        if let Some(prev) = self.taken.insert(s.clone(), what) {
+            return Err(src.invalid(at, format!("{what} `{s}`: the name is already a {prev}")));
+        }
+        Ok(())
+    }
+}
+
+/// A state or control channel from its table, with its name claimed and its bounds checked.
+fn channel(
+    src: &Source,
+    names: &mut Names,
+    c: &Spanned<RawChannel>,
+    kind: &'static str,
+) -> Result<Channel, SystemFileError> {
+    let rc = c.get_ref();
+    names.claim(src, &rc.symbol, kind)?;
+    let symbol = rc.symbol.get_ref().clone();
+    let Some(bounds) = &rc.bounds else {
+        return Err(src.error(
+            c.span().start,
+            FileErrorKind::MissingBound {
+                channel: kind,
+                symbol,
+            },
+        ));
+    };
+    let b = bounds.get_ref();
+    if b.len() != 2 || !b.iter().all(|x| x.is_finite()) || b[0] >= b[1] {
+        return Err(src.invalid(
+            bounds.span().start,
+            format!("{kind} `{symbol}`: bounds = {b:?}; expected [lo, hi] with finite lo < hi"),
+        ));
+    }
+    Ok(Channel {
+        symbol,
+        name: rc.name.clone(),
+        unit: rc.unit.clone(),
+        bounds: Interval::new(b[0], b[1]),
+        periodic: rc.periodic,
     })
 }
 
