@@ -867,4 +867,42 @@ mod tests {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
         }
     }
+
+    /// The plan line (first, as the reasoning now writes it, or last, as older datasets do)
+    /// and everything from `</REASONING>` on are the answer; the rest is text; the pieces'
+    /// tokens are the whole completion's.
+    #[test]
+    fn the_plan_line_and_the_controls_are_the_answer_wherever_the_plan_stands() {
+        let first = "<REASONING>\nPlan: optimal from position x=0.302 m.\nWe start here.\nMore text.\n</REASONING>\n<CONTROLS>\n0.100, -0.200\n</CONTROLS>";
+        let last = "<REASONING>\nWe start here.\nPlan: optimal from position x=0.302 m.\n</REASONING>\n<CONTROLS>\n0.100, -0.200\n</CONTROLS>";
+        let spec = llmctrl_lm::TinySpec {
+            hidden_size: 16,
+            intermediate_size: 32,
+            num_hidden_layers: 1,
+            num_attention_heads: 2,
+            num_key_value_heads: 1,
+            head_dim: 8,
+            vocab_size: 300,
+            max_position_embeddings: 256,
+        };
+        let corpus = vec![first.to_string(), last.to_string()];
+        let policy = Policy::tiny_with(&corpus, &spec, 0, &Device::Cpu).unwrap();
+        let decode = |ids: &[u32]| policy.tok.decode(ids).unwrap();
+        for (text, plan_piece) in [(first, 1), (last, 1)] {
+            let segments = completion_segments(&policy, text).unwrap();
+            let joined: Vec<u32> = segments.iter().flat_map(|(ids, _)| ids.clone()).collect();
+            assert_eq!(joined, policy.tok.encode(text).unwrap());
+            let roles: Vec<Role> = segments.iter().map(|(_, r)| *r).collect();
+            let plan = decode(&segments[plan_piece].0);
+            assert_eq!(plan, "Plan: optimal from position x=0.302 m.\n", "{text}");
+            assert_eq!(segments[plan_piece].1, Role::Answer);
+            let tail = decode(&segments.last().unwrap().0);
+            assert!(tail.starts_with("</REASONING>\n<CONTROLS>"), "{tail}");
+            assert_eq!(*roles.last().unwrap(), Role::Answer);
+            assert!(roles[..plan_piece].iter().all(|r| *r == Role::Text));
+        }
+        // No plan line: all text, nothing weighted.
+        let plain = completion_segments(&policy, "<REASONING>\nno plan\n</REASONING>").unwrap();
+        assert!(plain.iter().all(|(_, r)| *r == Role::Text));
+    }
 }
