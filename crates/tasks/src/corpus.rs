@@ -1,5 +1,5 @@
 //! The compact pretraining corpus (DESIGN.md §7): many expert solutions, each written as the
-//! user prompt of its start, then a reasoning of one line (the plan line that ends every
+//! user prompt of its start, then a reasoning of one line (the plan line that opens every
 //! demonstration's reasoning) and the controls in their tags.
 //!
 //! A model trained from scratch has never seen a number. A pretrained base model brings what
@@ -7,9 +7,11 @@
 //! controls, seen on tens of thousands of solved states (the experts solve one in 9 µs – 25 ms)
 //! instead of the 1,800 long demonstrations. Two skills are learned: reading the state out of
 //! the prompt into the plan line (a copy the SFT alone did not learn in 300 steps), and the
-//! map from the plan line to the controls. The plan line and what follows it are exactly the
-//! tail of a demonstration (`…Plan: optimal from position x=0.523 m and velocity v=-0.300 m/s.\n</REASONING>\n
-//! <CONTROLS>\n…`), so both are used in the full answer unchanged.
+//! map from the plan line to the controls. The plan line opens every demonstration's
+//! reasoning and the controls close it (`<REASONING>\nPlan: optimal from position x=0.523 m
+//! and velocity v=-0.300 m/s.\n…</REASONING>\n<CONTROLS>\n…`): a compact answer is a
+//! demonstration without the rest of its reasoning, so both skills are used in the full
+//! answer unchanged.
 //!
 //! Example i draws its start from its own RNG (seed, i) on a stream apart from the
 //! demonstrations'; starts that read the same as an excluded state at the written precision
@@ -44,9 +46,9 @@ pub struct CompactExample {
     pub user_prompt: String,
     /// The one-line reasoning (the plan line) and the controls in their tags.
     pub completion: String,
-    /// The answer of an optimal demonstration from this start: its full reasoning (ending
-    /// with the same plan line) and the same controls, for examples that learn to carry the
-    /// state across the reasoning.
+    /// The answer of an optimal demonstration from this start: its full reasoning (opening
+    /// with the same plan line) and the same controls, for examples in which the controls
+    /// learn to read the plan line across the reasoning.
     pub long_completion: String,
     /// The expert's controls as written (3 decimals), row-major N × m.
     pub controls: Vec<f64>,
