@@ -1,9 +1,10 @@
 //! The prompt encoder: a state as the system and user prompts of the paper's "Prompt and
 //! Response Format" section (system type, state with units and descriptive names, target,
-//! horizon and steps, bounds, the answer format). One function per system.
+//! horizon and steps, bounds, the answer format). One function per built-in system and one
+//! for every system file, worded from its `[prompt]` section.
 
 use llmctrl_control::system::{Channel, System};
-use llmctrl_control::systems::{Detumbling, DoubleIntegrator, OrbitRaising, VanDerPol};
+use llmctrl_control::systems::{Detumbling, DoubleIntegrator, FileSystem, OrbitRaising, VanDerPol};
 use serde::{Deserialize, Serialize};
 
 use crate::answer::{fmt3, fmt_bound, fmt_fixed};
@@ -149,6 +150,104 @@ pub fn detumbling(sys: &Detumbling, s0: &[f64]) -> Prompt {
     Prompt { system, user }
 }
 
+/// `theta = 0, omega = 0`: a state with each channel's symbol.
+fn assignments(channels: &[Channel], values: &[f64]) -> String {
+    channels
+        .iter()
+        .zip(values)
+        .map(|(c, x)| format!("{} = {}", c.symbol, fmt_bound(*x)))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// `a, b and c`.
+fn and_list(parts: &[String]) -> String {
+    match parts.split_last() {
+        Some((last, rest)) if !rest.is_empty() => format!("{} and {last}", rest.join(", ")),
+        _ => parts.join(""),
+    }
+}
+
+/// The prompt for a system read from a file: its description and goal from `[prompt]`, the
+/// dynamics as written, its parameters, target and bounds.
+pub fn file_system(sys: &FileSystem, s0: &[f64], target: &[f64]) -> Prompt {
+    let (n, t) = (sys.steps(), fmt_fixed(sys.horizon_s(), 2));
+    let words = sys.prompt_words();
+    let (states, controls) = (sys.states(), sys.controls());
+    let m = controls.len();
+    let named_states: Vec<String> = states
+        .iter()
+        .zip(&words.state_units)
+        .map(|(c, w)| format!("{} {} in {w}", c.name, c.symbol))
+        .collect();
+    let named_controls: Vec<String> = controls
+        .iter()
+        .zip(&words.control_units)
+        .map(|(c, w)| format!("{} {} in {w}", c.name, c.symbol))
+        .collect();
+    let symbols = |chs: &[Channel]| {
+        chs.iter()
+            .map(|c| c.symbol.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let dynamics = sys
+        .dynamics_text()
+        .iter()
+        .map(|(lhs, rhs)| format!("{lhs} = {rhs}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let parameters = sys
+        .parameters()
+        .iter()
+        .map(|(k, v)| format!("{k} = {}", fmt_bound(*v)))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let with = if parameters.is_empty() {
+        String::new()
+    } else {
+        format!("     with {parameters}")
+    };
+    let constraints = |chs: &[Channel]| chs.iter().map(constraint).collect::<Vec<_>>().join(", ");
+    let answer = if m == 1 {
+        scalar_answer_format(n, "control inputs")
+    } else {
+        format!(
+            "{ANSWER_TAGS}\nThen provide exactly {n} control vectors, one per line, between <CONTROLS> and </CONTROLS>.\nFormat each control vector as [{}] with 3 decimal places.",
+            symbols(controls)
+        )
+    };
+    let goal = &words.goal;
+    let target_text = assignments(states, target);
+    let system = format!(
+        "You are a control systems expert.\n\n\
+         Given {} with initial {} [{}], generate a sequence of {n} {} ({}) to {goal} in exactly {t} seconds, ending at the target {target_text}.\n\n\
+         DYNAMICS: {dynamics}{with}\n\n\
+         CONSTRAINTS: {},\n            {}\n\n{answer}",
+        words.description,
+        and_list(&named_states),
+        symbols(states),
+        if m == 1 { "control inputs" } else { "control vectors" },
+        and_list(&named_controls),
+        constraints(states),
+        constraints(controls),
+    );
+    let keep: Vec<String> = states
+        .iter()
+        .chain(controls)
+        .map(|c| format!("the {} within {} {}", c.name, interval(c), c.unit))
+        .collect();
+    let user = format!(
+        "Control {} with initial {} to {goal} in {t} seconds using {n} steps.\n\
+         Target: {target_text}.\n\
+         Keep {}.",
+        words.description,
+        state_words(sys, s0),
+        and_list(&keep),
+    );
+    Prompt { system, user }
+}
+
 /// The state as the user prompt words it: `position x=0.302 m and velocity v=0.162 m/s`,
 /// `angular velocities [omega_1=0.300, omega_2=-0.100, omega_3=0.050] rad/s`.
 ///
@@ -176,13 +275,10 @@ pub fn state_words(sys: &dyn System, s0: &[f64]) -> String {
         .zip(s0)
         .map(|(c, x)| format!("{} {}={} {}", c.name, c.symbol, fmt3(*x), c.unit))
         .collect();
-    match parts.split_last() {
-        Some((last, rest)) if !rest.is_empty() => format!("{} and {last}", rest.join(", ")),
-        _ => parts.join(""),
-    }
+    and_list(&parts)
 }
 
-/// The prompt of any built-in system. `target` is only read by systems whose target depends on
+/// The prompt of any built-in or file system. `target` is only read by systems whose target depends on
 /// the start (orbit raising).
 pub fn encode(sys: &dyn System, s0: &[f64], target: &[f64]) -> Result<Prompt, TaskError> {
     if s0.len() != sys.state_dim() || target.len() != sys.state_dim() {
@@ -201,6 +297,8 @@ pub fn encode(sys: &dyn System, s0: &[f64], target: &[f64]) -> Result<Prompt, Ta
         Ok(orbit_raising(s, s0, target))
     } else if let Some(s) = any.downcast_ref::<Detumbling>() {
         Ok(detumbling(s, s0))
+    } else if let Some(s) = any.downcast_ref::<FileSystem>() {
+        Ok(file_system(s, s0, target))
     } else {
         Err(TaskError::UnknownSystem(sys.name().to_string()))
     }

@@ -6,7 +6,7 @@ use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts::{self, Method, Solution};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::OrbitRaising;
+use llmctrl_control::systems::{FileSystem, OrbitRaising};
 use rand::seq::SliceRandom;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -61,7 +61,8 @@ pub enum Variant {
     EnergyEfficient,
     /// The expert with Q and Qf scaled up: faster convergence, more effort.
     TimeOptimal,
-    /// A sampled PD (rate-damping for detumbling) law, saturated at the bounds.
+    /// A sampled PD (rate-damping for detumbling; for a system file the LQR gain at the
+    /// target, detuned) law, saturated at the bounds.
     SaturatedPd,
     /// Full, reduced or no actuation chosen by thresholds on a switching function.
     BangOffBang,
@@ -71,6 +72,9 @@ pub enum Variant {
     PitchProgram,
     /// The expert from a start near the state bounds.
     BoundaryStart,
+    /// A system file whose target is no equilibrium (no linear feedback holds it): the
+    /// optimal plan with each input held over two steps.
+    MoveBlocking,
 }
 
 impl Variant {
@@ -84,6 +88,7 @@ impl Variant {
             Variant::RadialDamping => "radial_damping",
             Variant::PitchProgram => "pitch_program",
             Variant::BoundaryStart => "boundary_start",
+            Variant::MoveBlocking => "move_blocking",
         }
     }
 }
@@ -117,6 +122,14 @@ pub fn sample_initial_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R
         let u = rng.random_range(-0.03..0.03);
         let v = o.circular(r)[2] * (1.0 + rng.random_range(-0.03..0.03));
         return vec![r, u, v];
+    }
+    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+        // The file's `[initial]` box; a unit draw per state keeps a box of zero width (a
+        // fixed start) legal.
+        let unit: Vec<f64> = (0..f.state_dim())
+            .map(|_| rng.random_range(0.0..1.0))
+            .collect();
+        return f.initial_state(&unit);
     }
     sys.states()
         .iter()
@@ -221,6 +234,7 @@ type Controller = (Variant, Vec<f64>, Vec<(String, f64)>);
 fn practical<R: rand::Rng + ?Sized>(
     sys: &dyn System,
     s0: &[f64],
+    optimal: &Solution,
     rng: &mut R,
 ) -> Result<Controller, TaskError> {
     let bang = rng.random_bool(0.5);
@@ -267,6 +281,13 @@ fn practical<R: rand::Rng + ?Sized>(
             controls,
             vec![("k_radial".into(), k)],
         ));
+    }
+    if sys.as_any().is::<FileSystem>() {
+        let target = sys.target(s0);
+        return Ok(match lqr_gain(sys, &target) {
+            Some(k) => practical_feedback(sys, s0, &target, k, bang, rng)?,
+            None => move_blocking(sys, optimal),
+        });
     }
     let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
     if sys.name() == "detumbling" {
@@ -341,6 +362,109 @@ fn practical<R: rand::Rng + ?Sized>(
     ))
 }
 
+/// The first-step gain K (m × n, row-major) of the finite-horizon LQR on the linearisation at
+/// the target: the one linear law every system file has, whatever its states mean.
+/// `None` when the target is no equilibrium under zero control (no linear law holds it there)
+/// or the Riccati recursion breaks down.
+pub fn lqr_gain(sys: &dyn System, target: &[f64]) -> Option<Vec<f64>> {
+    let zero = vec![0.0; sys.control_dim()];
+    let mut f = vec![0.0; sys.state_dim()];
+    sys.dynamics(0.0, target, &zero, &mut f);
+    if f.iter().any(|v| v.abs() > 1e-9) {
+        return None;
+    }
+    let (a, b) = experts::lqr::zoh_discretization(sys, target, &zero, 0.0);
+    let ric = experts::lqr::dlqr(&a, &b, &CostWeights::for_system(sys), sys.steps())?;
+    let k = &ric.gains[0];
+    Some(
+        (0..k.nrows())
+            .flat_map(|i| (0..k.ncols()).map(move |j| k[(i, j)]))
+            .collect(),
+    )
+}
+
+/// The optimal plan with each input held over two steps: what a controller that can only
+/// change its command half as often would fly (the mean of each pair of optimal inputs).
+fn move_blocking(sys: &dyn System, optimal: &Solution) -> Controller {
+    let m = sys.control_dim().max(1);
+    let u = &optimal.controls;
+    let mut controls = u.clone();
+    for pair in (0..sys.steps()).step_by(2) {
+        for j in 0..m {
+            let a = u[pair * m + j];
+            let b = u.get((pair + 1) * m + j).copied().unwrap_or(a);
+            let mean = sys.controls()[j].admit(0.5 * (a + b));
+            controls[pair * m + j] = mean;
+            if let Some(next) = controls.get_mut((pair + 1) * m + j) {
+                *next = mean;
+            }
+        }
+    }
+    (Variant::MoveBlocking, controls, vec![("block".into(), 2.0)])
+}
+
+/// The practical controllers of a system file, both built on the LQR gain K at the target
+/// (error e = s − s*): a detuned saturated state feedback u = −g·K·e (a PD law on every
+/// angle-rate pair), or bang-off-bang on each channel of −K·e (a fraction of the full input
+/// where −K·e asks for that much, half of it below, none inside a dead band).
+fn practical_feedback<R: rand::Rng + ?Sized>(
+    sys: &dyn System,
+    s0: &[f64],
+    target: &[f64],
+    k: Vec<f64>,
+    bang: bool,
+    rng: &mut R,
+) -> Result<Controller, TaskError> {
+    let round2 = |x: f64| (x * 100.0).round() / 100.0;
+    let target = target.to_vec();
+    let (n, m) = (sys.state_dim(), sys.control_dim());
+    let command = move |s: &[f64]| -> Vec<f64> {
+        (0..m)
+            .map(|i| {
+                -(0..n)
+                    .map(|j| k[i * n + j] * (s[j] - target[j]))
+                    .sum::<f64>()
+            })
+            .collect()
+    };
+    let bounds: Vec<_> = sys.controls().iter().map(|c| c.bounds).collect();
+    if bang {
+        let level = round2(rng.random_range(0.3..0.6));
+        let band = round2(rng.random_range(0.05..0.15));
+        let controls = closed_loop(sys, s0, |_, s| {
+            command(s)
+                .iter()
+                .zip(&bounds)
+                .map(|(&c, b)| {
+                    // Full level where the LQR asks for at least that much, half of it below,
+                    // none inside the dead band.
+                    let reach = if c >= 0.0 { b.hi } else { b.lo };
+                    let full = level * reach;
+                    if c.abs() >= full.abs() {
+                        full
+                    } else if c.abs() > band * reach.abs() {
+                        0.5 * full
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        })?;
+        return Ok((
+            Variant::BangOffBang,
+            controls,
+            vec![("level".into(), level), ("dead_band".into(), band)],
+        ));
+    }
+    let g = round2(rng.random_range(0.5..0.9));
+    let controls = closed_loop(sys, s0, |_, s| command(s).iter().map(|c| g * c).collect())?;
+    Ok((
+        Variant::SaturatedPd,
+        controls,
+        vec![("gain_scale".into(), g)],
+    ))
+}
+
 /// The controls of a demonstration of `strategy` from `s0`, given the optimal expert solution
 /// from the same start (recovery starts are drawn by the caller).
 pub fn demonstrate<R: rand::Rng + ?Sized>(
@@ -360,17 +484,22 @@ pub fn demonstrate<R: rand::Rng + ?Sized>(
             let mut found = None;
             for energy in [energy_first, !energy_first] {
                 let base = CostWeights::for_system(sys);
+                // A file's weights need not be multiples of I: its record names the scale only.
+                let file = sys.as_any().is::<FileSystem>();
                 let (variant, w, params) = if energy {
                     let w = base.with_control_scale(ENERGY_R_SCALE);
-                    let p = vec![("r_scale".into(), ENERGY_R_SCALE), ("r".into(), w.r[0])];
+                    let mut p = vec![("r_scale".into(), ENERGY_R_SCALE)];
+                    if !file {
+                        p.push(("r".into(), w.r[0]));
+                    }
                     (Variant::EnergyEfficient, w, p)
                 } else {
                     let w = base.with_state_scale(TIME_Q_SCALE);
-                    let p = vec![
-                        ("q_scale".into(), TIME_Q_SCALE),
-                        ("q".into(), w.q[0]),
-                        ("qf".into(), w.qf[0]),
-                    ];
+                    let mut p = vec![("q_scale".into(), TIME_Q_SCALE)];
+                    if !file {
+                        p.push(("q".into(), w.q[0]));
+                        p.push(("qf".into(), w.qf[0]));
+                    }
                     (Variant::TimeOptimal, w, p)
                 };
                 match reweighted(sys, s0, optimal, &w) {
@@ -387,7 +516,7 @@ pub fn demonstrate<R: rand::Rng + ?Sized>(
                 (None, None) => unreachable!("the loop runs at least once"),
             }
         }
-        Strategy::Suboptimal => practical(sys, s0, rng)?,
+        Strategy::Suboptimal => practical(sys, s0, optimal, rng)?,
     };
     Ok(Plan {
         strategy,
