@@ -12,6 +12,9 @@ use crate::summary::Summary;
 
 pub const SUMMARY_FILE: &str = "summary.json";
 pub const PER_STATE_FILE: &str = "per_state.jsonl";
+/// The copy of a system file that `eval` and `run` keep beside an evaluation of a system
+/// read from a file (and in the run directory), so the report can rebuild the system.
+pub const SYSTEM_FILE: &str = "system.toml";
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {

@@ -6,13 +6,13 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use llmctrl_control::system::System;
-use llmctrl_control::systems::by_name;
+use llmctrl_control::systems::{by_name, FileSystem};
 
 use crate::controller::ControllerKind;
 use crate::error::EvalError;
 use crate::evaluate::{Evaluation, StateResult};
 use crate::logs::{read_grpo, read_sft};
-use crate::output::{read, write_atomic, SUMMARY_FILE};
+use crate::output::{read, write_atomic, SUMMARY_FILE, SYSTEM_FILE};
 use crate::plots::{
     final_error_histogram, grpo_reward_curve, sft_loss_curve, trajectories, PlotFiles,
 };
@@ -170,6 +170,17 @@ pub struct ReportFiles {
     pub plots: Vec<PlotFiles>,
 }
 
+/// The system an evaluation ran on: a built-in by name, or the copy of its system file
+/// ([`SYSTEM_FILE`]) beside the evaluation or in the run directory, when it has that name.
+fn system_of(name: &str, eval_dir: &Path, run_dir: &Path) -> Option<Box<dyn System>> {
+    by_name(name).or_else(|| {
+        [eval_dir, run_dir].iter().find_map(|d| {
+            let f = FileSystem::from_path(d.join(SYSTEM_FILE)).ok()?;
+            (f.name() == name).then(|| Box::new(f) as Box<dyn System>)
+        })
+    })
+}
+
 /// Reads the run in `run_dir` and writes `report/index.html`, `report/README.md` and
 /// `report/plots/`.
 pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
@@ -187,7 +198,7 @@ pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
         .map(|d| {
             let eval = read(d)?;
             Ok(SystemEval {
-                system: by_name(&eval.summary.system),
+                system: system_of(&eval.summary.system, d, run_dir),
                 eval,
             })
         })
@@ -474,7 +485,7 @@ impl Document<'_> {
             if se.system.is_none() {
                 let _ = writeln!(
                     h,
-                    "<p>{} is not a built-in system name: its trajectories are not drawn.</p>",
+                    "<p>{} is neither a built-in system nor described by a {SYSTEM_FILE} beside its evaluation: its trajectories are not drawn.</p>",
                     esc(&s.system)
                 );
             }

@@ -10,7 +10,8 @@ use crate::input::{input_error, parse_state, parse_system};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising or detumbling.
+    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
+    /// such as examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     pub system: String,
     /// The initial state, comma-separated (e.g. `0.5,-0.3`).

@@ -9,7 +9,8 @@ use crate::input::{input_error, parse_system};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// System name (see `llmctrl systems`).
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     system: String,
     /// Number of records; 90 % go to train.jsonl, 10 % to eval.jsonl.

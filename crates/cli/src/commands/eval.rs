@@ -10,11 +10,12 @@ use llmctrl_eval::{
 };
 use llmctrl_tasks::read_jsonl;
 
-use crate::input::{input_error, parse_system};
+use crate::input::{input_error, load_system};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising or detumbling.
+    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
+    /// such as examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     pub system: String,
     /// The dataset directory written by `llmctrl data` (its eval.jsonl is used), or an
@@ -151,7 +152,15 @@ fn print_table(rows: &[ControllerSummary]) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
+    let loaded = load_system(&args.system)?;
+    let sys = loaded.sys;
+    if loaded.file.is_some() && (args.perturb.is_some() || args.closed_loop.is_some()) {
+        return Err(input_error(format!(
+            "--{}: not available for a system file ({}) yet: off-nominal plants and replanning rebuild the system from a built-in's parameters",
+            if args.perturb.is_some() { "perturb" } else { "closed-loop" },
+            args.system
+        )));
+    }
     if !args.adapter.is_empty() && args.adapter.len() != args.model.len() {
         return Err(input_error(format!(
             "--adapter: give one per --model (`-` for none): {} models, {} adapters",
@@ -305,6 +314,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         r => r?,
     };
     let files = write(&eval, &args.out)?;
+    if let Some(file) = &loaded.file {
+        // The report rebuilds the system from this copy.
+        let copy = args.out.join(llmctrl_eval::output::SYSTEM_FILE);
+        llmctrl_tasks::atomic::write_atomic(&copy, file.text.as_bytes())
+            .with_context(|| format!("writing {}", copy.display()))?;
+    }
     let mut plots = Vec::new();
     if args.plots {
         let dir = args.out.join("plots");

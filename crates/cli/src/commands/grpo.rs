@@ -13,6 +13,8 @@ use crate::input::{input_error, parse_system};
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     pub system: String,
     /// The base model of the SFT stage: `tiny`, a HF directory or a .gguf file.

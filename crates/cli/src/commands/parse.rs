@@ -6,7 +6,8 @@ use crate::input::{parse_system, read_text};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// System name (see `llmctrl systems`).
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     system: String,
     /// Read the response from this file instead of stdin (`-`).

@@ -14,7 +14,8 @@ use crate::input::{input_error, parse_system};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// System name (see `llmctrl systems`).
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     pub system: String,
     /// Directory with train.jsonl and eval.jsonl (from `llmctrl data`): the tokenizer is

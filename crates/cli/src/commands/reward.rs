@@ -6,7 +6,8 @@ use crate::input::{input_error, parse_state, parse_system, read_text};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// System name (see `llmctrl systems`).
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     system: String,
     /// Initial state, comma-separated, e.g. `0.5,-0.3`.

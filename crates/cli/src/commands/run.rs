@@ -16,11 +16,12 @@ use serde::Serialize;
 use super::grpo::grpo_stage;
 use super::pretrain::pretrain_stage;
 use super::sft::{layered, parse_preset, read_data, sft_stage};
-use crate::input::{input_error, parse_system};
+use crate::input::{input_error, load_system, LoadedSystem, SystemFile};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A system name, or `all` for the four built-in systems (one run directory each).
+    /// A built-in system name, a system file such as examples/systems/pendulum.toml
+    /// (docs/systems.md), or `all` for the four built-in systems (one run directory each).
     #[arg(long, default_value = "double_integrator")]
     pub system: String,
     /// smoke (seconds: a plumbing check), quick (the CPU default) or paper (the paper's steps).
@@ -58,6 +59,10 @@ pub struct Args {
 #[derive(Serialize)]
 struct RunConfig<'a> {
     system: &'a str,
+    /// The system file as given to `--system` (its text is kept in the run directory as
+    /// `system.toml`); absent for a built-in system.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    system_file: Option<&'a str>,
     preset: &'a str,
     model: &'a str,
     samples: usize,
@@ -74,29 +79,50 @@ fn stage(name: &str, run_dir: &Path) {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let preset = parse_preset(&args.preset)?;
-    let systems: Vec<String> = if args.system == "all" {
+    let systems: Vec<LoadedSystem> = if args.system == "all" {
         llmctrl_control::systems::NAMES
             .iter()
-            .map(|s| s.to_string())
-            .collect()
+            .map(|s| load_system(s))
+            .collect::<anyhow::Result<_>>()?
     } else {
-        parse_system(&args.system)?;
-        vec![args.system.clone()]
+        vec![load_system(&args.system)?]
     };
-    for name in &systems {
-        let dir = if systems.len() > 1 {
+    let several = systems.len() > 1;
+    for loaded in systems {
+        let name = loaded.sys.name();
+        let dir = if several {
             args.out.join(name)
         } else {
             args.out.clone()
         };
-        run_one(&args, preset, name, &dir)
+        run_one(&args, preset, loaded, &dir)
             .with_context(|| format!("run of {name} in {}", dir.display()))?;
     }
     Ok(())
 }
 
-fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Result<()> {
-    let task = Task::new(system).map_err(|e| input_error(e.to_string()))?;
+/// Refuses to continue a run of a system file whose text has changed since the run began
+/// (its data and models are of the old system), then keeps the text as `DIR/system.toml`.
+fn keep_system_file(file: &SystemFile, dir: &Path) -> anyhow::Result<()> {
+    let copy = dir.join(llmctrl_eval::output::SYSTEM_FILE);
+    if let Ok(old) = std::fs::read_to_string(&copy) {
+        if old != file.text {
+            return Err(input_error(format!(
+                "{} was started with another version of {} (its copy is {}): restore the file, or start over in another --out",
+                dir.display(),
+                file.path,
+                copy.display()
+            )));
+        }
+        return Ok(());
+    }
+    llmctrl_train::checkpoint::write_atomic(&copy, file.text.as_bytes())?;
+    Ok(())
+}
+
+fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> anyhow::Result<()> {
+    let system = loaded.sys.name();
+    let task = Task::from_system(loaded.sys);
     let full = args.model == "tiny";
     let pretrain_cfg: PretrainConfig = layered(
         PretrainConfig {
@@ -130,6 +156,7 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let cfg = RunConfig {
         system,
+        system_file: loaded.file.as_ref().map(|f| f.path.as_str()),
         preset: &args.preset,
         model: &args.model,
         samples,
@@ -142,6 +169,9 @@ fn run_one(args: &Args, preset: Preset, system: &str, dir: &Path) -> anyhow::Res
     // A run directory continues only the run it holds: other settings would mix two runs'
     // stages in one report.
     super::guard::same_config(&dir.join("config.toml"), &cfg)?;
+    if let Some(file) = &loaded.file {
+        keep_system_file(file, dir)?;
+    }
     llmctrl_train::checkpoint::write_atomic(
         &dir.join("config.toml"),
         toml::to_string(&cfg)?.as_bytes(),

@@ -12,7 +12,8 @@ use crate::input::{input_error, parse_system};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// System name (see `llmctrl systems`).
+    /// A built-in system name (see `llmctrl systems`) or a system file such as
+    /// examples/systems/pendulum.toml (docs/systems.md).
     #[arg(long)]
     pub system: String,
     /// `tiny` (built in, trained from scratch on all parameters), a HF directory or a .gguf
