@@ -549,7 +549,9 @@ fn analysis_file<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> Vec
     let mut dfds = vec![0.0; n * n];
     let mut dfda = vec![0.0; n * m];
     sys.jacobians(0.0, ctx.target, &vec![0.0; m], &mut dfds, &mut dfda);
+    // An angle's reach is not its magnitude: periodic controls are left out.
     let strongest = (0..m)
+        .filter(|&j| !controls[j].periodic)
         .map(|j| {
             let i = (0..n)
                 .max_by(|&a, &b| dfda[a * m + j].abs().total_cmp(&dfda[b * m + j].abs()))

@@ -286,7 +286,7 @@ fn practical<R: rand::Rng + ?Sized>(
         let target = sys.target(s0);
         return Ok(match lqr_gain(sys, &target) {
             Some(k) => practical_feedback(sys, s0, &target, k, bang, rng)?,
-            None => move_blocking(sys, optimal),
+            None => move_blocking(sys, &optimal.controls),
         });
     }
     let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
@@ -385,15 +385,22 @@ pub fn lqr_gain(sys: &dyn System, target: &[f64]) -> Option<Vec<f64>> {
 
 /// The optimal plan with each input held over two steps: what a controller that can only
 /// change its command half as often would fly (the mean of each pair of optimal inputs).
-fn move_blocking(sys: &dyn System, optimal: &Solution) -> Controller {
+fn move_blocking(sys: &dyn System, optimal: &[f64]) -> Controller {
     let m = sys.control_dim().max(1);
-    let u = &optimal.controls;
-    let mut controls = u.clone();
+    let u = optimal;
+    let mut controls = u.to_vec();
     for pair in (0..sys.steps()).step_by(2) {
         for j in 0..m {
             let a = u[pair * m + j];
             let b = u.get((pair + 1) * m + j).copied().unwrap_or(a);
-            let mean = sys.controls()[j].admit(0.5 * (a + b));
+            let ch = &sys.controls()[j];
+            // Angles average on the circle: 6.2 and 0.1 rad hold 0.01 rad, not 3.15.
+            let mean = if ch.periodic {
+                (a.sin() + b.sin()).atan2(a.cos() + b.cos())
+            } else {
+                0.5 * (a + b)
+            };
+            let mean = ch.admit(mean);
             controls[pair * m + j] = mean;
             if let Some(next) = controls.get_mut((pair + 1) * m + j) {
                 *next = mean;
@@ -524,4 +531,55 @@ pub fn demonstrate<R: rand::Rng + ?Sized>(
         controls,
         params,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn example(name: &str) -> FileSystem {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/systems");
+        FileSystem::from_path(dir.join(name)).unwrap()
+    }
+
+    /// The gain stabilises the upright pendulum's ZOH linearisation, which is unstable open
+    /// loop: Jury's test for a 2 × 2 matrix M (both eigenvalues inside the unit circle iff
+    /// |det M| < 1 and |tr M| < 1 + det M).
+    #[test]
+    fn the_lqr_gain_of_a_file_stabilises_its_linearisation() {
+        let sys = example("pendulum.toml");
+        let target = sys.target(&[0.0, 0.0]);
+        let k = lqr_gain(&sys, &target).unwrap();
+        let (a, b) = experts::lqr::zoh_discretization(&sys, &target, &[0.0], 0.0);
+        let jury = |m: [[f64; 2]; 2]| {
+            let (tr, det) = (m[0][0] + m[1][1], m[0][0] * m[1][1] - m[0][1] * m[1][0]);
+            det.abs() < 1.0 && tr.abs() < 1.0 + det
+        };
+        let open = [[a[(0, 0)], a[(0, 1)]], [a[(1, 0)], a[(1, 1)]]];
+        assert!(!jury(open), "the upright pendulum is unstable open loop");
+        let closed = [0, 1].map(|i| [0, 1].map(|j| a[(i, j)] - b[(i, 0)] * k[j]));
+        assert!(jury(closed), "A - BK = {closed:?} with K = {k:?}");
+        // A target that is no equilibrium has no such gain.
+        let orbit = example("orbit_raising.toml");
+        assert!(lqr_gain(&orbit, &orbit.target(&[1.0, 0.0, 1.0])).is_none());
+    }
+
+    #[test]
+    fn move_blocking_holds_each_pair_at_its_mean_and_angles_on_the_circle() {
+        let pendulum = example("pendulum.toml");
+        let u: Vec<f64> = (0..10).map(|k| k as f64).collect();
+        let (_, held, _) = move_blocking(&pendulum, &u);
+        assert_eq!(held, [0.5, 0.5, 2.5, 2.5, 4.5, 4.5, 6.5, 6.5, 8.5, 8.5]);
+        let orbit = example("orbit_raising.toml");
+        let mut phi = vec![1.0; 10];
+        phi[0] = 6.2;
+        phi[1] = 0.1;
+        let (_, held, _) = move_blocking(&orbit, &phi);
+        let mean = 0.5 * (6.2 - std::f64::consts::TAU + 0.1);
+        assert!(
+            (held[0] - mean).abs() < 1e-12 && held[1] == held[0],
+            "{held:?}"
+        );
+        assert!(held[2..].iter().all(|&x| (x - 1.0).abs() < 1e-12));
+    }
 }

@@ -5,14 +5,17 @@ use std::collections::{HashMap, HashSet};
 
 use llmctrl_control::cost::{evaluate, CostWeights, Metrics};
 use llmctrl_control::rollout::{Simulator, Trajectory};
-use llmctrl_control::systems::{Detumbling, OrbitRaising, VanDerPol};
+use llmctrl_control::systems::{Detumbling, FileSystem, OrbitRaising, VanDerPol};
 use llmctrl_tasks::answer::{fmt_bound, fmt_fixed};
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::{read_jsonl, GenerateOptions, Record, Strategy, Task};
 use regex::Regex;
 
 fn generate(name: &str, samples: usize, seed: u64) -> Vec<Record> {
-    let task = Task::new(name).unwrap();
+    generate_task(&Task::new(name).unwrap(), samples, seed)
+}
+
+fn generate_task(task: &Task, samples: usize, seed: u64) -> Vec<Record> {
     let opts = GenerateOptions {
         samples,
         seed,
@@ -93,6 +96,30 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
         q.extend(d.coupling());
         q.push((0..3).map(|i| (j[i] * s[i]).powi(2)).sum::<f64>().sqrt());
         q.push((0..3).map(|i| 0.5 * j[i] * s[i] * s[i]).sum());
+    } else if let Some(f) = any.downcast_ref::<FileSystem>() {
+        // The file analysis: deviations, the drift and the input's reach at the target, the
+        // file's weights and their scaled variants.
+        let (n, m) = (sys.state_dim(), sys.control_dim());
+        q.extend(s.iter().zip(&r.target).map(|(a, b)| a - b));
+        let mut drift = vec![0.0; n];
+        sys.dynamics(0.0, s, &vec![0.0; m], &mut drift);
+        q.extend(&drift);
+        let (mut dfds, mut dfda) = (vec![0.0; n * n], vec![0.0; n * m]);
+        sys.jacobians(0.0, &r.target, &vec![0.0; m], &mut dfds, &mut dfda);
+        for (j, c) in sys.controls().iter().enumerate() {
+            let u_max = c.bounds.hi.abs().max(c.bounds.lo.abs());
+            q.extend((0..n).map(|i| dfda[i * m + j] * u_max));
+        }
+        let w = f.cost_weights();
+        for scaled in [
+            w.clone(),
+            w.clone()
+                .with_control_scale(llmctrl_tasks::strategy::ENERGY_R_SCALE),
+            w.clone()
+                .with_state_scale(llmctrl_tasks::strategy::TIME_Q_SCALE),
+        ] {
+            q.extend(scaled.q.iter().chain(&scaled.r).chain(&scaled.qf));
+        }
     } else if let Some(v) = any.downcast_ref::<VanDerPol>() {
         q.push(v.params.mu * (1.0 - s[0] * s[0]));
         q.push(0.5 * (s[0] * s[0] + s[1] * s[1]));
@@ -116,6 +143,21 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
     for v in r.strategy_params.values() {
         ints.insert(fmt_bound(*v));
     }
+    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+        // Weights as written (`diag(10, 1)`), and each deviation as a percentage of its
+        // state's half-range.
+        let w = f.cost_weights();
+        for scale in [1.0, llmctrl_tasks::strategy::ENERGY_R_SCALE] {
+            ints.extend(w.r.iter().map(|x| fmt_bound(x * scale)));
+        }
+        for scale in [1.0, llmctrl_tasks::strategy::TIME_Q_SCALE] {
+            ints.extend(w.q.iter().chain(&w.qf).map(|x| fmt_bound(x * scale)));
+        }
+        for ((c, x), t) in sys.states().iter().zip(s).zip(&r.target) {
+            let half = 0.5 * (c.bounds.hi - c.bounds.lo);
+            ints.insert(fmt_fixed(100.0 * (x - t).abs() / half, 0));
+        }
+    }
     (decimals, ints)
 }
 
@@ -126,7 +168,11 @@ fn reasoning(r: &Record) -> &str {
 }
 
 fn check_records(name: &str, records: &[Record]) {
-    let task = Task::new(name).unwrap();
+    check_task_records(&Task::new(name).unwrap(), records);
+}
+
+fn check_task_records(task: &Task, records: &[Record]) {
+    let name = task.name();
     let sys = task.system();
     let number = Regex::new(r"[A-Za-z_]*[-+]?\d+(?:\.\d+)?").unwrap();
     let digits = Regex::new(r"[-+]?\d+(?:\.\d+)?").unwrap();
@@ -153,7 +199,7 @@ fn check_records(name: &str, records: &[Record]) {
             let s = format!("{}={}", c.symbol, llmctrl_tasks::answer::fmt3(*x));
             assert!(text.contains(&s), "{name}: {s} missing:\n{text}");
         }
-        let (decimals, ints) = allowed_numbers(&task, r);
+        let (decimals, ints) = allowed_numbers(task, r);
         for m in number.find_iter(text) {
             let tok = m.as_str();
             if tok.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_') {
@@ -172,7 +218,7 @@ fn check_records(name: &str, records: &[Record]) {
         let d = task.decode(&r.completion);
         assert!(d.defects.is_empty());
         assert_eq!(d.controls, r.controls_flat());
-        let (_, m) = simulate(&task, r, &r.controls_flat());
+        let (_, m) = simulate(task, r, &r.controls_flat());
         assert!(m.violations.is_empty());
         assert!((m.cost - r.annotations.cost).abs() <= 1e-9 * (1.0 + m.cost));
         assert_eq!(
@@ -219,6 +265,55 @@ fn nonlinear_system_datasets_are_verified_varied_and_honest() {
         let records = generate(name, n, 1);
         check_shares(&records);
         check_records(name, &records);
+    }
+}
+
+/// Every example system file gets the same checks as the built-ins: verified records in the
+/// exact shares, reasoning of the right length whose every number is one of the problem, and
+/// none of a built-in system's wording.
+#[test]
+fn system_file_datasets_are_verified_varied_and_honest() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/systems");
+    for (file, n) in [
+        ("pendulum.toml", 100),
+        ("cart_pole.toml", 40),
+        ("reaction_wheel_satellite.toml", 60),
+        ("double_integrator.toml", 60),
+        ("van_der_pol.toml", 40),
+        ("detumbling.toml", 40),
+        ("orbit_raising.toml", 20),
+    ] {
+        let sys = FileSystem::from_path(dir.join(file)).unwrap();
+        let task = Task::from_system(Box::new(sys.clone()));
+        let records = generate_task(&task, n, 3);
+        check_shares(&records);
+        check_task_records(&task, &records);
+        for r in &records {
+            let text = reasoning(r);
+            assert!(text.contains(&sys.prompt_words().goal), "{file}:\n{text}");
+            for builtin in [
+                "spacecraft detumbling",
+                "double integrator",
+                "Van der Pol",
+                "Q = I, R = 0.1*I",
+            ] {
+                // A file may describe itself in a built-in's words; nothing else may.
+                let own = sys.prompt_words().description.contains(builtin);
+                assert!(own || !text.contains(builtin), "{file}: {builtin}:\n{text}");
+            }
+            if r.strategy != Strategy::Recovery {
+                let inside = r
+                    .initial_state
+                    .iter()
+                    .zip(sys.initial_box())
+                    .all(|(x, b)| b.contains(*x));
+                assert!(
+                    inside,
+                    "{file}: {:?} outside the [initial] box",
+                    r.initial_state
+                );
+            }
+        }
     }
 }
 
