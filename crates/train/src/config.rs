@@ -96,6 +96,12 @@ pub struct SftConfig {
     /// the map to the controls that pretraining taught, which SFT on the demonstrations
     /// alone overwrote (0: none; a pretrained model has no corpus stage).
     pub replay: usize,
+    /// Every this many replayed examples (0 = none) carries an optimal demonstration's
+    /// reasoning between its plan line and its controls (read, not scored), as in
+    /// pretraining: replayed with the controls right after the plan line alone, the map
+    /// stayed sharp there (|u − u*| 0.060) and was lost after a whole reasoning (0.59;
+    /// docs/control-quality.md, row 22).
+    pub replay_reasoning_every: usize,
     /// Evaluate every this many steps (0 = only at the end).
     pub eval_every: usize,
     /// Eval-split records scored for loss at each evaluation.
@@ -126,6 +132,7 @@ impl Default for SftConfig {
             grad_clip: 1.0,
             control_weight: 1.0,
             replay: 0,
+            replay_reasoning_every: 0,
             eval_every: 100,
             eval_loss_samples: 50,
             eval_generate_samples: 20,
@@ -371,6 +378,7 @@ impl SftConfig {
                     (true, "detumbling") => 4,
                     (true, _) => 8,
                 },
+                replay_reasoning_every: if full_parameters { 2 } else { 0 },
                 // Detumbling's demonstrations (30 torques) run past 1024 tokens with the
                 // built-in tokenizer; skipping them biased its data to the short ones.
                 max_seq_len: if full_parameters {

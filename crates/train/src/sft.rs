@@ -500,7 +500,10 @@ pub fn run_sft(
     let replay_examples = crate::pretrain::tokenize_corpus(
         policy,
         replay,
-        &crate::pretrain::CorpusForm::plain(crate::pretrain::CorpusUse::Replay, cfg.seed),
+        &crate::pretrain::CorpusForm {
+            reasoning_every: cfg.replay_reasoning_every,
+            ..crate::pretrain::CorpusForm::plain(crate::pretrain::CorpusUse::Replay, cfg.seed)
+        },
     )?;
     if cfg.replay > 0 && replay_examples.is_empty() {
         return Err(TrainError::Invalid(
