@@ -208,6 +208,9 @@ fn opening<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> String {
     ])
 }
 
+// The analyses state what follows from the start (distances, energies, signs), never a
+// component of the start itself: the controls read the last statement of the start they see
+// (docs/control-quality.md, rows 21-22), and only the plan line's is sure to be right.
 fn analysis_double_integrator<R: rand::Rng + ?Sized>(
     w: &mut Writer<R>,
     ctx: &Context,
@@ -231,15 +234,15 @@ fn analysis_double_integrator<R: rand::Rng + ?Sized>(
     ]));
     out.push(if toward {
         w.pick(vec![
-            format!("The velocity {} m/s already points toward the origin, so part of the work is braking before x crosses zero.", fmt3(v)),
-            format!("Position and velocity have opposite signs: the mass is moving toward the target at {} m/s and must not overshoot.", fmt3(v.abs())),
+            "The velocity already points toward the origin, so part of the work is braking before x crosses zero.".to_string(),
+            "Position and velocity have opposite signs: the mass is moving toward the target and must not overshoot.".to_string(),
         ])
     } else if v == 0.0 {
         "The mass is at rest, so the first input must start the motion toward the origin.".to_string()
     } else {
         w.pick(vec![
-            format!("The velocity {} m/s points away from the origin, so the first inputs must reverse it.", fmt3(v)),
-            format!("Position and velocity share a sign: the mass drifts away at {} m/s and has to be turned around first.", fmt3(v.abs())),
+            "The velocity points away from the origin, so the first inputs must reverse it.".to_string(),
+            "Position and velocity share a sign: the mass drifts away and has to be turned around first.".to_string(),
         ])
     });
     out.push(if v.abs() > 0.6 {
@@ -296,18 +299,12 @@ fn analysis_van_der_pol<R: rand::Rng + ?Sized>(
     ]));
     out.push(if x * v < 0.0 {
         w.pick(vec![
-            format!(
-                "The velocity {} points back toward the origin, which helps.",
-                fmt3(v)
-            ),
+            "The velocity points back toward the origin, which helps.".to_string(),
             "The state is already heading toward the origin along x.".to_string(),
         ])
     } else {
         w.pick(vec![
-            format!(
-                "The velocity {} carries x further from the origin at first.",
-                fmt3(v)
-            ),
+            "The velocity carries x further from the origin at first.".to_string(),
             "The state is moving away from the origin along x and must be turned.".to_string(),
         ])
     });
@@ -360,8 +357,7 @@ fn analysis_orbit<R: rand::Rng + ?Sized>(
     });
     out.push(if s[1].abs() > 0.05 {
         format!(
-            "The radial velocity {} gives a flight-path angle of {} rad that the steering must correct.",
-            fmt3(s[1]),
+            "The radial velocity gives a flight-path angle of {} rad that the steering must correct.",
             fmt3(gamma)
         )
     } else {
@@ -399,11 +395,7 @@ fn analysis_detumbling<R: rand::Rng + ?Sized>(
     ]));
     out.push(w.pick(vec![
         format!("Dominant tumbling axis: {axis} (omega_{}).", dom + 1),
-        format!(
-            "Most of the rotation is about axis {} ({axis}), at {} rad/s.",
-            dom + 1,
-            fmt3(s[dom])
-        ),
+        format!("Most of the rotation is about axis {} ({axis}).", dom + 1),
     ]));
     out.push(w.pick(vec![
         format!("Coupling constants: K_1={}, K_2={}, K_3={}.", fmt3(k[0]), fmt3(k[1]), fmt3(k[2])),
