@@ -287,6 +287,79 @@ fn smoke_run_on_the_pendulum_file_writes_a_report_and_guards_its_system() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `eval --closed-loop` replans a system file's expert on the shortened file: with K = N it is
+/// the open loop, replanning every 2 steps from the exact state keeps the optimum's final error
+/// (Bellman). `--perturb` is refused (exit 2).
+#[test]
+fn eval_replans_a_system_file_in_closed_loop() {
+    let dir = tmp("sysfile-closed-loop");
+    let file = example("pendulum.toml");
+    let sys = file.to_str().unwrap();
+    let data = dir.join("data");
+    ok(bin()
+        .args([
+            "data",
+            "--json",
+            "--system",
+            sys,
+            "--samples",
+            "20",
+            "--out",
+        ])
+        .arg(&data));
+    let eval = |out: &str, extra: &[&str]| {
+        json(
+            bin()
+                .args(["eval", "--json", "--system", sys, "--data"])
+                .arg(&data)
+                .arg("--out")
+                .arg(dir.join(out))
+                .args(extra),
+        )
+    };
+    let row = |v: &serde_json::Value, name: &str, what: &str| {
+        v["summary"]["controllers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["name"] == name)
+            .map(|c| c[what]["mean"].as_f64().unwrap())
+            .unwrap()
+    };
+    let open = eval("open", &[]);
+    let full = eval("k10", &["--closed-loop", "10"]);
+    let every2 = eval("k2", &["--closed-loop", "2"]);
+    for name in ["expert", "zero"] {
+        let (a, b) = (row(&open, name, "cost"), row(&full, name, "cost"));
+        assert!(
+            (a - b).abs() <= 1e-9 * a,
+            "{name}: J {a} open, {b} with K = N"
+        );
+    }
+    let (a, b) = (
+        row(&open, "expert", "final_error"),
+        row(&every2, "expert", "final_error"),
+    );
+    assert!(
+        b < 1e-3 && (a - b).abs() < 1e-4,
+        "final error {a} open, {b} every 2 steps"
+    );
+    assert!(dir.join("k2").join("system.toml").is_file());
+    std::fs::write(dir.join("perturb.toml"), "[actuator]\ngain = 0.9\n").unwrap();
+    let out = bin()
+        .args(["eval", "--system", sys, "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("perturbed"))
+        .arg("--perturb")
+        .arg(dir.join("perturb.toml"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(stderr(&out).contains("--perturb"), "{}", stderr(&out));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_bad_system_file_exits_2_naming_file_line_and_column() {
     let dir = tmp("sysfile-bad");

@@ -9,7 +9,7 @@
 
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::SystemSpec;
+use llmctrl_control::systems::{FileSystem, SystemSpec};
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::Record;
 use rand::SeedableRng;
@@ -51,16 +51,38 @@ pub fn shortened(
     Ok(spec.build())
 }
 
+/// `sys` with only `remaining` steps of `step_s` each: a system file directly, a built-in
+/// through its `spec`.
+fn shortened_system(
+    sys: &dyn System,
+    spec: Option<&SystemSpec>,
+    step_s: f64,
+    remaining: usize,
+) -> Result<Box<dyn System>, EvalError> {
+    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+        return Ok(Box::new(
+            f.with_horizon(remaining, remaining as f64 * step_s),
+        ));
+    }
+    match spec {
+        Some(spec) => shortened(spec, step_s, remaining),
+        None => Err(EvalError::Missing(format!(
+            "closed loop: {} is neither a built-in system nor a system file",
+            sys.name()
+        ))),
+    }
+}
+
 /// One state's planned controls and the answer of its first plan (model rows).
 pub type Plan = (Vec<f64>, Option<Answer>);
 
 /// The planned controls (row-major N × m) of `controller` in the loop, from every record's
 /// start, with the answer of its first (full-horizon) plan for model rows and the count of
-/// replans.
+/// replans. `plant: None` is the nominal model with an ideal actuator.
 #[allow(clippy::too_many_arguments)]
 pub fn plans(
     nominal: &dyn System,
-    plant: &Plant,
+    plant: Option<&Plant>,
     records: &[Record],
     controller: &Controller,
     lp: &ClosedLoop,
@@ -70,19 +92,24 @@ pub fn plans(
     let n = nominal.steps();
     let m = nominal.control_dim();
     let every = lp.every.clamp(1, n);
-    let plant_sys = plant.system();
     let dt = nominal.step_s();
-    let nominal_spec = SystemSpec::default_for(nominal.name()).ok_or_else(|| {
-        EvalError::Missing(format!(
-            "closed loop: {} is not a built-in system",
-            nominal.name()
-        ))
-    })?;
+    let nominal_spec = SystemSpec::default_for(nominal.name());
+    // The nominal plant of a built-in is rebuilt from its spec, as an off-nominal one is; a
+    // system file is its own nominal plant.
+    let builtin_plant = match (plant, &nominal_spec) {
+        (None, Some(_)) => Some(Plant::nominal(nominal.name()).map_err(EvalError::Missing)?),
+        _ => None,
+    };
+    let plant = plant.or(builtin_plant.as_ref());
+    let plant_sys: Box<dyn System> = match plant {
+        Some(p) => p.system(),
+        None => shortened_system(nominal, None, dt, n)?,
+    };
     let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); records.len()];
     let mut first: Vec<Option<Answer>> = vec![None; records.len()];
     let mut k = 0;
     while k < n {
-        let short = shortened(&nominal_spec, dt, n - k)?;
+        let short = shortened_system(nominal, nominal_spec.as_ref(), dt, n - k)?;
         // Where each start stands after the controls so far, measured through the sensor.
         let measured: Vec<Vec<f64>> = records
             .iter()
@@ -142,10 +169,11 @@ pub fn plans(
     Ok(planned.into_iter().zip(first).collect())
 }
 
-/// The plant's state after the first `k` planned steps `u` (actuated) from `s0`.
+/// The plant's state after the first `k` planned steps `u` (actuated) from `s0`; `plant:
+/// None` is `plant_sys` itself (a system file) with an ideal actuator.
 fn state_after(
     plant_sys: &dyn System,
-    plant: &Plant,
+    plant: Option<&Plant>,
     s0: &[f64],
     u: &[f64],
     index: usize,
@@ -154,9 +182,12 @@ fn state_after(
     if k == 0 {
         return Ok(s0.to_vec());
     }
-    let prefix = shortened(&plant.spec, plant_sys.step_s(), k)?;
+    let prefix = shortened_system(plant_sys, plant.map(|p| &p.spec), plant_sys.step_s(), k)?;
     // The actuator acts on the whole sequence so far (its delay and noise are causal).
-    let applied = plant.actuate(plant_sys, u, index);
+    let applied = match plant {
+        Some(p) => p.actuate(plant_sys, u, index),
+        None => crate::plant::Actuator::default().apply(plant_sys, u, index),
+    };
     let traj = Simulator::default()
         .rollout(prefix.as_ref(), s0, &applied[..k * plant_sys.control_dim()])
         .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?;

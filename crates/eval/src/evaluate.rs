@@ -427,15 +427,7 @@ pub fn evaluate(
     let mut results = Vec::with_capacity(records.len() * controllers.len());
     for c in controllers {
         let mut rows: Vec<StateResult> = if let Some(lp) = &opts.closed_loop {
-            let nominal_plant;
-            let p = match &opts.plant {
-                Some(p) => p,
-                None => {
-                    nominal_plant =
-                        crate::plant::Plant::nominal(system.name()).map_err(EvalError::Missing)?;
-                    &nominal_plant
-                }
-            };
+            let p = opts.plant.as_ref();
             crate::closed_loop::plans(system, p, records, c, lp, opts.batch_size, opts.progress)?
                 .into_par_iter()
                 .zip(records.par_iter())

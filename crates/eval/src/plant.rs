@@ -113,8 +113,16 @@ impl Plant {
     /// What the actuator makes of a planned sequence (row-major N × m) on eval state `index`
     /// (its noise stream): scaled, delayed, noisy, and brought into the bounds.
     pub fn actuate(&self, sys: &dyn System, plan: &[f64], index: usize) -> Vec<f64> {
+        self.actuator.apply(sys, plan, index)
+    }
+}
+
+impl Actuator {
+    /// What this actuator makes of a planned sequence (row-major N × m) on eval state `index`
+    /// (its noise stream): scaled, delayed, noisy, and brought into the bounds.
+    pub fn apply(&self, sys: &dyn System, plan: &[f64], index: usize) -> Vec<f64> {
         let m = sys.control_dim();
-        let a = &self.actuator;
+        let a = self;
         let mut rng = rand::rngs::StdRng::seed_from_u64(
             a.seed ^ (index as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
         );

@@ -154,10 +154,9 @@ fn print_table(rows: &[ControllerSummary]) {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let loaded = load_system(&args.system)?;
     let sys = loaded.sys;
-    if loaded.file.is_some() && (args.perturb.is_some() || args.closed_loop.is_some()) {
+    if loaded.file.is_some() && args.perturb.is_some() {
         return Err(input_error(format!(
-            "--{}: not available for a system file ({}) yet: off-nominal plants and replanning rebuild the system from a built-in's parameters",
-            if args.perturb.is_some() { "perturb" } else { "closed-loop" },
+            "--perturb: not available for a system file ({}) yet: an off-nominal plant is rebuilt from a built-in's parameters",
             args.system
         )));
     }

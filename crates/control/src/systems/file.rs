@@ -359,6 +359,17 @@ impl FileSystem {
     pub fn prompt_words(&self) -> &PromptWords {
         &self.prompt
     }
+
+    /// This system over `steps` held controls and `horizon_s` seconds: what is left of the
+    /// problem when a closed loop replans part-way (the built-ins do this through their
+    /// config's `steps` and `horizon_s`).
+    pub fn with_horizon(&self, steps: usize, horizon_s: f64) -> Self {
+        Self {
+            steps,
+            horizon_s,
+            ..self.clone()
+        }
+    }
 }
 
 fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
