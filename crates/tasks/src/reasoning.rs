@@ -472,23 +472,16 @@ fn analysis_file<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> Vec
         format!("Initial error norm: {} from the target.", fmt3(dist)),
         format!("The state starts {} away from the target.", fmt3(dist)),
     ]));
+    // Which state, and how far in its own range, but not its value: the plan line is the one
+    // statement of the start (see the note above `analysis_double_integrator`).
     out.push(w.pick(vec![
         format!(
-            "The dominant error is the {} {}: {} {} from its target, {} % of its half-range.",
+            "The dominant error is the {} {}, {} % of its half-range from its target.",
             d.name,
             d.symbol,
-            fmt3(e[dom]),
-            d.unit,
             fmt_fixed(100.0 * share(dom), 0)
         ),
-        format!(
-            "Most of the error sits in {} ({} = {} {} against a target of {}).",
-            d.symbol,
-            d.name,
-            fmt3(ctx.s0[dom]),
-            d.unit,
-            fmt3(ctx.target[dom])
-        ),
+        format!("Most of the error sits in {} ({}).", d.symbol, d.name),
     ]));
     // The drift: the dynamics at the start under zero input.
     let mut drift = vec![0.0; n];
@@ -501,15 +494,16 @@ fn analysis_file<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> Vec
         })
         .unwrap_or(0);
     let f = &states[fastest];
+    // The direction of the drift, not its rate: `theta_dot = omega` would restate the start.
     out.push(if closing < 0.0 {
         w.pick(vec![
-            format!("Without input the state already moves toward the target: {} changes at {} {} per second.", f.symbol, fmt3(drift[fastest]), f.unit),
-            format!("The natural motion helps at first: {}_dot = {} points back toward the target.", f.symbol, fmt3(drift[fastest])),
+            format!("Without input the state already moves toward the target, fastest in {}.", f.symbol),
+            format!("The natural motion helps at first: the state drifts back toward the target, {} fastest.", f.symbol),
         ])
     } else {
         w.pick(vec![
-            format!("Without input the state moves away from the target: {} changes at {} {} per second, so the first inputs must turn it.", f.symbol, fmt3(drift[fastest]), f.unit),
-            format!("The natural motion works against the goal here ({}_dot = {}), and the controller has to oppose it.", f.symbol, fmt3(drift[fastest])),
+            format!("Without input the state moves away from the target, fastest in {}, so the first inputs must turn it.", f.symbol),
+            format!("The natural motion works against the goal here (the state drifts away, {} fastest), and the controller has to oppose it.", f.symbol),
         ])
     });
     let zero = ctx.zero.final_error;
