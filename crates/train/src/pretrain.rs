@@ -144,11 +144,14 @@ pub fn tokenize_corpus(
             ids.extend(enc(head)?);
             let filler = if long {
                 let k = mix_seed(form.seed, i as u64, 11);
-                reasoning_prefix(&c.long_completion, k)
+                scramble_digits(
+                    reasoning_prefix(&c.long_completion, k),
+                    mix_seed(form.seed, i as u64, 17),
+                )
             } else {
-                ""
+                String::new()
             };
-            let mut pieces = answer_pieces(answer, filler, form.usage);
+            let mut pieces = answer_pieces(answer, &filler, form.usage);
             if bare {
                 // With no prompt the plan line's start cannot be predicted, only read.
                 pieces[0].1 = Role::Context;
@@ -197,6 +200,27 @@ fn answer_pieces<'a>(
 }
 
 const CONTROLS_OPEN: &str = "<CONTROLS>\n";
+
+/// `text` with every digit replaced by a random one (seeded), signs, points and words kept.
+///
+/// A reasoning's numbers (distances, predicted states, the effort, the cost) all follow from
+/// the controls in a demonstration, so controls trained behind them learn to read them. A
+/// model writes them wrong, and its controls followed its own wrong numbers (row 23 of
+/// docs/control-quality.md: right plan line, controls −1.000, −0.000, …). Behind scrambled
+/// numbers, the plan line is the one thing the controls can read.
+fn scramble_digits(text: &str, seed: u64) -> String {
+    let mut state = seed;
+    text.chars()
+        .map(|ch| {
+            if ch.is_ascii_digit() {
+                state = mix_seed(state, 1, 19);
+                char::from(b'0' + (state % 10) as u8)
+            } else {
+                ch
+            }
+        })
+        .collect()
+}
 
 /// The first lines of the reasoning after the plan line of `long` (a whole optimal answer
 /// that opens with its plan line): all of them for half the draws `k` (the distance of a
@@ -487,5 +511,21 @@ mod tests {
         let roles: Vec<Role> = replay.iter().map(|(_, r)| *r).collect();
         assert_eq!(roles, [Role::Answer, Role::Context, Role::Answer]);
         assert_eq!(replay[1].0, "</REASONING>\n<CONTROLS>\n");
+    }
+
+    /// Scrambling keeps everything but the digits, and is reproducible.
+    #[test]
+    fn scrambled_text_keeps_its_shape() {
+        let text = "x = -0.168, v = 0.010 after 5 steps; cost 2.420.\n";
+        let a = scramble_digits(text, 3);
+        assert_eq!(a, scramble_digits(text, 3));
+        assert_ne!(a, text);
+        assert_eq!(a.len(), text.len());
+        for (x, y) in a.chars().zip(text.chars()) {
+            assert_eq!(x.is_ascii_digit(), y.is_ascii_digit());
+            if !y.is_ascii_digit() {
+                assert_eq!(x, y);
+            }
+        }
     }
 }

@@ -63,7 +63,7 @@ impl Example {
     }
 
     /// A prompt and completion segments, each with one role; EOS takes the last one's.
-    pub fn from_segments(prompt: Vec<u32>, segments: Vec<(Vec<u32>, Role)>, eos: u32) -> Self {
+    pub fn from_segments(prompt: Vec<u32>, segments: Segments, eos: u32) -> Self {
         let mut roles: Vec<Role> = segments
             .iter()
             .flat_map(|(ids, r)| std::iter::repeat_n(*r, ids.len()))
@@ -74,7 +74,7 @@ impl Example {
 
     fn from_parts(
         prompt: Vec<u32>,
-        segments: Vec<(Vec<u32>, Role)>,
+        segments: Segments,
         roles: Vec<Role>,
         eos: u32,
     ) -> Self {
@@ -107,14 +107,17 @@ const PLAN_LINE: &str = "\nPlan: ";
 /// The line after the reasoning, from which the rest of a completion is weighted again.
 const REASONING_END: &str = "\n</REASONING>";
 
-/// Tokenises `text` cut at `cuts` (byte offsets just after a newline), each piece with its
+/// A completion's tokens, piece by piece, each piece with its role.
+pub type Segments = Vec<(Vec<u32>, Role)>;
+
+/// Tokenises `text` cut into `pieces` (byte ranges ending just after a newline), each with its
 /// role. The pieces' tokens must join to the whole text's (they do for the byte-level BPE,
 /// which never merges across a newline); where they do not, `None`.
 pub fn segment_ids(
     policy: &Policy,
     text: &str,
     pieces: &[(std::ops::Range<usize>, Role)],
-) -> Result<Option<Vec<(Vec<u32>, Role)>>, TrainError> {
+) -> Result<Option<Segments>, TrainError> {
     let enc = |t: &str| {
         policy
             .tok
@@ -136,11 +139,8 @@ pub fn segment_ids(
 /// from the end of the reasoning on are [`Role::Answer`], the rest reasoning text. A
 /// completion without a plan line is all text, and so is one whose pieces do not tokenise
 /// as the whole.
-pub fn completion_segments(
-    policy: &Policy,
-    completion: &str,
-) -> Result<Vec<(Vec<u32>, Role)>, TrainError> {
-    let all_text = |policy: &Policy| -> Result<Vec<(Vec<u32>, Role)>, TrainError> {
+pub fn completion_segments(policy: &Policy, completion: &str) -> Result<Segments, TrainError> {
+    let all_text = |policy: &Policy| -> Result<Segments, TrainError> {
         let ids = policy
             .tok
             .encode(completion)
