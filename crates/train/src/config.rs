@@ -32,6 +32,9 @@ pub enum Preset {
     Smoke,
     /// Minutes per system on 2 CPU cores with the `tiny` model (the CPU default).
     Quick,
+    /// The quick recipe with six times the pretraining, three times the SFT and GRPO: under
+    /// two hours per system on 2 CPU cores (issue 11's longer CPU preset).
+    Long,
     /// The paper's step counts.
     Paper,
 }
@@ -41,6 +44,7 @@ impl Preset {
         match s {
             "smoke" => Ok(Preset::Smoke),
             "quick" => Ok(Preset::Quick),
+            "long" => Ok(Preset::Long),
             "paper" => Ok(Preset::Paper),
             other => Err(ConfigError::Preset(other.to_string())),
         }
@@ -224,13 +228,24 @@ impl PretrainConfig {
             },
             // Detumbling's 30 torques make its examples about twice as long: half the batch
             // keeps the stage near the others' 11 minutes on 2 cores.
+            // Every second example carries a reasoning between its plan line and its controls,
+            // and half the rest have no prompt (docs/control-quality.md, rows 20-24).
             Preset::Quick => Self {
                 steps: 400,
                 samples,
                 batch_size: if system == "detumbling" { 16 } else { 32 },
                 warmup_steps: 30,
                 eval_every: 100,
+                reasoning_every: 2,
+                bare_share: 0.5,
                 ..base
+            },
+            Preset::Long => Self {
+                steps: 2400,
+                samples: samples * 4,
+                warmup_steps: 60,
+                eval_every: 400,
+                ..Self::preset(Preset::Quick, system, full_parameters)
             },
             Preset::Paper => Self {
                 steps: 6000,
@@ -394,6 +409,12 @@ impl SftConfig {
                 checkpoint_every: 100,
                 ..base
             },
+            Preset::Long => Self {
+                steps: 1200,
+                eval_every: 400,
+                checkpoint_every: 200,
+                ..Self::preset(Preset::Quick, system, full_parameters)
+            },
             Preset::Smoke => Self {
                 steps: 6,
                 lr: if full_parameters { 2e-3 } else { base.lr },
@@ -427,6 +448,11 @@ impl GrpoConfig {
                 warmup_steps: 5,
                 checkpoint_every: 20,
                 ..base
+            },
+            Preset::Long => Self {
+                steps: 180,
+                checkpoint_every: 30,
+                ..Self::preset(Preset::Quick, system, full_parameters)
             },
             Preset::Smoke => Self {
                 steps: 4,

@@ -150,7 +150,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         .unwrap_or(if preset == Preset::Smoke { 40 } else { 2000 });
     let eval_states = args.eval_states.unwrap_or(match preset {
         Preset::Smoke => 4,
-        Preset::Quick => 100,
+        Preset::Quick | Preset::Long => 100,
         Preset::Paper => 200,
     });
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
