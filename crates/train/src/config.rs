@@ -228,8 +228,9 @@ impl PretrainConfig {
             },
             // Detumbling's 30 torques make its examples about twice as long: half the batch
             // keeps the stage near the others' 11 minutes on 2 cores.
-            // Every second example carries a reasoning between its plan line and its controls,
-            // and half the rest have no prompt (docs/control-quality.md, rows 20-24).
+            // Every second example carries a reasoning between its plan line and its controls
+            // (docs/control-quality.md, rows 20-25; examples with no prompt, `bare_share`,
+            // learned the map worse: row 21).
             Preset::Quick => Self {
                 steps: 400,
                 samples,
@@ -237,7 +238,6 @@ impl PretrainConfig {
                 warmup_steps: 30,
                 eval_every: 100,
                 reasoning_every: 2,
-                bare_share: 0.5,
                 ..base
             },
             Preset::Long => Self {

@@ -142,12 +142,21 @@ pub fn tokenize_corpus(
                 policy.prompt_ids(prompt)?
             };
             ids.extend(enc(head)?);
+            // Pretraining reads a random number of the reasoning's lines, as written; SFT's
+            // replay reads the whole reasoning in half its draws, with its digits scrambled
+            // (rows 20-25 of docs/control-quality.md: the scrambled form cost pretraining's
+            // map, 0.128 against 0.056, and kept SFT's controls on the plan line).
             let filler = if long {
                 let k = mix_seed(form.seed, i as u64, 11);
-                scramble_digits(
-                    reasoning_prefix(&c.long_completion, k),
-                    mix_seed(form.seed, i as u64, 17),
-                )
+                match form.usage {
+                    CorpusUse::Pretrain => {
+                        reasoning_prefix(&c.long_completion, k, false).to_string()
+                    }
+                    CorpusUse::Replay => scramble_digits(
+                        reasoning_prefix(&c.long_completion, k, true),
+                        mix_seed(form.seed, i as u64, 17),
+                    ),
+                }
             } else {
                 String::new()
             };
@@ -173,11 +182,7 @@ pub fn tokenize_corpus(
 
 /// The pieces of a compact answer after `Plan:` (` optimal from … .\n</REASONING>\n<CONTROLS>\n
 /// 0.1, …\n</CONTROLS>`) with `filler` after the plan line, and the role of each.
-fn answer_pieces<'a>(
-    answer: &'a str,
-    filler: &'a str,
-    usage: CorpusUse,
-) -> Vec<(&'a str, Role)> {
+fn answer_pieces<'a>(answer: &'a str, filler: &'a str, usage: CorpusUse) -> Vec<(&'a str, Role)> {
     let plan_end = answer.find('\n').map_or(answer.len(), |i| i + 1);
     let controls = answer
         .find(CONTROLS_OPEN)
@@ -223,12 +228,13 @@ fn scramble_digits(text: &str, seed: u64) -> String {
 }
 
 /// The first lines of the reasoning after the plan line of `long` (a whole optimal answer
-/// that opens with its plan line): all of them for half the draws `k` (the distance of a
-/// whole answer, the one that counts), otherwise as many as `k` picks from none to all.
-fn reasoning_prefix(long: &str, k: u64) -> &str {
-    let Some(start) = long.find('\n').and_then(|a| {
-        long[a + 1..].find('\n').map(|b| a + 1 + b + 1)
-    }) else {
+/// that opens with its plan line): as many as `k` picks from none to all, or, with
+/// `whole_half`, all of them for half the draws (the distance of a whole answer).
+fn reasoning_prefix(long: &str, k: u64, whole_half: bool) -> &str {
+    let Some(start) = long
+        .find('\n')
+        .and_then(|a| long[a + 1..].find('\n').map(|b| a + 1 + b + 1))
+    else {
         return "";
     };
     let end = long.find("</REASONING>").unwrap_or(start).max(start);
@@ -236,7 +242,7 @@ fn reasoning_prefix(long: &str, k: u64) -> &str {
     let cuts: Vec<usize> = std::iter::once(0)
         .chain(body.match_indices('\n').map(|(i, _)| i + 1))
         .collect();
-    let take = if (k >> 32) & 1 == 1 {
+    let take = if whole_half && (k >> 32) & 1 == 1 {
         body.len()
     } else {
         cuts[(k % cuts.len() as u64) as usize]
@@ -485,11 +491,17 @@ mod tests {
     /// The filler is whole lines of the reasoning after the plan line: none, some or all.
     #[test]
     fn the_reasoning_prefix_is_whole_lines_after_the_plan_line() {
-        let picks: Vec<&str> = (0..3).map(|k| reasoning_prefix(LONG, k)).collect();
-        assert_eq!(picks, ["", "We start here.\n", "We start here.\nA second line.\n"]);
-        assert_eq!(reasoning_prefix(LONG, 3), "");
-        assert_eq!(reasoning_prefix(LONG, 1 << 32), "We start here.\nA second line.\n");
-        assert_eq!(reasoning_prefix("no lines", 1), "");
+        let picks: Vec<&str> = (0..3).map(|k| reasoning_prefix(LONG, k, true)).collect();
+        assert_eq!(
+            picks,
+            ["", "We start here.\n", "We start here.\nA second line.\n"]
+        );
+        assert_eq!(reasoning_prefix(LONG, 3, true), "");
+        let whole = "We start here.\nA second line.\n";
+        assert_eq!(reasoning_prefix(LONG, 1 << 32, true), whole);
+        // Without whole_half, 2^32 picks as any k does: 2^32 mod 3 = 1 line.
+        assert_eq!(reasoning_prefix(LONG, 1 << 32, false), "We start here.\n");
+        assert_eq!(reasoning_prefix("no lines", 1, true), "");
     }
 
     /// Pieces join back to a whole answer; only the plan line and the control values are
@@ -498,12 +510,15 @@ mod tests {
     fn pieces_score_the_plan_line_and_the_controls() {
         let compact = "<REASONING>\nPlan: optimal from [x=0.1, v=0.2].\n</REASONING>\n<CONTROLS>\n0.1, 0.2\n</CONTROLS>";
         let (head, answer) = split_answer(compact);
-        let filler = reasoning_prefix(LONG, 2);
+        let filler = reasoning_prefix(LONG, 2, false);
         let long = answer_pieces(answer, filler, CorpusUse::Pretrain);
         let text: String = long.iter().map(|(t, _)| *t).collect();
         assert_eq!(format!("{head}{text}"), LONG);
         let roles: Vec<Role> = long.iter().map(|(_, r)| *r).collect();
-        assert_eq!(roles, [Role::Answer, Role::Context, Role::Context, Role::Answer]);
+        assert_eq!(
+            roles,
+            [Role::Answer, Role::Context, Role::Context, Role::Answer]
+        );
         assert_eq!(long[3].0, "0.1, 0.2\n</CONTROLS>");
         let plain = answer_pieces(answer, "", CorpusUse::Pretrain);
         assert!(plain.iter().all(|(_, r)| *r == Role::Answer));
