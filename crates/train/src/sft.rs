@@ -72,12 +72,7 @@ impl Example {
         Self::from_parts(prompt, segments, roles, eos)
     }
 
-    fn from_parts(
-        prompt: Vec<u32>,
-        segments: Segments,
-        roles: Vec<Role>,
-        eos: u32,
-    ) -> Self {
+    fn from_parts(prompt: Vec<u32>, segments: Segments, roles: Vec<Role>, eos: u32) -> Self {
         let prompt_len = prompt.len();
         let mut ids = prompt;
         for (seg, _) in segments {
