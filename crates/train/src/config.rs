@@ -384,8 +384,10 @@ impl SftConfig {
             // reasoning format on top, with the plan line and the controls weighted 3:1
             // against the reasoning and compact examples replayed (docs/control-quality.md:
             // 300 steps at 5e-4 left half the answers out of format).
+            // 500 steps: with 400, the format rose from 70 % at step 200 to 90-100 % at the end
+            // and one fresh run stopped at the 95 % gate (docs/control-quality.md, row 26).
             Preset::Quick => Self {
-                steps: 400,
+                steps: if full_parameters { 500 } else { 400 },
                 lr: if full_parameters { 1e-3 } else { base.lr },
                 control_weight: if full_parameters { 3.0 } else { 1.0 },
                 replay: match (full_parameters, system) {
