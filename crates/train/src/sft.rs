@@ -777,6 +777,33 @@ mod tests {
         llmctrl_lm::weights::load_hf_model(&dir, &Device::Cpu).unwrap()
     }
 
+    /// The log-probabilities of a packed batch equal those of one row per example.
+    fn assert_scores_as_separate_copies(
+        model: &Model,
+        refs: &[&Example],
+        packed: &PackedBatch,
+        scored: &[(usize, u32)],
+    ) {
+        let mut separate = PackedBatch::new();
+        let mut scored_sep = Vec::new();
+        for e in refs {
+            let start = separate.push(&e.ids);
+            for j in e.prompt_len..e.ids.len() {
+                scored_sep.push((start + j - 1, e.ids[j]));
+            }
+        }
+        let (a, _) = model
+            .token_logprobs(packed, scored, 1.0, None, false)
+            .unwrap();
+        let (b, _) = model
+            .token_logprobs(&separate, &scored_sep, 1.0, None, false)
+            .unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    }
+
     /// Packing the shared prompt once gives every scored token the log-probability it has
     /// when each example carries its own copy of the prompt.
     #[test]
@@ -795,24 +822,7 @@ mod tests {
         let refs: Vec<&Example> = examples.iter().collect();
         assert_eq!(shared_prefix(&refs), (20, vec![true; 3]));
         let (shared, scored, weights) = pack_weighted(&refs, 3.0);
-        let mut separate = PackedBatch::new();
-        let mut scored_sep = Vec::new();
-        for e in &refs {
-            let start = separate.push(&e.ids);
-            for j in e.prompt_len..e.ids.len() {
-                scored_sep.push((start + j - 1, e.ids[j]));
-            }
-        }
-        let (a, _) = model
-            .token_logprobs(&shared, &scored, 1.0, None, false)
-            .unwrap();
-        let (b, _) = model
-            .token_logprobs(&separate, &scored_sep, 1.0, None, false)
-            .unwrap();
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
-        }
+        assert_scores_as_separate_copies(&model, &refs, &shared, &scored);
         // The weights: 1 for text, 3 for the answer's tokens (EOS included).
         let expect: Vec<f64> = refs
             .iter()
@@ -846,24 +856,7 @@ mod tests {
         let refs: Vec<&Example> = examples.iter().collect();
         assert_eq!(shared_prefix(&refs), (20, vec![true, false, true, true]));
         let (packed, scored, _) = pack_weighted(&refs, 1.0);
-        let mut separate = PackedBatch::new();
-        let mut scored_sep = Vec::new();
-        for e in &refs {
-            let start = separate.push(&e.ids);
-            for j in e.prompt_len..e.ids.len() {
-                scored_sep.push((start + j - 1, e.ids[j]));
-            }
-        }
-        let (a, _) = model
-            .token_logprobs(&packed, &scored, 1.0, None, false)
-            .unwrap();
-        let (b, _) = model
-            .token_logprobs(&separate, &scored_sep, 1.0, None, false)
-            .unwrap();
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
-        }
+        assert_scores_as_separate_copies(&model, &refs, &packed, &scored);
     }
 
     /// The plan line (first, as the reasoning now writes it, or last, as older datasets do)
