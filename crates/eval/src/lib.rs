@@ -11,6 +11,8 @@
 //! - [`decision`]: one state, one answer, simulated next to the expert's.
 //! - [`smoke`]: a check that a run directory holds every output and that each parses.
 //! - [`starts`]: eval records for starts the caller gives (another engine's states).
+//! - [`rewards`]: batched rewards, each completion from its own start (the Python package,
+//!   `llmctrl serve-reward`); [`openrlhf`]: OpenRLHF's remote-reward rows and answer.
 
 pub mod closed_loop;
 pub mod controller;
@@ -18,10 +20,12 @@ pub mod decision;
 pub mod error;
 pub mod evaluate;
 pub mod logs;
+pub mod openrlhf;
 pub mod output;
 pub mod plant;
 pub mod plots;
 pub mod report;
+pub mod rewards;
 pub mod shield;
 pub mod smoke;
 pub mod starts;

@@ -127,10 +127,7 @@ fn number(obj: &Bound<'_, PyAny>) -> Option<f64> {
 }
 
 /// A state as given: the CLI's text (`"0.5,-0.3"`) or a sequence of numbers.
-pub enum StateArg {
-    Text(String),
-    Values(Vec<f64>),
-}
+pub use llmctrl_eval::rewards::StateSpec as StateArg;
 
 /// Reads a state argument; a component that is not a number is the CLI's
 /// `--state: 'x' is not a number`.

@@ -17,7 +17,7 @@ use llmctrl_control::experts::{self, Solution};
 use llmctrl_control::rollout::{Simulator, Trajectory};
 use llmctrl_control::system::System;
 use llmctrl_control::systems::{by_name, FileSystem, NAMES};
-use llmctrl_eval::{CompletionSet, Controller, EvalOptions};
+use llmctrl_eval::{openrlhf, rewards, CompletionSet, Controller, EvalOptions};
 use llmctrl_tasks::input::{self, InputError};
 use llmctrl_tasks::{GenerateOptions, Record, Task};
 use pyo3::prelude::*;
@@ -98,10 +98,7 @@ fn load(value: &str) -> Result<input::LoadedSystem, Fault> {
 
 /// The state a [`StateArg`] gives, checked against `sys` as the CLI's `--state` is.
 fn state_of(sys: &dyn System, arg: &StateArg) -> Result<Vec<f64>, InputError> {
-    match arg {
-        StateArg::Text(t) => input::parse_state(sys, t),
-        StateArg::Values(v) => input::check_state(sys, v).map(|()| v.clone()),
-    }
+    arg.resolve(sys)
 }
 
 fn rows(flat: &[f64], width: usize) -> Vec<Vec<f64>> {
@@ -324,52 +321,16 @@ fn batch_states(sys: &dyn System, states: &[StateArg]) -> Result<Vec<Vec<f64>>, 
 }
 
 /// The reward of every completion from its own state, as `llmctrl reward --json` gives for
-/// one: `{"reward": {total, lqr, terminal, constraint, format, aux, weights, cost,
-/// final_error, violation, parsed}, "reference": {…}, "defects": […]}`.
-///
-/// The expert is solved once per distinct state (a GRPO group of G completions shares one)
-/// and everything runs on all cores (or `threads`) with the GIL released.
+/// one (`llmctrl_eval::rewards`, which `llmctrl serve-reward` calls too).
 fn reward_batch(
     task: &Task,
     states: &[Vec<f64>],
     texts: &[String],
     progress: f64,
 ) -> Result<Vec<Value>, Fault> {
-    let mut first_row: HashMap<Vec<u64>, usize> = HashMap::new();
-    let mut unique: Vec<usize> = Vec::new();
-    let slot: Vec<usize> = states
-        .iter()
-        .enumerate()
-        .map(|(i, s)| {
-            let key: Vec<u64> = s.iter().map(|x| x.to_bits()).collect();
-            *first_row.entry(key).or_insert_with(|| {
-                unique.push(i);
-                unique.len() - 1
-            })
-        })
-        .collect();
-    let references = unique
-        .par_iter()
-        .map(|&i| {
-            task.reference(&states[i])
-                .map_err(|e| format!("states[{i}]: {e}"))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok(texts
-        .par_iter()
-        .zip(states.par_iter())
-        .zip(slot.par_iter())
-        .map(|((text, s0), &k)| {
-            let reference = &references[k];
-            let decoded = task.decode(text);
-            let r = task.reward_decoded(s0, reference, &decoded, progress);
-            json!({
-                "reward": r,
-                "reference": reference,
-                "defects": decoded.defects,
-            })
-        })
-        .collect())
+    let scored = rewards::score_batch(task, states, texts, progress)
+        .map_err(|e| format!("states[{}]: {}", e.row, e.message))?;
+    Ok(scored.iter().map(rewards::Scored::to_json).collect())
 }
 
 /// Scores `completions[i]` from `states[i]` at GRPO `progress` ∈ [0, 1] (the curriculum's
@@ -413,6 +374,65 @@ fn reward(
         on_threads(threads, || reward_batch(&task, &s0, &texts, progress))
     })?;
     Ok(to_py(py, &Value::Array(out))?.unbind())
+}
+
+/// OpenRLHF's `reward_func(queries, prompts, labels)` (`llmctrl.openrlhf`): each row's system
+/// and start come from its label, a bare start's system is `system` (`$LLMCTRL_SYSTEM`), and
+/// the answer is the query without its prompt, all read by `llmctrl_eval::openrlhf` as
+/// `llmctrl serve-reward` reads them. Returns `{"rewards", "scores", "extra_logs"}` with one
+/// number per row in every list.
+#[pyfunction]
+#[pyo3(signature = (queries, prompts, labels, system=None, progress=None, threads=None))]
+fn openrlhf_reward(
+    py: Python<'_>,
+    queries: &Bound<'_, PyAny>,
+    prompts: &Bound<'_, PyAny>,
+    labels: &Bound<'_, PyAny>,
+    system: Option<String>,
+    progress: Option<&Bound<'_, PyAny>>,
+    threads: Option<&Bound<'_, PyAny>>,
+) -> PyResult<Py<PyAny>> {
+    let queries = str_list(queries, "queries")?;
+    // A prompt that is no text (None) leaves its query whole.
+    let prompts: Vec<Option<String>> = items(prompts, "prompts")?
+        .iter()
+        .map(|p| p.extract::<String>().ok())
+        .collect();
+    let labels: Vec<Value> = items(labels, "labels")?
+        .iter()
+        .enumerate()
+        .map(|(i, l)| from_py(l, &format!("labels[{i}]")))
+        .collect::<PyResult<_>>()?;
+    let progress = match progress {
+        Some(p) if !p.is_none() => float_arg(p, "--progress")?,
+        _ => 1.0,
+    };
+    let threads = threads_arg(threads)?;
+    let out = detached(py, move || {
+        input::check_progress(progress).map_err(fault)?;
+        let defaults = openrlhf::Defaults {
+            system: system.as_deref().filter(|s| !s.trim().is_empty()),
+            source: "$LLMCTRL_SYSTEM",
+        };
+        let rows = openrlhf::read_rows(&queries, &prompts, &labels, defaults)?;
+        let mut tasks: HashMap<String, Task> = HashMap::new();
+        for (i, row) in rows.iter().enumerate() {
+            if !tasks.contains_key(&row.system) {
+                let sys = load(&row.system)
+                    .map_err(|e| format!("labels[{i}]: {e}"))?
+                    .sys;
+                tasks.insert(row.system.clone(), Task::from_system(sys));
+            }
+        }
+        let task_of = |name: &str| {
+            tasks
+                .get(name)
+                .ok_or_else(|| format!("no system '{name}' was loaded"))
+        };
+        let scored = on_threads(threads, || openrlhf::score_rows(&rows, &task_of, progress))?;
+        Ok(openrlhf::reply(&scored))
+    })?;
+    Ok(to_py(py, &out)?.unbind())
 }
 
 /// The demonstration dataset of `llmctrl data --samples SAMPLES --seed SEED`: `{"train":
@@ -620,6 +640,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(prompt, m)?)?;
     m.add_function(wrap_pyfunction!(parse, m)?)?;
     m.add_function(wrap_pyfunction!(reward, m)?)?;
+    m.add_function(wrap_pyfunction!(openrlhf_reward, m)?)?;
     m.add_function(wrap_pyfunction!(dataset, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     Ok(())

@@ -10,52 +10,35 @@ prompts, ``labels`` the dataset's ``--label_key`` column. The file can be one li
 A label is JSON text ``{"system": ..., "initial_state": [...]}`` (what :func:`dataset` writes),
 or a bare start (a list or JSON list) with the system in ``$LLMCTRL_SYSTEM``. The curriculum
 runs at ``$LLMCTRL_PROGRESS`` (default 1.0, the final weights): OpenRLHF passes no step.
+Labels and queries are read by the Rust core (``llmctrl_eval::openrlhf``), the same code
+``llmctrl serve-reward`` runs for ``--remote_rm_url http://HOST:PORT/get_reward``: the file and
+the server give the same rewards for the same rows.
 
 The result is OpenRLHF's dict: ``rewards`` (trained on), ``scores`` (for dynamic filtering;
-the same values) and ``extra_logs`` (batch means of each component, ``cost``,
-``final_error`` and ``parsed``), as torch tensors when torch is importable, else as lists.
+the same values) and ``extra_logs`` (each component and ``parsed``, one value per row, as
+OpenRLHF concatenates and splits them per sample), as torch tensors when torch is
+importable, else as lists.
 """
 
 import json
 import os
 
-from llmctrl import _batch
+from llmctrl import _batch, _native
 
 __all__ = ["dataset", "reward_func"]
 
 SYSTEM_ENV = "LLMCTRL_SYSTEM"
 
 
-def _label(label, i):
-    what = f"labels[{i}]"
-    if isinstance(label, str):
-        text = label.strip()
-        try:
-            label = json.loads(text)
-        except json.JSONDecodeError:
-            label = text  # the CLI's "0.5,-0.3"
+def _plain(label):
+    # What the Rust core reads: JSON values (NumPy arrays and tensors as lists, bytes as text).
+    if isinstance(label, (bytes, bytearray)):
+        return label.decode("utf-8")
     if isinstance(label, dict):
-        system = label.get("system") or os.environ.get(SYSTEM_ENV)
-        if not system:
-            raise ValueError(f"{what}: no 'system' in the label and ${SYSTEM_ENV} is unset")
-        return system, _batch.state_value(label, what)
-    system = os.environ.get(SYSTEM_ENV)
-    if not system:
-        raise ValueError(
-            f"{what}: a bare state needs the system in ${SYSTEM_ENV} "
-            f"(or write labels with llmctrl.openrlhf.dataset)"
-        )
-    return system, _batch.state_value(label, what)
-
-
-def _response(query, prompt):
-    # The query is the prompt followed by the response; the prompt's own numbers (bounds,
-    # the state) must not reach the decoder.
-    if isinstance(prompt, str) and prompt and query.startswith(prompt):
-        return query[len(prompt):]
-    if isinstance(prompt, str) and prompt and prompt in query:
-        return query[query.index(prompt) + len(prompt):]
-    return query
+        return {k: _plain(v) for k, v in label.items()}
+    if hasattr(label, "tolist"):
+        return label.tolist()
+    return label
 
 
 def _tensor(values):
@@ -72,14 +55,18 @@ def reward_func(queries, prompts, labels, **kwargs):
         raise ValueError(
             f"queries, prompts and labels differ in length: {len(queries)}, {len(prompts)}, {len(labels)}"
         )
-    parsed = [_label(label, i) for i, label in enumerate(labels)]
-    texts = [_response(q, p) for q, p in zip(queries, prompts)]
-    results = _batch.score_grouped(
-        [s for s, _ in parsed], [st for _, st in parsed], texts, _batch.progress_from_env()
+    out = _native.openrlhf_reward(
+        list(queries),
+        [p if isinstance(p, str) else None for p in prompts],
+        [_plain(label) for label in labels],
+        system=os.environ.get(SYSTEM_ENV) or None,
+        progress=_batch.progress_from_env(),
     )
-    totals = [float(r["reward"]["total"]) for r in results]
-    logs = {f"llmctrl/{k}": _tensor(v) for k, v in _batch.means(results).items() if k != "score"}
-    return {"rewards": _tensor(totals), "scores": _tensor(list(totals)), "extra_logs": logs}
+    return {
+        "rewards": _tensor(out["rewards"]),
+        "scores": _tensor(out["scores"]),
+        "extra_logs": {k: _tensor(v) for k, v in out["extra_logs"].items()},
+    }
 
 
 def dataset(system, samples=2000, seed=0, split="train", chat=True):
