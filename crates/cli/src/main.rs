@@ -52,6 +52,8 @@ enum Command {
     Run(commands::run::Args),
     /// Serve a model behind the OpenAI API (/v1/completions, /v1/chat/completions, streaming).
     Serve(commands::serve::Args),
+    /// Serve llmctrl's rewards over HTTP for RL engines (OpenRLHF's remote reward, /v1/reward).
+    ServeReward(commands::serve_reward::Args),
 }
 
 fn main() {
@@ -84,6 +86,7 @@ fn main() {
         Command::Grpo(args) => commands::grpo::run(args),
         Command::Run(args) => commands::run::run(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::ServeReward(args) => commands::serve_reward::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

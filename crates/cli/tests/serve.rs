@@ -3,16 +3,17 @@
 //! request answered with an error (or a clean close) while the server keeps serving, a clean
 //! stop on SIGTERM; and `llmctrl eval --endpoint` against it, resumed and with failing requests.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
 mod common;
 
+use common::http::{assert_error, post, request, Server};
 use common::{bin, tmp};
 
 /// A small HF directory of the built-in model, with a context long enough for eval prompts.
@@ -38,16 +39,10 @@ fn model_dir(root: &Path) -> PathBuf {
     dir
 }
 
-/// A running server; killed when dropped.
-struct Server {
-    child: Option<Child>,
-    addr: String,
-    stderr: std::sync::Arc<std::sync::Mutex<String>>,
-}
-
-impl Server {
-    fn start(model: &Path, extra: &[&str]) -> Server {
-        let mut child = bin()
+/// `llmctrl serve` of `model` as `policy`, on a free port.
+fn start(model: &Path, extra: &[&str]) -> Server {
+    Server::spawn(
+        bin()
             .args([
                 "serve",
                 "--port",
@@ -57,129 +52,8 @@ impl Server {
                 "--model",
             ])
             .arg(model)
-            .args(extra)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("llmctrl serve starts");
-        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-        let mut seen = String::new();
-        let addr = loop {
-            let line = lines
-                .next()
-                .unwrap_or_else(|| panic!("serve ended before listening: {seen}"))
-                .unwrap();
-            seen.push_str(&line);
-            seen.push('\n');
-            if let Some(a) = line.strip_prefix("listening on http://") {
-                break a.trim().to_string();
-            }
-        };
-        let stderr = std::sync::Arc::new(std::sync::Mutex::new(seen));
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in lines.map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
-        Server {
-            child: Some(child),
-            addr,
-            stderr,
-        }
-    }
-
-    fn url(&self) -> String {
-        format!("http://{}/v1", self.addr)
-    }
-
-    fn stderr(&self) -> String {
-        self.stderr.lock().unwrap().clone()
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-/// A response: status and body (de-chunked).
-struct Reply {
-    status: u16,
-    body: Vec<u8>,
-}
-
-impl Reply {
-    fn json(&self) -> Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&self.body)))
-    }
-}
-
-fn dechunk(mut raw: &[u8]) -> Vec<u8> {
-    let mut out = Vec::new();
-    loop {
-        let Some(eol) = raw.windows(2).position(|w| w == b"\r\n") else {
-            return out;
-        };
-        let size = usize::from_str_radix(std::str::from_utf8(&raw[..eol]).unwrap().trim(), 16)
-            .unwrap_or(0);
-        if size == 0 {
-            return out;
-        }
-        out.extend_from_slice(&raw[eol + 2..eol + 2 + size]);
-        raw = &raw[eol + 2 + size + 2..];
-    }
-}
-
-/// Sends one raw HTTP/1.1 request (Connection: close) and reads the whole response.
-fn request(addr: &str, method: &str, path: &str, body: &[u8]) -> Reply {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
-    let head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-        body.len()
-    );
-    s.write_all(head.as_bytes()).unwrap();
-    // A server that refuses a large body early may close while it is still being sent.
-    let _ = s.write_all(body);
-    let mut raw = Vec::new();
-    let _ = s.read_to_end(&mut raw);
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .unwrap_or_else(|| panic!("no response head: {:?}", String::from_utf8_lossy(&raw)));
-    let head = String::from_utf8_lossy(&raw[..split]).to_string();
-    let status: u16 = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-    let body = raw[split + 4..].to_vec();
-    let chunked = head
-        .to_ascii_lowercase()
-        .contains("transfer-encoding: chunked");
-    Reply {
-        status,
-        body: if chunked { dechunk(&body) } else { body },
-    }
-}
-
-fn post(addr: &str, path: &str, v: &Value) -> Reply {
-    request(addr, "POST", path, v.to_string().as_bytes())
-}
-
-fn assert_error(r: &Reply, status: u16, needle: &str) -> Value {
-    let v = r.json();
-    assert_eq!(r.status, status, "{v}");
-    let e = &v["error"];
-    assert!(e["message"].as_str().unwrap().contains(needle), "{v}");
-    assert!(e["type"].is_string(), "{v}");
-    assert!(e.get("param").is_some() && e.get("code").is_some(), "{v}");
-    v
+            .args(extra),
+    )
 }
 
 /// The text of a greedy completion of `prompt`.
@@ -199,7 +73,7 @@ fn complete(addr: &str, prompt: &str, max_tokens: usize) -> String {
 #[test]
 fn bad_requests_get_errors_and_the_server_keeps_serving() {
     let root = tmp("serve-bad");
-    let server = Server::start(&model_dir(&root), &[]);
+    let server = start(&model_dir(&root), &[]);
     let a = server.addr.as_str();
     let before = complete(a, "Control a double integrator.", 8);
 
@@ -292,7 +166,7 @@ fn bad_requests_get_errors_and_the_server_keeps_serving() {
 fn concurrent_requests_share_the_batch_and_get_the_answer_of_one_alone() {
     let root = tmp("serve-batch");
     let model = model_dir(&root);
-    let server = Server::start(&model, &[]);
+    let server = start(&model, &[]);
     let a = server.addr.clone();
     let prompts: Vec<String> = (0..8)
         .map(|i| format!("Control a double integrator from x = 0.{i}."))
@@ -372,7 +246,7 @@ fn concurrent_requests_share_the_batch_and_get_the_answer_of_one_alone() {
 #[test]
 fn sigterm_lets_a_running_stream_finish_then_stops() {
     let root = tmp("serve-term");
-    let mut server = Server::start(&model_dir(&root), &[]);
+    let mut server = start(&model_dir(&root), &[]);
     let a = server.addr.clone();
     let streaming = std::thread::spawn(move || {
         post(
@@ -462,7 +336,7 @@ fn eval_endpoint_scores_a_served_model_as_the_local_one_and_resumes() {
     let root = tmp("serve-eval");
     let model = model_dir(&root);
     let data = data_dir(&root);
-    let server = Server::start(&model, &[]);
+    let server = start(&model, &[]);
     let url = server.url();
     let local = root.join("local");
     let out = eval(

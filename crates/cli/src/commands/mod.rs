@@ -16,6 +16,7 @@ pub mod reward;
 pub mod run;
 pub mod score;
 pub mod serve;
+pub mod serve_reward;
 pub mod sft;
 pub mod simulate;
 pub mod systems;

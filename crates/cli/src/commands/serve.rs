@@ -38,7 +38,8 @@ pub struct Args {
     /// Completions that may wait for a place in the batch; beyond, requests get 503.
     #[arg(long, default_value_t = 256)]
     pub max_queue: usize,
-    /// Requests handled at once (streams included); beyond, requests get 503.
+    /// Connections handled at once (streams and idle keep-alive connections included);
+    /// beyond, connections get 503.
     #[arg(long, default_value_t = 512)]
     pub max_connections: usize,
     /// Largest request body in bytes; a larger one gets 413.
@@ -47,6 +48,10 @@ pub struct Args {
     /// New tokens of a request that sets no max_tokens (always clipped to the context).
     #[arg(long, default_value_t = 1024)]
     pub max_tokens: usize,
+    /// Seconds a client may take to send a whole request (and to take each write of the
+    /// answer); a slower one gets 408, an idle keep-alive connection is closed.
+    #[arg(long, default_value_t = 30.0, value_parser = crate::server::http::parse_timeout)]
+    pub read_timeout: f64,
     /// Seconds requests in flight may take to finish after SIGTERM or Ctrl-C.
     #[arg(long, default_value_t = 30)]
     pub shutdown_timeout: u64,
@@ -107,20 +112,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         stopping.clone(),
         args.log_requests,
     ));
-    let handler = {
+    let handler: Arc<http::Handler> = {
         let app = app.clone();
         Arc::new(move |req, body| app.handle(req, body))
     };
     let http_limits = Limits {
         max_body_bytes: args.max_request_bytes,
         max_in_flight: args.max_connections,
+        // Beyond the connections, 503 at once: a queued stream would wait for a whole one.
+        max_queue: 0,
         shutdown_grace: Duration::from_secs(args.shutdown_timeout),
+        read_timeout: Duration::from_secs_f64(args.read_timeout),
     };
-    let addr = if args.host.contains(':') {
-        format!("[{}]:{}", args.host, args.port)
-    } else {
-        format!("{}:{}", args.host, args.port)
-    };
+    let addr = http::listen_address(&args.host, args.port);
     let unfinished = http::serve(&addr, http_limits, stopping, handler)?;
     // The last engine handles go with the app and the handler: the engine thread then ends.
     // Requests still running after the grace period hold handles of their own; the process

@@ -1,10 +1,13 @@
-//! `llmctrl serve`: a policy behind the OpenAI API (`/v1/models`, `/v1/completions`,
-//! `/v1/chat/completions`, streamed or not, and `/health`), its requests batched together by
-//! the [`engine`].
+//! The servers. `llmctrl serve` (this module's [`App`]): a policy behind the OpenAI API
+//! (`/v1/models`, `/v1/completions`, `/v1/chat/completions`, streamed or not, and `/health`),
+//! its requests batched together by the [`engine`]. `llmctrl serve-reward` ([`reward`]):
+//! rewards for RL engines. Both run on [`http`] (limits, timeouts, the worker pool, SIGTERM)
+//! and answer faults with [`openai::ApiError`]'s object.
 
 pub mod engine;
 pub mod http;
 pub mod openai;
+pub mod reward;
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -14,10 +17,9 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use llmctrl_lm::generation::SamplingConfig;
 use serde_json::{json, Value};
-use tiny_http::{Method, Request};
 
 use engine::{Engine, Event, Finish, Job, SubmitError};
-use http::{respond_error, respond_json, EventStream};
+use http::{respond_error, respond_json, EventStream, Request};
 use openai::{ApiError, Options, Prompt};
 
 /// What the request handlers share.
@@ -83,15 +85,15 @@ impl App {
     /// Routes one request.
     pub fn handle(&self, req: Request, body: Vec<u8>) {
         let t0 = Instant::now();
-        let method = req.method().clone();
-        let path = req.url().split('?').next().unwrap_or("").to_string();
-        let status = match (&method, path.as_str()) {
-            (Method::Get, "/health") => self.health(req),
-            (Method::Get, "/v1/models") => {
+        let method = req.method().to_string();
+        let path = req.path().to_string();
+        let status = match (method.as_str(), path.as_str()) {
+            ("GET", "/health") => self.health(req),
+            ("GET", "/v1/models") => {
                 let v = json!({"object": "list", "data": [self.model_object()]});
                 send_json(req, 200, &v)
             }
-            (Method::Get, p) if p.starts_with("/v1/models/") => {
+            ("GET", p) if p.starts_with("/v1/models/") => {
                 let id = &p["/v1/models/".len()..];
                 if id == self.name {
                     send_json(req, 200, &self.model_object())
@@ -99,8 +101,8 @@ impl App {
                     send_error(req, &self.unknown_model(id))
                 }
             }
-            (Method::Post, "/v1/completions") => self.completions(req, &body),
-            (Method::Post, "/v1/chat/completions") => self.chat(req, &body),
+            ("POST", "/v1/completions") => self.completions(req, &body),
+            ("POST", "/v1/chat/completions") => self.chat(req, &body),
             (_, "/health" | "/v1/models" | "/v1/completions" | "/v1/chat/completions") => {
                 let e = ApiError::new(
                     405,

@@ -128,7 +128,8 @@ pub const MAX_N: usize = 16;
 /// Most stop strings (OpenAI allows 4; vLLM more).
 pub const MAX_STOPS: usize = 16;
 
-fn object(body: &[u8]) -> Result<Map<String, Value>, ApiError> {
+/// The request body as a JSON object.
+pub fn object(body: &[u8]) -> Result<Map<String, Value>, ApiError> {
     let v: Value = serde_json::from_slice(body).map_err(|e| {
         ApiError::bad_request(format!(
             "the request body is not valid JSON ({e}); send a JSON object"
@@ -143,7 +144,8 @@ fn object(body: &[u8]) -> Result<Map<String, Value>, ApiError> {
     }
 }
 
-fn kind_of(v: &Value) -> &'static str {
+/// What kind of JSON value `v` is, for messages (`a string`, `an array`).
+pub fn kind_of(v: &Value) -> &'static str {
     match v {
         Value::Null => "null",
         Value::Bool(_) => "a boolean",
@@ -155,7 +157,7 @@ fn kind_of(v: &Value) -> &'static str {
 }
 
 /// `m[key]`, with `null` read as absent.
-fn get<'a>(m: &'a Map<String, Value>, key: &str) -> Option<&'a Value> {
+pub fn get<'a>(m: &'a Map<String, Value>, key: &str) -> Option<&'a Value> {
     m.get(key).filter(|v| !v.is_null())
 }
 

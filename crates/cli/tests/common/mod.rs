@@ -1,4 +1,7 @@
-//! What the CLI's integration tests share: the binary and a scratch directory.
+//! What the CLI's integration tests share: the binary, a scratch directory and, for the
+//! servers, [`http`].
+
+pub mod http;
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -12,6 +15,8 @@ pub fn bin() -> Command {
 }
 
 /// A fresh, empty directory for the test `tag` of this process.
+// Not every test binary writes files.
+#[allow(dead_code)]
 pub fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("llmctrl-cli-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
