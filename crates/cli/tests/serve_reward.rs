@@ -25,18 +25,23 @@ fn pendulum() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/systems/pendulum.toml")
 }
 
+/// `serve-reward` on a free port, with READ_TIMEOUT unless `extra` sets one.
 fn start(extra: &[&str]) -> Server {
+    let timeout = if extra.contains(&"--read-timeout") {
+        vec![]
+    } else {
+        vec!["--read-timeout", "0.5"]
+    };
     Server::spawn(
         bin()
             .args([
                 "serve-reward",
                 "--port",
                 "0",
-                "--read-timeout",
-                "0.5",
                 "--max-request-bytes",
                 "65536",
             ])
+            .args(timeout)
             .args(extra),
     )
 }
@@ -214,7 +219,14 @@ fn valid(addr: &str) -> Value {
 
 #[test]
 fn bad_truncated_oversized_and_slow_requests_get_errors_and_the_server_keeps_serving() {
-    let mut server = start(&["--max-connections", "4", "--max-queue", "4"]);
+    let mut server = start(&[
+        "--max-connections",
+        "4",
+        "--max-queue",
+        "4",
+        "--max-batch",
+        "8",
+    ]);
     let a = server.addr.clone();
     let a = a.as_str();
     let before = valid(a);
@@ -295,6 +307,16 @@ fn bad_truncated_oversized_and_slow_requests_get_errors_and_the_server_keeps_ser
     for (body, needle) in &openrlhf_bad {
         assert_error(&post(a, "/get_reward", body), 400, needle);
     }
+    let v = assert_error(
+        &post(
+            a,
+            "/v1/reward",
+            &json!({"system": "double_integrator", "states": vec![[0.1, 0.0]; 9], "completions": vec!["x"; 9]}),
+        ),
+        413,
+        "at most 8 per request",
+    );
+    assert_eq!(v["error"]["code"], "batch_too_large");
     assert_error(&request(a, "GET", "/v1/reward", b""), 405, "GET");
     assert_error(&request(a, "GET", "/admin", b""), 404, "no route");
 
@@ -442,4 +464,29 @@ fn many_clients_at_once_get_the_answer_of_one_alone() {
     let health = request(&a, "GET", "/health", b"").json();
     assert_eq!(health["requests"], 32);
     assert_eq!(health["completions"], 128);
+}
+
+#[test]
+fn a_flood_of_silent_connections_drains_long_before_the_read_timeout() {
+    // 2 workers and 2 places in the queue, a read timeout of 30 s.
+    let server = start(&[
+        "--read-timeout",
+        "30",
+        "--max-connections",
+        "2",
+        "--max-queue",
+        "2",
+    ]);
+    let a = server.addr.as_str();
+    let silent: Vec<TcpStream> = (0..4).map(|_| connect(a)).collect();
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(request(a, "GET", "/health", b"").status, 503);
+    // The workers' silent connections yield after a second, the queued ones at once, so a
+    // client that comes later is served, not refused.
+    std::thread::sleep(Duration::from_millis(1200));
+    let t0 = Instant::now();
+    valid(a);
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    // (A silent connection nobody waits behind may keep its worker up to the read timeout.)
+    drop(silent);
 }

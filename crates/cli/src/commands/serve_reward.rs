@@ -29,6 +29,10 @@ pub struct Args {
     /// curriculum weights (0–0.4 format-heavy, 0.4–0.8 balanced, 0.8–1 control-heavy).
     #[arg(long, default_value_t = 1.0)]
     pub progress: f64,
+    /// Most completions in one request; a larger batch gets 413 (each distinct start costs an
+    /// expert solve, up to 50 ms of a core).
+    #[arg(long, default_value_t = 16384)]
+    pub max_batch: usize,
     /// Connections handled at once (the pool's workers; the rewards themselves are computed
     /// on all cores); more wait in the queue.
     #[arg(long, default_value_t = 64)]
@@ -54,9 +58,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.max_connections == 0 || args.max_request_bytes == 0 {
+    if args.max_connections == 0 || args.max_request_bytes == 0 || args.max_batch == 0 {
         return Err(input_error(
-            "--max-connections and --max-request-bytes must be at least 1",
+            "--max-connections, --max-request-bytes and --max-batch must be at least 1",
         ));
     }
     llmctrl_tasks::input::check_progress(args.progress).map_err(|e| input_error(e.0))?;
@@ -79,6 +83,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let app = Arc::new(RewardApp::new(
         systems,
         args.progress,
+        args.max_batch,
         stopping.clone(),
         args.log_requests,
     ));

@@ -8,7 +8,8 @@
 //!
 //! What a client cannot do to the server: hold a worker longer than the read timeout by
 //! sending slowly or not at all (the whole request, head and body, must arrive within it, and
-//! an idle keep-alive connection is closed after it); make it buffer more than the body limit
+//! an idle keep-alive connection is closed after it; while others wait for a worker, an idle
+//! keep-alive connection yields at once and a silent new one after a second); make it buffer more than the body limit
 //! (413) or a head larger than [`MAX_HEAD_BYTES`] (431); take more than the pool's workers
 //! and its queue (the next connection gets 503 at once). Every refusal is a JSON error
 //! object.
@@ -53,6 +54,10 @@ const MAX_HEADERS: usize = 100;
 /// so that the client, still sending, reads the 413 instead of a reset connection; past it
 /// the connection is closed.
 const DRAIN_CAP: u64 = 64 << 20;
+
+/// How long a new connection may send nothing while others wait for a worker (at most the
+/// read timeout).
+const SILENT_GRACE: Duration = Duration::from_secs(1);
 
 /// How often a worker waiting on an idle connection looks whether the server is stopping.
 const STOP_POLL: Duration = Duration::from_millis(100);
@@ -214,7 +219,8 @@ struct Pool {
 
 #[derive(Default)]
 struct PoolState {
-    waiting: VecDeque<TcpStream>,
+    /// Accepted connections and when each was queued.
+    waiting: VecDeque<(TcpStream, Instant)>,
     idle: usize,
     threads: usize,
     busy: usize,
@@ -236,27 +242,30 @@ impl Pool {
     /// worker up).
     fn contended(&self) -> bool {
         let st = self.lock();
-        st.waiting.len() > st.idle
+        // Workers that are idle or starting take the first of them.
+        st.waiting.len() > st.threads - st.busy
     }
 
     /// Hands `stream` to an idle worker, a new one or the queue; gives it back when all
     /// `max` workers are busy and `max_queue` connections wait.
     fn dispatch(self: &Arc<Self>, stream: TcpStream, work: &Arc<Work>) -> Result<(), TcpStream> {
         let mut st = self.lock();
+        let now = Instant::now();
         if st.idle > st.waiting.len() {
-            st.waiting.push_back(stream);
+            st.waiting.push_back((stream, now));
             self.ready.notify_one();
             return Ok(());
         }
         if st.threads >= self.max {
-            if st.waiting.len() - st.idle >= self.max_queue {
+            // Every connection accepted and not finished, against the workers and the queue.
+            if st.busy + st.waiting.len() >= self.max + self.max_queue {
                 return Err(stream);
             }
-            st.waiting.push_back(stream);
+            st.waiting.push_back((stream, now));
             return Ok(());
         }
         st.threads += 1;
-        st.waiting.push_back(stream);
+        st.waiting.push_back((stream, now));
         drop(st);
         let (pool, work) = (self.clone(), work.clone());
         let spawned = std::thread::Builder::new()
@@ -268,7 +277,7 @@ impl Pool {
             st.threads -= 1;
             // No worker will take it: answer 503.
             if st.threads == 0 {
-                if let Some(s) = st.waiting.pop_back() {
+                if let Some((s, _)) = st.waiting.pop_back() {
                     return Err(s);
                 }
             }
@@ -278,7 +287,7 @@ impl Pool {
 
     fn worker(&self, work: &Work) {
         loop {
-            let stream = {
+            let (stream, queued) = {
                 let mut st = self.lock();
                 st.idle += 1;
                 loop {
@@ -296,7 +305,7 @@ impl Pool {
                 }
             };
             // A panic in a handler is a bug: it costs its connection, not the worker.
-            let _ = catch_unwind(AssertUnwindSafe(|| work.connection(stream, self)));
+            let _ = catch_unwind(AssertUnwindSafe(|| work.connection(stream, queued, self)));
             self.lock().busy -= 1;
         }
     }
@@ -384,12 +393,13 @@ impl Connection {
     }
 
     /// Waits for the first byte of the next request; false when the client closed, stayed
-    /// idle past the read timeout, other connections wait for a worker (`contended`) or the
-    /// server is stopping.
-    fn await_request(&mut self, contended: &dyn Fn() -> bool) -> bool {
-        let idle_until = Instant::now() + self.read_timeout;
+    /// idle past the read timeout, stayed idle past `grace` while other connections wait for
+    /// a worker (`contended`), or the server is stopping.
+    fn await_request(&mut self, grace: Duration, contended: &dyn Fn() -> bool) -> bool {
+        let since = Instant::now();
+        let idle_until = since + self.read_timeout;
         while self.buf.is_empty() {
-            if shutdown::requested() || contended() {
+            if shutdown::requested() || (since.elapsed() >= grace && contended()) {
                 return false;
             }
             let now = Instant::now();
@@ -694,8 +704,20 @@ fn parse_head(raw: &[u8]) -> Result<Head, ApiError> {
 impl Work {
     /// Serves the requests of one connection until it closes, errs, idles out or the server
     /// stops.
-    fn connection(&self, stream: TcpStream, pool: &Pool) {
+    fn connection(&self, stream: TcpStream, queued: Instant, pool: &Pool) {
         let t = self.limits.read_timeout;
+        // How long a new connection may stay silent while others wait for a worker.
+        let grace = t.min(SILENT_GRACE);
+        let contended = || pool.contended();
+        if queued.elapsed() >= grace && contended() {
+            // It waited in the queue: if it has sent nothing since, it yields at once (a flood
+            // of silent connections drains at the speed of the queue, not of the timeout).
+            let sent = stream.set_nonblocking(true).is_ok()
+                && matches!(stream.peek(&mut [0u8; 1]), Ok(n) if n > 0);
+            if !sent {
+                return;
+            }
+        }
         if stream.set_nonblocking(false).is_err() || stream.set_write_timeout(Some(t)).is_err() {
             return;
         }
@@ -707,10 +729,10 @@ impl Work {
             answered: false,
             read_timeout: t,
         };
-        // A new connection is served even when others wait; between requests it yields.
+        // A new connection may stay silent for `grace` when others wait; between requests a
+        // keep-alive one yields at once.
         let mut first = true;
-        let contended = || pool.contended();
-        while conn.await_request(if first { &|| false } else { &contended }) {
+        while conn.await_request(if first { grace } else { Duration::ZERO }, &contended) {
             first = false;
             // The whole request, head and body, must arrive within the read timeout.
             let deadline = Instant::now() + t;

@@ -89,6 +89,8 @@ pub struct RewardApp {
     pub systems: Systems,
     /// The GRPO progress of requests that give none (OpenRLHF's never do).
     pub progress: f64,
+    /// Most completions in one request.
+    pub max_batch: usize,
     pub stopping: Arc<AtomicBool>,
     pub log_requests: bool,
     requests: AtomicU64,
@@ -101,12 +103,14 @@ impl RewardApp {
     pub fn new(
         systems: Systems,
         progress: f64,
+        max_batch: usize,
         stopping: Arc<AtomicBool>,
         log_requests: bool,
     ) -> RewardApp {
         RewardApp {
             systems,
             progress,
+            max_batch,
             stopping,
             log_requests,
             requests: AtomicU64::new(0),
@@ -170,6 +174,23 @@ impl RewardApp {
         (if stopping { 503 } else { 200 }, v)
     }
 
+    /// A batch of `n` completions within `--max-batch` (each distinct start costs an expert
+    /// solve: one request must not hold the cores for minutes).
+    fn check_batch(&self, n: usize) -> Result<(), ApiError> {
+        if n <= self.max_batch {
+            return Ok(());
+        }
+        Err(ApiError::new(
+            413,
+            "invalid_request_error",
+            format!(
+                "the request has {n} completions; this server scores at most {} per request (--max-batch): split the batch",
+                self.max_batch
+            ),
+        )
+        .with_code("batch_too_large"))
+    }
+
     fn progress_of(&self, m: &Map<String, Value>) -> Result<f64, ApiError> {
         let Some(p) = get(m, "progress") else {
             return Ok(self.progress);
@@ -188,6 +209,7 @@ impl RewardApp {
     fn openrlhf(&self, body: &[u8]) -> Result<Value, ApiError> {
         let m = object(body)?;
         let queries = strings(&m, "query")?;
+        self.check_batch(queries.len())?;
         let prompts = match get(&m, "prompts") {
             None => Vec::new(),
             Some(_) => list(&m, "prompts", "")?
@@ -249,6 +271,7 @@ impl RewardApp {
         .collect::<Result<_, _>>()
         .map_err(|e| ApiError::invalid("states", e))?;
         let texts = strings(&m, "completions")?;
+        self.check_batch(texts.len())?;
         if states.len() != texts.len() {
             return Err(ApiError::invalid(
                 "states",
