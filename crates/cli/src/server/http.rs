@@ -9,10 +9,12 @@
 //! What a client cannot do to the server: hold a worker longer than the read timeout by
 //! sending slowly or not at all (the whole request, head and body, must arrive within it, and
 //! an idle keep-alive connection is closed after it; while others wait for a worker, an idle
-//! keep-alive connection yields at once and a silent new one after a second); make it buffer more than the body limit
-//! (413) or a head larger than [`MAX_HEAD_BYTES`] (431); take more than the pool's workers
-//! and its queue (the next connection gets 503 at once). Every refusal is a JSON error
-//! object.
+//! keep-alive connection yields at once and a silent new one after a second); make it buffer
+//! more than the body limit (413) or a head larger than [`MAX_HEAD_BYTES`] (431); take more
+//! than the pool's workers and its queue (the next connection gets 503 at once). Every
+//! refusal is a JSON error object. What it can still do: hold workers with many requests that
+//! trickle in just within the read timeout each; there is no per-client limit, so keep the
+//! servers on a private network.
 
 use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
