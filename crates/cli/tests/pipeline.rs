@@ -287,3 +287,65 @@ fn bad_input_exits_2_with_one_line_naming_the_fault() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("needs 10 controls, got 3"));
 }
+
+#[test]
+fn a_map_phase_trains_bare_examples_before_the_mix() {
+    let dir = tmp("map-phase");
+    let data = dir.join("data");
+    ok(bin()
+        .args([
+            "data",
+            "--system",
+            "double_integrator",
+            "--samples",
+            "40",
+            "--out",
+        ])
+        .arg(&data));
+    let cfg = dir.join("pre.toml");
+    // Every mix example carries the user prompt, so it is longer than any bare one.
+    std::fs::write(
+        &cfg,
+        "map_steps = 3\nmap_batch_size = 4\nsteps = 2\nbatch_size = 4\nbare_share = 0.0\n",
+    )
+    .unwrap();
+    let out = dir.join("pre");
+    ok(bin()
+        .args([
+            "pretrain",
+            "--system",
+            "double_integrator",
+            "--preset",
+            "smoke",
+            "--data",
+        ])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(&cfg));
+    let log = std::fs::read_to_string(out.join("logs").join("pretrain.jsonl")).unwrap();
+    let steps: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "train")
+        .collect();
+    let numbers: Vec<u64> = steps.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert_eq!(numbers, [1, 2, 3, 4, 5], "both phases, numbered on");
+    let tokens: Vec<u64> = steps
+        .iter()
+        .map(|v| v["tokens"].as_u64().unwrap())
+        .collect();
+    let longest_bare = tokens[..3].iter().max().unwrap();
+    let shortest_mix = tokens[3..].iter().min().unwrap();
+    assert!(
+        longest_bare < shortest_mix,
+        "map steps {:?} should be shorter than mix steps {:?}",
+        &tokens[..3],
+        &tokens[3..]
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["steps"], 5);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -185,6 +185,12 @@ pub struct PretrainConfig {
     /// Weight each control digit by what an error in it costs at the end of the horizon
     /// (its control's sensitivity × its place value; `pretrain::value_scales`).
     pub value_weights: bool,
+    /// A first phase of this many steps (0: none) on bare examples alone, before the `steps`
+    /// of the mix: the map from the plan line to the controls is learned on the cheapest
+    /// examples, then the mix carries it behind the prompt (docs/control-quality.md, row 33).
+    pub map_steps: usize,
+    /// Examples a step in the map phase.
+    pub map_batch_size: usize,
     /// The size of the built-in model that pretraining builds.
     pub model: llmctrl_lm::TinySpec,
 }
@@ -206,12 +212,19 @@ impl Default for PretrainConfig {
             reasoning_every: 0,
             bare_share: 0.0,
             value_weights: false,
+            map_steps: 0,
+            map_batch_size: 128,
             model: llmctrl_lm::TinySpec::default(),
         }
     }
 }
 
 impl PretrainConfig {
+    /// Optimizer steps of both phases: the map phase, then the mix.
+    pub fn total_steps(&self) -> usize {
+        self.map_steps + self.steps
+    }
+
     /// The preset for `system` (the built-in model only; a pretrained model skips it).
     pub fn preset(preset: Preset, system: &str, full_parameters: bool) -> Self {
         let base = Self::default();
@@ -280,6 +293,9 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
     }
     if !(0.0..=1.0).contains(&c.bare_share) {
         return bad("bare_share must be within [0, 1]");
+    }
+    if c.map_steps > 0 && (c.map_batch_size == 0 || c.samples < 2) {
+        return bad("a map phase needs map_batch_size >= 1 and samples >= 2");
     }
     let m = &c.model;
     if m.hidden_size == 0

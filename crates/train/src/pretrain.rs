@@ -551,14 +551,31 @@ pub fn run_pretrain(
             "the pretraining corpus is empty".into(),
         ));
     }
+    // The map phase reads the same solved starts, all bare.
+    let map_examples = if cfg.map_steps > 0 {
+        let bare = CorpusForm {
+            reasoning_every: 0,
+            bare_share: 1.0,
+            ..form.clone()
+        };
+        tokenize_corpus(policy, train, &bare)?
+    } else {
+        Vec::new()
+    };
     let eval_examples = tokenize_corpus(
         policy,
         eval,
         &CorpusForm::plain(CorpusUse::Pretrain, cfg.seed),
     )?;
+    let total = cfg.total_steps();
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
-    let (mut opt, schedule) =
-        optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, cfg.steps)?;
+    // The map phase decays to zero on its own schedule; the mix then continues on the
+    // schedule of a run of both phases' length, a warm restart at a fraction of the peak.
+    let (mut opt, schedule) = optimizer(&vars, cfg.lr, cfg.weight_decay, cfg.warmup_steps, total)?;
+    let map_schedule = crate::schedule::WarmupCosine {
+        total_steps: cfg.map_steps,
+        ..schedule
+    };
     let (start_step, keep_lines) = resume_at(
         policy,
         &mut opt,
@@ -568,9 +585,9 @@ pub fn run_pretrain(
         "pretrain",
     )?;
     let mut log = JsonlLog::open(&paths.log, keep_lines)?;
-    let bar = progress_bar(show_progress, cfg.steps, start_step, "pretrain");
-    let settings = NllLoop {
-        steps: cfg.steps,
+    let bar = progress_bar(show_progress, total, start_step, "pretrain");
+    let mix = NllLoop {
+        steps: total,
         batch_size: cfg.batch_size,
         grad_accumulation: 1,
         grad_clip: cfg.grad_clip,
@@ -582,29 +599,56 @@ pub fn run_pretrain(
         checkpoint: paths.checkpoint(),
         stage: "pretraining",
     };
-    let last_loss = nll_loop(
-        policy,
-        &mut opt,
-        &schedule,
-        &vars,
-        &examples,
-        &[],
-        &settings,
-        &mut log,
-        start_step,
-        bar.as_ref(),
-        |policy, done, log| {
-            let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
-            log.write(&eval_line(&e))?;
-            Ok(())
-        },
-    )?;
-    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
+    let mut last_loss = f64::NAN;
+    if start_step < cfg.map_steps {
+        let map = NllLoop {
+            steps: cfg.map_steps,
+            batch_size: cfg.map_batch_size,
+            ..mix.clone()
+        };
+        last_loss = nll_loop(
+            policy,
+            &mut opt,
+            &map_schedule,
+            &vars,
+            &map_examples,
+            &[],
+            &map,
+            &mut log,
+            start_step,
+            bar.as_ref(),
+            |policy, done, log| {
+                let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+                log.write(&eval_line(&e))?;
+                Ok(())
+            },
+        )?;
+    }
+    if cfg.steps > 0 {
+        last_loss = nll_loop(
+            policy,
+            &mut opt,
+            &schedule,
+            &vars,
+            &examples,
+            &[],
+            &mix,
+            &mut log,
+            start_step.max(cfg.map_steps),
+            bar.as_ref(),
+            |policy, done, log| {
+                let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+                log.write(&eval_line(&e))?;
+                Ok(())
+            },
+        )?;
+    }
+    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, total)?;
     log.write(&eval_line(&final_eval))?;
-    checkpoint_at(policy, &opt, &paths.checkpoint(), cfg.steps, cfg.seed, &log)?;
+    checkpoint_at(policy, &opt, &paths.checkpoint(), total, cfg.seed, &log)?;
     let policy_dir = policy.save(&paths.out)?;
     let report = PretrainReport {
-        steps: cfg.steps,
+        steps: total,
         corpus: train.len(),
         final_train_loss: last_loss,
         eval: final_eval,

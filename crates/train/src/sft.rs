@@ -673,6 +673,7 @@ pub fn checkpoint_at(
 }
 
 /// The settings of a next-token training loop (SFT and pretraining share it).
+#[derive(Debug, Clone)]
 pub struct NllLoop {
     pub steps: usize,
     pub batch_size: usize,

@@ -126,8 +126,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         PretrainConfig::preset(parse_preset(&args.preset)?, task.name(), true),
         args.config.as_deref(),
     )?;
-    if cfg.steps == 0 {
-        return Err(input_error("--config: steps = 0 means no pretraining"));
+    if cfg.total_steps() == 0 {
+        return Err(input_error(
+            "--config: steps = 0 and map_steps = 0 mean no pretraining",
+        ));
     }
     config::validate_pretrain(&cfg).map_err(|e| input_error(e.to_string()))?;
     let start = super::guard::stage_out(&args.out, "pretraining", &cfg, args.resume, args.force)?;

@@ -196,7 +196,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     let logs = dir.join("logs");
 
     let pretrain_dir = dir.join("pretrain");
-    let pretrained = full && pretrain_cfg.steps > 0;
+    let pretrained = full && pretrain_cfg.total_steps() > 0;
     if pretrained && !pretrain_dir.join("report.json").exists() {
         stage("pretrain", dir);
         let t = Instant::now();
