@@ -297,6 +297,47 @@ fn the_generic_expert_controls_the_new_examples() {
 }
 
 #[test]
+fn a_file_system_with_other_parameters_follows_its_equation() {
+    // omega_dot = (m g l sin(theta) - b omega + u) / (m l^2): with m doubled every term but
+    // gravity's halves; the Jacobians are the new program's, not the nominal one's.
+    let sys = example("pendulum.toml");
+    let heavy = sys.with_parameters(&[("m", 2.0)]).unwrap();
+    let p: std::collections::HashMap<_, _> = heavy.parameters().into_iter().collect();
+    assert_eq!((p["m"], p["l"]), (2.0, 1.0));
+    let (s, a) = ([0.3, -0.4], [5.0]);
+    let (mut f0, mut f1) = ([0.0; 2], [0.0; 2]);
+    sys.dynamics(0.0, &s, &a, &mut f0);
+    heavy.dynamics(0.0, &s, &a, &mut f1);
+    let (g, b) = (p["g"], p["b"]);
+    let want = (2.0 * g * s[0].sin() - b * s[1] + a[0]) / 2.0;
+    assert!((f1[1] - want).abs() < 1e-14, "{} vs {want}", f1[1]);
+    assert!(
+        f1[1] < f0[1],
+        "a heavier bob accelerates less under the same torque"
+    );
+    let (mut ds, mut da) = ([0.0; 4], [0.0; 2]);
+    heavy.jacobians(0.0, &s, &a, &mut ds, &mut da);
+    assert!(
+        (da[1] - 0.5).abs() < 1e-15,
+        "d omega_dot / du = 1/(m l^2) = {}",
+        da[1]
+    );
+    // The nominal system is untouched.
+    assert_eq!(sys.parameters()[0], ("m", 1.0));
+    for (bad, needle) in [
+        (
+            ("mass", 2.0),
+            "`mass` is not a parameter of pendulum; expected one of: m, l, g, b",
+        ),
+        (("m", f64::NAN), "expected a finite number"),
+        (("m", 0.0), "not finite at the target"),
+    ] {
+        let e = sys.with_parameters(&[bad]).unwrap_err().to_string();
+        assert!(e.contains(needle), "{bad:?}: {e}");
+    }
+}
+
+#[test]
 fn a_file_system_brings_its_own_weights_target_and_initial_box() {
     let sys = example("cart_pole.toml");
     let w = CostWeights::for_system(&sys);

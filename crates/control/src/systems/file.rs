@@ -372,6 +372,76 @@ impl FileSystem {
     }
 }
 
+impl FileSystem {
+    /// This system with the parameters in `values` set to other numbers: an off-nominal plant
+    /// (eval's `--perturb`). The dynamics are recompiled with the new values (parameters are
+    /// folded into the program as constants); everything else is the file's. An unknown name,
+    /// a non-finite value, or dynamics that are no longer finite at the target are errors.
+    pub fn with_parameters(&self, values: &[(&str, f64)]) -> Result<Self, SystemFileError> {
+        let fault = |kind: FileErrorKind| SystemFileError {
+            path: self.path.clone(),
+            position: None,
+            kind: Box::new(kind),
+            snippet: String::new(),
+        };
+        let mut parameters = self.parameters.clone();
+        for &(name, value) in values {
+            let Some(slot) = parameters.iter_mut().find(|(k, _)| *k == name) else {
+                let known: Vec<&str> = self.parameters.iter().map(|(k, _)| *k).collect();
+                return Err(fault(FileErrorKind::Invalid(format!(
+                    "`{name}` is not a parameter of {}; expected one of: {}",
+                    self.name,
+                    if known.is_empty() {
+                        "(none: the file has no [parameters])".to_string()
+                    } else {
+                        known.join(", ")
+                    }
+                ))));
+            };
+            if !value.is_finite() {
+                return Err(fault(FileErrorKind::Invalid(format!(
+                    "parameter `{name}` = {value}: expected a finite number"
+                ))));
+            }
+            slot.1 = value;
+        }
+        let (n, m) = (self.states.len(), self.controls.len());
+        let mut scope = Scope::new(n, m);
+        for (i, c) in self.states.iter().enumerate() {
+            scope.bind(&c.symbol, Binding::State(i));
+        }
+        for (i, c) in self.controls.iter().enumerate() {
+            scope.bind(&c.symbol, Binding::Control(i));
+        }
+        for (k, v) in &parameters {
+            scope.bind(k, Binding::Value(*v));
+        }
+        let texts: Vec<&str> = self.dynamics_text.iter().map(|(_, t)| t.as_str()).collect();
+        let program = Program::compile(&texts, &scope).map_err(|e| {
+            fault(FileErrorKind::Expression {
+                field: self.dynamics_text[e.expr].0.clone(),
+                error: e.kind,
+            })
+        })?;
+        let a0: Vec<f64> = self.controls.iter().map(|c| c.admit(0.0)).collect();
+        if let Some(nf) = program.find_non_finite(0.0, &self.target, &a0) {
+            let (field, text) = &self.dynamics_text[nf.expr];
+            let set: Vec<String> = values.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+            return Err(fault(FileErrorKind::NonFiniteAtTarget {
+                field: field.clone(),
+                text: text[nf.span.clone()].to_string(),
+                what: nf.what,
+                at: format!("with {}", set.join(", ")),
+            }));
+        }
+        Ok(Self {
+            parameters,
+            program,
+            ..self.clone()
+        })
+    }
+}
+
 fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
     // 1. The name: an identifier of its own. The built-ins' names are taken: code elsewhere
     //    dispatches on `name()` and downcasts to the built-in type.
