@@ -289,7 +289,7 @@ fn smoke_run_on_the_pendulum_file_writes_a_report_and_guards_its_system() {
 
 /// `eval --closed-loop` replans a system file's expert on the shortened file: with K = N it is
 /// the open loop, replanning every 2 steps from the exact state keeps the optimum's final error
-/// (Bellman). `--perturb` is refused (exit 2).
+/// (Bellman).
 #[test]
 fn eval_replans_a_system_file_in_closed_loop() {
     let dir = tmp("sysfile-closed-loop");
@@ -345,18 +345,110 @@ fn eval_replans_a_system_file_in_closed_loop() {
         "final error {a} open, {b} every 2 steps"
     );
     assert!(dir.join("k2").join("system.toml").is_file());
-    std::fs::write(dir.join("perturb.toml"), "[actuator]\ngain = 0.9\n").unwrap();
-    let out = bin()
-        .args(["eval", "--system", sys, "--data"])
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.join("perturbed"))
-        .arg("--perturb")
-        .arg(dir.join("perturb.toml"))
-        .output()
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `eval --perturb` on a system file: the plant's parameters differ, the plans do not. With
+/// gravity and damping switched off the pendulum is a free rotor, omega' = u / (m l^2), so the
+/// same expert torques on a bob twice as heavy change omega and theta - omega_0 T by exactly
+/// half as much. An unknown parameter is one error naming it and the file's parameters.
+#[test]
+fn eval_perturbs_a_system_file_parameter_for_the_plant_only() {
+    let dir = tmp("sysfile-perturb");
+    let file = example("pendulum.toml");
+    let sys = file.to_str().unwrap();
+    let data = dir.join("data");
+    ok(bin()
+        .args([
+            "data",
+            "--json",
+            "--system",
+            sys,
+            "--samples",
+            "20",
+            "--out",
+        ])
+        .arg(&data));
+    let eval = |name: &str, perturbation: &str| {
+        let p = dir.join(format!("{name}.toml"));
+        std::fs::write(&p, perturbation).unwrap();
+        let mut cmd = bin();
+        cmd.args(["eval", "--json", "--system", sys, "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.join(name))
+            .arg("--perturb")
+            .arg(&p);
+        cmd
+    };
+    // (start, controls, final state) of each expert row.
+    let expert_rows = |name: &str| -> Vec<(Vec<f64>, serde_json::Value, Vec<f64>)> {
+        let text = std::fs::read_to_string(dir.join(name).join("per_state.jsonl")).unwrap();
+        text.lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|r| r["controller"] == "expert")
+            .map(|r| {
+                (
+                    numbers(&r["initial_state"]),
+                    r["controls"].clone(),
+                    numbers(&r["final_state"]),
+                )
+            })
+            .collect()
+    };
+    ok(&mut eval("rotor", "[plant]\ng = 0.0\nb = 0\n"));
+    ok(&mut eval(
+        "heavy_rotor",
+        "[plant]\ng = 0.0\nb = 0\nm = { scale = 2.0 }\n",
+    ));
+    ok(&mut eval("nominal", ""));
+    let (light, heavy) = (expert_rows("rotor"), expert_rows("heavy_rotor"));
+    // 20 samples leave 2 held-out eval states.
+    assert!(light.len() >= 2 && light.len() == heavy.len());
+    let horizon_s = 3.0;
+    for ((s0, u1, f1), (s0b, u2, f2)) in light.iter().zip(&heavy) {
+        assert_eq!((s0, u1), (s0b, u2), "the expert plans on the nominal file");
+        let dw = (f1[1] - s0[1], f2[1] - s0[1]);
+        let dth = (
+            f1[0] - s0[0] - s0[1] * horizon_s,
+            f2[0] - s0[0] - s0[1] * horizon_s,
+        );
+        for (what, (a, b)) in [("omega", dw), ("theta", dth)] {
+            assert!(
+                (b - a / 2.0).abs() <= 1e-9 * (1.0 + a.abs()),
+                "{what}: {a} on the rotor, {b} with twice the mass"
+            );
+        }
+        assert!(dw.0.abs() > 1e-3, "the torques move the rotor: {dw:?}");
+    }
+    // The nominal plant brings the pendulum upright; the rotor plant (no gravity to fight)
+    // does not end there.
+    let final_error = |name: &str| {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(name).join("summary.json")).unwrap(),
+        )
         .unwrap();
+        v["controllers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["name"] == "expert")
+            .map(|c| c["final_error"]["mean"].as_f64().unwrap())
+            .unwrap()
+    };
+    assert!(final_error("nominal") < 1e-3, "{}", final_error("nominal"));
+    assert!(final_error("rotor") > 10.0 * final_error("nominal"));
+
+    let out = eval("typo", "[plant]\nmass = 2.0\n").output().unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
-    assert!(stderr(&out).contains("--perturb"), "{}", stderr(&out));
+    let e = stderr(&out);
+    assert!(
+        e.contains("--perturb")
+            && e.contains("[plant] mass: not a parameter of pendulum")
+            && e.contains("m, l, g, b"),
+        "{e}"
+    );
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -182,7 +182,12 @@ fn state_after(
     if k == 0 {
         return Ok(s0.to_vec());
     }
-    let prefix = shortened_system(plant_sys, plant.map(|p| &p.spec), plant_sys.step_s(), k)?;
+    let prefix = shortened_system(
+        plant_sys,
+        plant.and_then(|p| p.spec()),
+        plant_sys.step_s(),
+        k,
+    )?;
     // The actuator acts on the whole sequence so far (its delay and noise are causal).
     let applied = match plant {
         Some(p) => p.actuate(plant_sys, u, index),

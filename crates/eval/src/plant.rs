@@ -13,12 +13,16 @@
 //! seed = 0
 //! ```
 //!
+//! On a system file (`--system path.toml`) the `[plant]` keys are the file's `[parameters]`:
+//! a number sets the parameter, `{ scale = 1.2 }` multiplies the file's value; the dynamics
+//! are recompiled with them. The actuator is the same for every system.
+//!
 //! Every key is checked: an unknown one is an error that names it.
 
 use std::path::Path;
 
 use llmctrl_control::system::System;
-use llmctrl_control::systems::SystemSpec;
+use llmctrl_control::systems::{FileSystem, SystemSpec};
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -53,10 +57,32 @@ struct PerturbFile {
 }
 
 /// The plant the controls act on.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
-    pub spec: SystemSpec,
+    pub model: PlantModel,
     pub actuator: Actuator,
+}
+
+/// The plant's dynamics: a built-in system's config, or a system file with its parameters.
+#[derive(Debug, Clone)]
+pub enum PlantModel {
+    Builtin(SystemSpec),
+    /// The file's system with the perturbed parameter values compiled in.
+    File(Box<FileSystem>),
+}
+
+impl PartialEq for PlantModel {
+    /// Two file plants are the same when they come from the same file with the same
+    /// parameter values (the rest of a file system is fixed by its text).
+    fn eq(&self, other: &Self) -> bool {
+        match (self, other) {
+            (Self::Builtin(a), Self::Builtin(b)) => a == b,
+            (Self::File(a), Self::File(b)) => {
+                a.path() == b.path() && a.parameters() == b.parameters()
+            }
+            _ => false,
+        }
+    }
 }
 
 impl Plant {
@@ -65,49 +91,104 @@ impl Plant {
         let spec =
             SystemSpec::default_for(system).ok_or_else(|| format!("unknown system {system}"))?;
         Ok(Self {
-            spec,
+            model: PlantModel::Builtin(spec),
             actuator: Actuator::default(),
         })
     }
 
-    /// The plant a perturbation file (TOML text) describes for `system`.
+    /// The plant a perturbation file (TOML text) describes for the built-in `system`.
     pub fn from_toml(system: &str, text: &str) -> Result<Self, String> {
         let file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
         let nominal = Self::nominal(system)?;
-        let mut spec = serde_json::to_value(&nominal.spec).map_err(|e| e.to_string())?;
+        let PlantModel::Builtin(nominal_spec) = &nominal.model else {
+            unreachable!("Plant::nominal builds a built-in")
+        };
+        let mut spec = serde_json::to_value(nominal_spec).map_err(|e| e.to_string())?;
         for (k, v) in file.plant {
-            if k == "name" || k == "horizon_s" || k == "steps" {
-                return Err(format!(
-                    "[plant] {k}: the horizon and the system are the nominal model's; only physical parameters may differ"
-                ));
-            }
+            nominal_only(&k)?;
             spec[k] = serde_json::to_value(v).map_err(|e| e.to_string())?;
         }
         let spec: SystemSpec = serde_json::from_value(spec).map_err(|e| format!("[plant]: {e}"))?;
-        let a = file.actuator;
-        let number = |x: f64| x.is_finite() && x >= 0.0;
-        if !(number(a.gain) && number(a.noise)) {
-            return Err("[actuator] gain and noise must be finite numbers >= 0".into());
+        check_actuator(&file.actuator, nominal.system().steps())?;
+        Ok(Self {
+            model: PlantModel::Builtin(spec),
+            actuator: file.actuator,
+        })
+    }
+
+    /// The plant a perturbation file (TOML text) describes for `sys`: a built-in, or a system
+    /// file whose `[parameters]` the `[plant]` keys set (`m = 2.0`) or scale
+    /// (`m = { scale = 1.2 }`).
+    pub fn from_toml_for(sys: &dyn System, text: &str) -> Result<Self, String> {
+        let Some(nominal) = sys.as_any().downcast_ref::<FileSystem>() else {
+            return Self::from_toml(sys.name(), text);
+        };
+        let file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
+        let known = nominal.parameters();
+        let mut values: Vec<(&str, f64)> = Vec::new();
+        for (k, v) in &file.plant {
+            nominal_only(k)?;
+            let Some(&(name, was)) = known.iter().find(|(p, _)| p == k) else {
+                let names: Vec<&str> = known.iter().map(|(p, _)| *p).collect();
+                return Err(format!(
+                    "[plant] {k}: not a parameter of {} ({}); expected one of its [parameters]: {}",
+                    nominal.name(),
+                    nominal.path(),
+                    if names.is_empty() {
+                        "none".to_string()
+                    } else {
+                        names.join(", ")
+                    }
+                ));
+            };
+            let value = match v {
+                toml::Value::Float(x) => *x,
+                toml::Value::Integer(i) => *i as f64,
+                toml::Value::Table(t) if t.len() == 1 && t.contains_key("scale") => {
+                    match &t["scale"] {
+                        toml::Value::Float(x) => was * x,
+                        toml::Value::Integer(i) => was * *i as f64,
+                        other => return Err(format!("[plant] {k}.scale = {other}: expected a number")),
+                    }
+                }
+                other => {
+                    return Err(format!(
+                        "[plant] {k} = {other}: expected a number (the plant's value) or {{ scale = factor }} (times the file's {k} = {was})"
+                    ))
+                }
+            };
+            values.push((name, value));
         }
-        let steps = nominal.system().steps();
-        if a.delay_steps >= steps {
-            return Err(format!(
-                "[actuator] delay_steps = {} leaves no control acting in {steps} steps",
-                a.delay_steps
-            ));
-        }
-        Ok(Self { spec, actuator: a })
+        let perturbed = nominal
+            .with_parameters(&values)
+            .map_err(|e| format!("[plant]: {}", e.kind))?;
+        check_actuator(&file.actuator, nominal.steps())?;
+        Ok(Self {
+            model: PlantModel::File(Box::new(perturbed)),
+            actuator: file.actuator,
+        })
     }
 
     /// The plant's dynamics.
     pub fn system(&self) -> Box<dyn System> {
-        self.spec.build()
+        match &self.model {
+            PlantModel::Builtin(spec) => spec.build(),
+            PlantModel::File(f) => Box::new(f.as_ref().clone()),
+        }
     }
 
-    /// Reads a perturbation file.
-    pub fn from_file(system: &str, path: &Path) -> Result<Self, String> {
+    /// The built-in config of this plant (`None` for a system file).
+    pub fn spec(&self) -> Option<&SystemSpec> {
+        match &self.model {
+            PlantModel::Builtin(spec) => Some(spec),
+            PlantModel::File(_) => None,
+        }
+    }
+
+    /// Reads a perturbation file for `sys`.
+    pub fn from_file(sys: &dyn System, path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        Self::from_toml(system, &text).map_err(|e| format!("{}: {e}", path.display()))
+        Self::from_toml_for(sys, &text).map_err(|e| format!("{}: {e}", path.display()))
     }
 
     /// What the actuator makes of a planned sequence (row-major N × m) on eval state `index`
@@ -147,6 +228,30 @@ impl Actuator {
     }
 }
 
+/// A `[plant]` key that names the problem rather than the physics.
+fn nominal_only(key: &str) -> Result<(), String> {
+    if key == "name" || key == "horizon_s" || key == "steps" {
+        return Err(format!(
+            "[plant] {key}: the horizon and the system are the nominal model's; only physical parameters may differ"
+        ));
+    }
+    Ok(())
+}
+
+fn check_actuator(a: &Actuator, steps: usize) -> Result<(), String> {
+    let number = |x: f64| x.is_finite() && x >= 0.0;
+    if !(number(a.gain) && number(a.noise)) {
+        return Err("[actuator] gain and noise must be finite numbers >= 0".into());
+    }
+    if a.delay_steps >= steps {
+        return Err(format!(
+            "[actuator] delay_steps = {} leaves no control acting in {steps} steps",
+            a.delay_steps
+        ));
+    }
+    Ok(())
+}
+
 /// One draw of N(0, 1) (Box–Muller), for the actuator's and the sensor's noise.
 pub(crate) fn standard_normal<R: rand::Rng + ?Sized>(rng: &mut R) -> f64 {
     let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
@@ -161,7 +266,7 @@ mod tests {
     fn perturbation_keys_are_checked() {
         let p =
             Plant::from_toml("van_der_pol", "[plant]\nmu = 1.6\n[actuator]\ngain = 0.9\n").unwrap();
-        assert!(matches!(p.spec, SystemSpec::VanDerPol(ref v) if v.mu == 1.6));
+        assert!(matches!(p.spec(), Some(SystemSpec::VanDerPol(v)) if v.mu == 1.6));
         assert_eq!(p.actuator.gain, 0.9);
         for (bad, needle) in [
             ("[plant]\nmuu = 1.6\n", "muu"),
@@ -172,6 +277,42 @@ mod tests {
             ("[actuator]\ngain = -1.0\n", "gain"),
         ] {
             let e = Plant::from_toml("van_der_pol", bad).unwrap_err();
+            assert!(e.contains(needle), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_system_file_plant_sets_or_scales_its_parameters() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../examples/systems/pendulum.toml"
+        );
+        let sys = FileSystem::from_path(path).unwrap();
+        let p = Plant::from_toml_for(
+            &sys,
+            "[plant]\nm = 2\nl = { scale = 1.5 }\n[actuator]\ngain = 0.9\n",
+        )
+        .unwrap();
+        let params = p.system().parameters();
+        assert_eq!(&params[..2], &[("m", 2.0), ("l", 1.5)]);
+        assert_eq!(p.actuator.gain, 0.9);
+        assert!(p.spec().is_none());
+        // An empty file is the nominal file.
+        let same = Plant::from_toml_for(&sys, "").unwrap();
+        assert_eq!(same.system().parameters(), sys.parameters());
+        for (bad, needle) in [
+            (
+                "[plant]\nmass = 2.0\n",
+                "[plant] mass: not a parameter of pendulum",
+            ),
+            ("[plant]\nm = \"2\"\n", "expected a number"),
+            ("[plant]\nm = { scal = 2.0 }\n", "{ scale = factor }"),
+            ("[plant]\nm = { scale = \"x\" }\n", "m.scale"),
+            ("[plant]\nsteps = 5\n", "steps"),
+            ("[plant]\nm = 0.0\n", "not finite at the target"),
+            ("[actuator]\ndelay_steps = 10\n", "delay_steps"),
+        ] {
+            let e = Plant::from_toml_for(&sys, bad).unwrap_err();
             assert!(e.contains(needle), "{bad}: {e}");
         }
     }

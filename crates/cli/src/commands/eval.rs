@@ -122,7 +122,8 @@ pub struct Args {
     pub shield_cost_ratio: f64,
     /// Apply every plan to an off-nominal plant described by this TOML file (`[plant]`
     /// parameters, `[actuator]` gain, delay_steps, noise, seed); the prompts and the expert
-    /// still plan with the nominal model.
+    /// still plan with the nominal model. On a system file the `[plant]` keys are its
+    /// `[parameters]`: `m = 2.0` sets one, `m = { scale = 1.2 }` scales it.
     #[arg(long)]
     pub perturb: Option<PathBuf>,
     /// Replan from the measured state every K steps (1: MPC-like; N: open loop). Each replan
@@ -284,12 +285,6 @@ fn ask_endpoint(
 pub fn run(args: Args) -> anyhow::Result<()> {
     let loaded = load_system(&args.system)?;
     let sys = loaded.sys;
-    if loaded.file.is_some() && args.perturb.is_some() {
-        return Err(input_error(format!(
-            "--perturb: not available for a system file ({}) yet: an off-nominal plant is rebuilt from a built-in's parameters",
-            args.system
-        )));
-    }
     if !args.adapter.is_empty() && args.adapter.len() != args.model.len() {
         return Err(input_error(format!(
             "--adapter: give one per --model (`-` for none): {} models, {} adapters",
@@ -328,7 +323,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let plant = args
         .perturb
         .as_deref()
-        .map(|p| llmctrl_eval::plant::Plant::from_file(sys.name(), p))
+        .map(|p| llmctrl_eval::plant::Plant::from_file(sys.as_ref(), p))
         .transpose()
         .map_err(|e| input_error(format!("--perturb {e}")))?;
     if args.limit == Some(0) {
