@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::experts::sqp::{Objective, Terminal};
+
 /// A closed interval [lo, hi] of allowed values.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Interval {
@@ -116,6 +118,28 @@ pub trait System: Send + Sync + 'static {
     /// The state the controller must reach from `s0` (the origin unless the system says otherwise).
     fn target(&self, s0: &[f64]) -> Vec<f64> {
         vec![0.0; s0.len()]
+    }
+
+    /// The hard condition on the final state of the expert's problem, for the state `target`
+    /// it must reach: none by default; detumbling's s_N = target, orbit raising's circular
+    /// orbit, a system file's `[expert] terminal`.
+    fn terminal_condition(&self, _target: &[f64]) -> Terminal {
+        Terminal::Free
+    }
+
+    /// What the generic expert (`experts::solve` on a system without a solver of its own)
+    /// optimises, when it is not J with the caller's weights around the target: a system
+    /// file's `[expert] objective`. `None` (the default) is J.
+    fn expert_objective(&self) -> Option<Objective> {
+        None
+    }
+
+    /// The control of the system's own warm-start law at time `t` (s) and state `s`, run in
+    /// closed loop on the zero-order hold to give the generic expert's initial controls: a
+    /// system file's `[expert] warm_start`. `None` (the default): the expert starts from the
+    /// saturated LQR at the target.
+    fn warm_start_control(&self, _t: f64, _s: &[f64]) -> Option<Vec<f64>> {
+        None
     }
 
     /// Why `s` is not a state this system can start from, if it is not: a number that is not

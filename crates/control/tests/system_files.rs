@@ -4,8 +4,8 @@
 
 use std::path::PathBuf;
 
-use llmctrl_control::cost::CostWeights;
-use llmctrl_control::experts;
+use llmctrl_control::cost::{evaluate, signed_angle, CostWeights};
+use llmctrl_control::experts::{self, Method};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::{jacobians_by_differences, System};
 use llmctrl_control::systems::{by_name, FileErrorKind, FileSystem, SystemFileError};
@@ -158,25 +158,48 @@ fn builtins_as_files_give_the_analytic_jacobians() {
     }
 }
 
+/// J of the file's expert and the built-in's from the same start, and the largest difference
+/// in their controls.
+fn expert_costs(
+    f: &FileSystem,
+    b: &dyn System,
+    s0: &[f64],
+    method: Option<Method>,
+) -> (f64, f64, f64) {
+    let sf = experts::solve(f, s0, None, &CostWeights::for_system(f))
+        .unwrap_or_else(|e| panic!("{} from {s0:?}: {e}", f.name()));
+    let sb = experts::solve(b, s0, method, &CostWeights::for_system(b))
+        .unwrap_or_else(|e| panic!("{} from {s0:?}: {e}", b.name()));
+    let du = sf
+        .controls
+        .iter()
+        .zip(&sb.controls)
+        .map(|(x, y)| signed_angle(x - y).abs())
+        .fold(0.0, f64::max);
+    // The built-in's target can depend on the start (orbit raising: the circular orbit its
+    // expert reaches); J is measured against it for both.
+    let jf = evaluate(f, &sf.trajectory, &sb.target, &CostWeights::for_system(b)).cost;
+    (jf, sb.metrics.cost, du)
+}
+
 #[test]
 fn builtins_as_files_get_the_same_expert_cost() {
-    // The file systems get the generic expert (SQP warm-started by LQR at the target); the
-    // double integrator's built-in expert is the saturated LQR and Van der Pol's the same SQP.
+    // Double integrator and Van der Pol: the files get the generic expert (SQP warm-started
+    // by the saturated LQR); the built-in's is the saturated LQR and the same SQP.
+    // Detumbling: the file states s_N = target as a hard condition ([expert] terminal); the
+    // built-in solves the same problem by Pontryagin shooting polished by the SQP.
     let mut rng = Rng(99);
-    for (file, name) in [MIRRORS[0], MIRRORS[1]] {
+    for (file, name) in MIRRORS[..3].iter().copied() {
         let f = example(file);
         let b = by_name(name).unwrap();
-        let mut starts = vec![vec![0.5, -0.3]];
+        let mut starts = vec![vec![0.5, -0.3, 0.2][..b.state_dim()].to_vec()];
         starts.extend((0..4).map(|_| rng.state(b.as_ref())));
         for s0 in starts {
-            let jf = experts::solve(&f, &s0, None, &CostWeights::for_system(&f))
-                .unwrap()
-                .metrics
-                .cost;
-            let jb = experts::solve(b.as_ref(), &s0, None, &CostWeights::for_system(b.as_ref()))
-                .unwrap()
-                .metrics
-                .cost;
+            let (jf, jb, du) = expert_costs(&f, b.as_ref(), &s0, None);
+            eprintln!(
+                "{file} from {s0:?}: J {jf} vs {jb} (difference {:.1e}, controls {du:.1e})",
+                jf - jb
+            );
             assert!(
                 (jf - jb).abs() <= 1e-8,
                 "{file} from {s0:?}: J {jf} vs {jb}"
@@ -190,6 +213,92 @@ fn builtins_as_files_get_the_same_expert_cost() {
         .metrics
         .cost;
     assert!((j - 0.71087).abs() < 5e-6, "J = {j}");
+}
+
+#[test]
+fn the_orbit_file_gets_the_built_in_maximum_radius_transfer() {
+    // The file maximises r(T) on a circular final orbit from the tangential guess written as
+    // a warm-start law: the built-in's `Method::Sqp` path from the same guess, so the same J
+    // from every start. The built-in's default path starts the same SQP from Pontryagin
+    // shooting instead.
+    let f = example("orbit_raising.toml");
+    let b = by_name("orbit_raising").unwrap();
+    let w = CostWeights::for_system(&f);
+    let mut rng = Rng(2024);
+    // Starts as the built-in draws them (DESIGN.md §3: v within 3 % of circular), and starts
+    // from the file's wider box (v in [0.95, 1.05] whatever r).
+    let mut builtin_starts = vec![vec![1.0, 0.0, 1.0]];
+    builtin_starts.extend((0..4).map(|_| {
+        let r = rng.in_range(0.95, 1.05);
+        vec![
+            r,
+            rng.in_range(-0.03, 0.03),
+            (1.0 / r).sqrt() * rng.in_range(0.97, 1.03),
+        ]
+    }));
+    let box_starts: Vec<Vec<f64>> = (0..4)
+        .map(|_| {
+            f.initial_box()
+                .iter()
+                .map(|i| rng.in_range(i.lo, i.hi))
+                .collect()
+        })
+        .collect();
+    for (s0, from_builtin_draw) in builtin_starts
+        .iter()
+        .map(|s| (s, true))
+        .chain(box_starts.iter().map(|s| (s, false)))
+    {
+        let sf = experts::solve(&f, s0, None, &w).unwrap_or_else(|e| panic!("{s0:?}: {e}"));
+        let s = sf.final_state();
+        assert!(
+            s[1].abs() < 1e-8 && (s[2] - (1.0 / s[0]).sqrt()).abs() < 1e-8,
+            "not circular: {s:?}"
+        );
+        let (jf, jb, du) = expert_costs(&f, b.as_ref(), s0, Some(Method::Sqp));
+        eprintln!(
+            "orbit from {s0:?} vs the built-in SQP: J {jf} vs {jb} (difference {:.1e}, controls {du:.1e})",
+            jf - jb
+        );
+        assert!((jf - jb).abs() <= 1e-8, "{s0:?}: J {jf} vs {jb}");
+        assert!(du <= 1e-8, "{s0:?}: controls differ by {du}");
+
+        let pmp = experts::solve(b.as_ref(), s0, None, &w).unwrap();
+        let (jf, jb, du) = expert_costs(&f, b.as_ref(), s0, None);
+        let dr = s[0] - pmp.final_state()[0];
+        eprintln!(
+            "orbit from {s0:?} vs the built-in default (Pontryagin + SQP): r(T) difference {dr:.1e}, J {jf} vs {jb} (difference {:.1e}, controls {du:.1e})",
+            jf - jb
+        );
+        // Pontryagin's is the maximum: no start gives more.
+        assert!(
+            dr <= 1e-10,
+            "{s0:?}: r(T) {} above {}",
+            s[0],
+            pmp.final_state()[0]
+        );
+        if from_builtin_draw {
+            // The same maximum of r(T). J is not what either maximises: r(T) is so flat at
+            // its maximum that control differences of 1e-5 change it by less than the
+            // shooting's integration error, and both SQPs stop there (each re-polished by the
+            // other stays put), so J, not flat there, differs at about 1e-6.
+            assert!(
+                dr.abs() <= 1e-10,
+                "{s0:?}: r(T) {} vs {}",
+                s[0],
+                pmp.final_state()[0]
+            );
+            assert!((jf - jb).abs() <= 1e-5, "{s0:?}: J {jf} vs {jb}");
+            assert!(du <= 1e-4, "{s0:?}: controls differ by {du}");
+        }
+    }
+    // DESIGN.md §4: from (1, 0, 1) with 10 held angles and T = 4, r_f ≈ 1.7960.
+    let sf = experts::solve(&f, &[1.0, 0.0, 1.0], None, &w).unwrap();
+    assert!(
+        (sf.final_state()[0] - 1.7960).abs() < 5e-4,
+        "{:?}",
+        sf.final_state()
+    );
 }
 
 #[test]

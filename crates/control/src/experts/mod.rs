@@ -18,7 +18,7 @@ use crate::cost::{evaluate, CostWeights, Metrics};
 use crate::rollout::{Simulator, Trajectory};
 use crate::system::System;
 use crate::systems::{Detumbling, OrbitRaising};
-use sqp::{solve_sqp, Hessian, Objective, SqpOptions, Terminal};
+use sqp::{solve_sqp, Hessian, Objective, Penalty, SqpOptions, Terminal};
 
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ExpertError {
@@ -94,19 +94,10 @@ impl Solution {
     }
 }
 
-/// The hard terminal condition of a system's problem, if it has one.
-pub fn terminal_condition(sys: &dyn System, target: &[f64]) -> Terminal {
-    if sys.as_any().is::<Detumbling>() {
-        Terminal::State(target.to_vec())
-    } else if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
-        Terminal::CircularOrbit { mu: o.params.mu }
-    } else {
-        Terminal::Free
-    }
-}
-
 /// Solves the control problem from `s0` with `method` (the system's default when `None`),
-/// minimising J with weights `w`.
+/// minimising J with weights `w`, or the system's own objective where it states one
+/// ([`System::expert_objective`]), subject to its terminal condition
+/// ([`System::terminal_condition`]).
 pub fn solve(
     sys: &dyn System,
     s0: &[f64],
@@ -122,7 +113,7 @@ pub fn solve(
     if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
         return match method.unwrap_or(Method::Pmp) {
             Method::Pmp => orbit_max_radius(o, s0),
-            Method::Sqp => orbit_sqp(o, s0, &tangential_guess(o)),
+            Method::Sqp => orbit_sqp(o, s0, &tangential_guess(o), &bfgs_from_a_guess()),
             Method::Lqr => Err(ExpertError::Unsupported {
                 method: "lqr",
                 system: "orbit_raising",
@@ -140,18 +131,24 @@ pub fn solve(
                     .excess(a * 1.000001)
                     > 0.0
             });
-            if saturated || !matches!(terminal_condition(sys, &target), Terminal::Free) {
-                // Clipped LQR is no longer optimal: polish it on the true problem.
-                polish(sys, s0, &target, w, &sol.controls, Method::Lqr, None)
+            let own_problem = sys.expert_objective().is_some()
+                || !matches!(sys.terminal_condition(&target), Terminal::Free);
+            if saturated || own_problem {
+                // Clipped LQR is no longer optimal, and LQR knows neither another objective
+                // nor a hard terminal condition: polish it on the true problem.
+                optimise(sys, s0, &target, w, &sol.controls, Method::Lqr)
             } else {
                 Ok(sol)
             }
         }
         Method::Sqp => {
-            let init = lqr_saturated(sys, s0, &target, w)
-                .map(|s| s.controls)
-                .unwrap_or_else(|_| vec![0.0; sys.steps() * sys.control_dim()]);
-            polish(sys, s0, &target, w, &init, Method::Sqp, None)
+            let init = match warm_start(sys, s0)? {
+                Some(controls) => controls,
+                None => lqr_saturated(sys, s0, &target, w)
+                    .map(|s| s.controls)
+                    .unwrap_or_else(|_| vec![0.0; sys.steps() * sys.control_dim()]),
+            };
+            optimise(sys, s0, &target, w, &init, Method::Sqp)
         }
         Method::Pmp => {
             let d = sys
@@ -174,6 +171,67 @@ pub fn solve(
             )
         }
     }
+}
+
+/// The system's own warm-start law ([`System::warm_start_control`]) run in closed loop on the
+/// zero-order hold, each control admitted to its bounds (clipped, angles wrapped); `None` when
+/// the system has no law of its own.
+pub fn warm_start(sys: &dyn System, s0: &[f64]) -> Result<Option<Vec<f64>>, ExpertError> {
+    if sys.warm_start_control(0.0, s0).is_none() {
+        return Ok(None);
+    }
+    let dt = sys.step_s();
+    let m = sys.control_dim();
+    Simulator::default()
+        .closed_loop(sys, s0, |k, s| {
+            // NaN (never reached: the law answered at step 0) fails the closed loop loudly.
+            sys.warm_start_control(k as f64 * dt, s)
+                .unwrap_or_else(|| vec![f64::NAN; m])
+        })
+        .map(Some)
+        .map_err(|e| ExpertError::Simulation(format!("warm start closed loop: {e}")))
+}
+
+/// The SQP for an objective without curvature of its own (a final radius, a file's `maximize`)
+/// from a rough guess: the BFGS Hessian, which learns the constraints' curvature as it goes,
+/// and Powell's penalty rule, without which the orbit transfer from the tangential guess
+/// takes 322 iterations from (1, 0, 1) and fails from 2 of 3 starts in the initial box. With
+/// it, 60 of 60 converge, in 47 to 255 iterations.
+fn bfgs_from_a_guess() -> SqpOptions {
+    SqpOptions {
+        hessian: Hessian::Bfgs,
+        penalty: Penalty::Powell,
+        max_iterations: 500,
+        ..SqpOptions::default()
+    }
+}
+
+/// The SQP from `init` on the system's own problem: its objective where it states one (with
+/// the BFGS Hessian, since such an objective has no curvature model of its own, as for orbit
+/// raising), J with weights `w` otherwise; its terminal condition either way.
+fn optimise(
+    sys: &dyn System,
+    s0: &[f64],
+    target: &[f64],
+    w: &CostWeights,
+    init: &[f64],
+    method: Method,
+) -> Result<Solution, ExpertError> {
+    let Some(objective) = sys.expert_objective() else {
+        return polish(sys, s0, target, w, init, method, None);
+    };
+    let terminal = sys.terminal_condition(target);
+    let res = solve_sqp(sys, s0, init, &objective, &terminal, &bfgs_from_a_guess())?;
+    solution(
+        sys,
+        s0,
+        method,
+        res.controls,
+        target.to_vec(),
+        w,
+        res.iterations,
+        None,
+    )
 }
 
 /// Saturated finite-horizon LQR about the target, run in closed loop on the true dynamics.
@@ -246,7 +304,7 @@ pub fn polish(
         weights: w.clone(),
         target: target.to_vec(),
     };
-    let terminal = terminal_condition(sys, target);
+    let terminal = sys.terminal_condition(target);
     let res = solve_sqp(sys, s0, init, &objective, &terminal, &SqpOptions::default())?;
     solution(
         sys,
@@ -272,15 +330,15 @@ fn tangential_guess(sys: &OrbitRaising) -> Vec<f64> {
 }
 
 /// The 10-angle maximum-radius transfer by SQP from `init`, with circular terminal conditions.
-fn orbit_sqp(sys: &OrbitRaising, s0: &[f64], init: &[f64]) -> Result<Solution, ExpertError> {
+fn orbit_sqp(
+    sys: &OrbitRaising,
+    s0: &[f64],
+    init: &[f64],
+    opts: &SqpOptions,
+) -> Result<Solution, ExpertError> {
     let objective = Objective::MaximizeFinal { index: 0 };
-    let terminal = Terminal::CircularOrbit { mu: sys.params.mu };
-    let opts = SqpOptions {
-        hessian: Hessian::Bfgs,
-        max_iterations: 200,
-        ..SqpOptions::default()
-    };
-    let res = solve_sqp(sys, s0, init, &objective, &terminal, &opts)?;
+    let terminal = sys.terminal_condition(&[]);
+    let res = solve_sqp(sys, s0, init, &objective, &terminal, opts)?;
     let traj = Simulator::default()
         .rollout(sys, s0, &res.controls)
         .map_err(|e| ExpertError::Simulation(e.to_string()))?;
@@ -302,7 +360,14 @@ fn orbit_sqp(sys: &OrbitRaising, s0: &[f64], init: &[f64]) -> Result<Solution, E
 /// orbit it reaches.
 pub fn orbit_max_radius(sys: &OrbitRaising, s0: &[f64]) -> Result<Solution, ExpertError> {
     let pmp = pmp::orbit_pmp(sys, s0)?;
-    let mut sol = orbit_sqp(sys, s0, &pmp.zoh_controls)?;
+    // From Pontryagin's near-optimal angles the monotone penalty converges in about 50
+    // iterations; these are the settings the built-in's demonstrations were made with.
+    let opts = SqpOptions {
+        hessian: Hessian::Bfgs,
+        max_iterations: 200,
+        ..SqpOptions::default()
+    };
+    let mut sol = orbit_sqp(sys, s0, &pmp.zoh_controls, &opts)?;
     sol.method = Method::Pmp;
     sol.pmp_residual = Some(pmp.residual);
     Ok(sol)

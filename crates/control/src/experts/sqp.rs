@@ -17,6 +17,7 @@ use super::qp::solve_qp;
 use super::sensitivity::{step_sensitivity, StepSensitivity};
 use super::ExpertError;
 use crate::cost::{signed_angle, CostWeights};
+use crate::expr::Program;
 use crate::rollout::Simulator;
 use crate::system::System;
 
@@ -30,6 +31,11 @@ pub enum Objective {
     },
     /// −s_N[index]: maximise one final state component (the radius in orbit raising).
     MaximizeFinal { index: usize },
+    /// φ(T, s_N), one compiled expression in the time and the final state (no controls),
+    /// minimised, or maximised when `maximize` (a system file's `objective`). Its gradient
+    /// comes from the program's forward-mode differentiation; it has no curvature model of its
+    /// own, so it wants the BFGS Hessian.
+    FinalExpression { program: Program, maximize: bool },
 }
 
 /// A hard condition on the final state.
@@ -42,14 +48,34 @@ pub enum Terminal {
     CircularOrbit {
         mu: f64,
     },
+    /// c(T, s_N) = 0 for every output of a compiled program in the time and the final state
+    /// (no controls): a system file's `terminal` expressions. C comes from the program's
+    /// forward-mode differentiation.
+    Expressions(Program),
 }
 
 impl Terminal {
-    /// c(s) and its Jacobian C (rows × n, row-major).
-    fn eval(&self, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    /// Number of conditions.
+    pub fn count(&self, state_dim: usize) -> usize {
+        match self {
+            Terminal::Free => 0,
+            Terminal::State(_) => state_dim,
+            Terminal::CircularOrbit { .. } => 2,
+            Terminal::Expressions(p) => p.outputs(),
+        }
+    }
+
+    /// c(t, s) and its Jacobian C (rows × n, row-major), at the final time `t`.
+    fn eval(&self, t: f64, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let n = s.len();
         match self {
             Terminal::Free => (Vec::new(), Vec::new()),
+            Terminal::Expressions(p) => {
+                let rows = p.outputs();
+                let (mut c, mut jac) = (vec![0.0; rows], vec![0.0; rows * n]);
+                p.eval_jacobian(t, s, &[], &mut c, &mut jac, &mut []);
+                (c, jac)
+            }
             Terminal::State(t) => {
                 let mut jac = vec![0.0; n * n];
                 for i in 0..n {
@@ -74,12 +100,28 @@ pub enum Hessian {
     Bfgs,
 }
 
+/// How the ℓ1 merit function's penalty ν follows the multipliers λ of each QP step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Penalty {
+    /// ν = max(ν, 1.5‖λ‖∞): never decreases.
+    Monotone,
+    /// ν = max(1.5‖λ‖∞, (ν + 1.5‖λ‖∞)/2): may halve towards the current multipliers
+    /// (Powell 1978, "A fast algorithm for nonlinearly constrained optimization"). Where the
+    /// first QPs of a BFGS model still untrained give multipliers far above the optimum's, a
+    /// monotone ν stays that large, weights the constraint violation of every full step
+    /// heavily enough for the line search to cut it to 1/100 for hundreds of iterations
+    /// (orbit raising from the tangential guess: 322 iterations from (1, 0, 1), no convergence
+    /// in 500 from 2 of 3 starts in the initial box); this rule converges in about 50.
+    Powell,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct SqpOptions {
     pub max_iterations: usize,
     /// Stop when the control step and the constraint violation are both below this.
     pub tolerance: f64,
     pub hessian: Hessian,
+    pub penalty: Penalty,
     /// Integration settings of the shooting steps.
     pub sim: Simulator,
 }
@@ -90,6 +132,7 @@ impl Default for SqpOptions {
             max_iterations: 100,
             tolerance: 1e-9,
             hessian: Hessian::GaussNewton,
+            penalty: Penalty::Monotone,
             // Tighter than the rollouts' 1e-8: the line search compares merits that differ
             // by less than the integration noise near convergence.
             sim: Simulator {
@@ -149,6 +192,10 @@ impl Problem<'_> {
     fn a_off(&self, k: usize) -> usize {
         self.steps * self.n + k * self.m
     }
+    /// T, the time of the final state.
+    fn t_final(&self) -> f64 {
+        self.sys.horizon_s()
+    }
     fn node<'z>(&'z self, z: &'z [f64], k: usize) -> &'z [f64] {
         if k == 0 {
             self.s0
@@ -176,7 +223,7 @@ impl Problem<'_> {
             defects.extend(s.end.iter().zip(next).map(|(f, s)| f - s));
             sens.push(s);
         }
-        let (term, term_jac) = self.terminal.eval(self.node(z, self.steps));
+        let (term, term_jac) = self.terminal.eval(self.t_final(), self.node(z, self.steps));
         Ok(Linearization {
             sens,
             defects,
@@ -210,7 +257,7 @@ impl Problem<'_> {
                 .map(|(f, s)| (f - s).abs())
                 .sum::<f64>();
         }
-        let (term, _) = self.terminal.eval(self.node(z, self.steps));
+        let (term, _) = self.terminal.eval(self.t_final(), self.node(z, self.steps));
         Ok(total + term.iter().map(|c| c.abs()).sum::<f64>())
     }
 
@@ -254,6 +301,15 @@ impl Problem<'_> {
                 j
             }
             Objective::MaximizeFinal { index } => -self.node(z, self.steps)[*index],
+            Objective::FinalExpression { program, maximize } => {
+                let mut phi = [0.0];
+                program.eval(self.t_final(), self.node(z, self.steps), &[], &mut phi);
+                if *maximize {
+                    -phi[0]
+                } else {
+                    phi[0]
+                }
+            }
         }
     }
 
@@ -279,6 +335,22 @@ impl Problem<'_> {
                 }
             }
             Objective::MaximizeFinal { index } => g[self.s_off(self.steps) + index] = -1.0,
+            Objective::FinalExpression { program, maximize } => {
+                let n = self.n;
+                let (mut phi, mut grad) = ([0.0], vec![0.0; n]);
+                program.eval_jacobian(
+                    self.t_final(),
+                    self.node(z, self.steps),
+                    &[],
+                    &mut phi,
+                    &mut grad,
+                    &mut [],
+                );
+                let sign = if *maximize { -1.0 } else { 1.0 };
+                for (i, d) in grad.iter().enumerate() {
+                    g[self.s_off(self.steps) + i] = sign * d;
+                }
+            }
         }
         g
     }
@@ -505,7 +577,11 @@ pub fn solve_sqp(
             .chain(&step.mu)
             .map(|v| v.abs())
             .fold(0.0, f64::max);
-        nu_pen = f64::max(nu_pen, 1.5 * mult_max + 1e-3);
+        let wanted = 1.5 * mult_max + 1e-3;
+        nu_pen = match opts.penalty {
+            Penalty::Monotone => f64::max(nu_pen, wanted),
+            Penalty::Powell => f64::max(wanted, 0.5 * (nu_pen + wanted)),
+        };
         let viol1: f64 = lin.defects.iter().chain(&lin.term).map(|v| v.abs()).sum();
         let merit0 = p.objective(&z) + nu_pen * viol1;
         let grad = p.gradient(&z);

@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::experts::sqp::Terminal;
 use crate::system::{Channel, Interval, System};
 
 /// Parameters of the rigid-body detumbling problem; `Default` holds the paper's values.
@@ -123,5 +124,9 @@ impl System for Detumbling {
             0.0,
         ]);
         dfda.copy_from_slice(&[1.0 / j1, 0.0, 0.0, 0.0, 1.0 / j2, 0.0, 0.0, 0.0, 1.0 / j3]);
+    }
+    /// "Bring the spacecraft to rest in exactly T" (DESIGN.md §4): s_N = target, hard.
+    fn terminal_condition(&self, target: &[f64]) -> Terminal {
+        Terminal::State(target.to_vec())
     }
 }

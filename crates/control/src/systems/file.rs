@@ -10,11 +10,13 @@ use std::ops::Range;
 use std::path::Path;
 use std::sync::Mutex;
 
+use serde::de::{self, Deserializer, SeqAccess, Visitor};
 use serde::Deserialize;
 use toml::Spanned;
 
 use crate::cost::CostWeights;
-use crate::expr::{Binding, ExprErrorKind, Func, Program, Scope, RESERVED};
+use crate::experts::sqp::{Objective, Terminal};
+use crate::expr::{Binding, ExprError, ExprErrorKind, Func, Program, Scope, RESERVED};
 use crate::system::{Channel, Interval, System};
 
 /// Everything wrong with a system file that llmctrl can name.
@@ -148,6 +150,37 @@ pub struct FileSystem {
     target: Vec<f64>,
     initial: Vec<Interval>,
     prompt: PromptWords,
+    expert: Expert,
+}
+
+/// The `[expert]` section, compiled: what the generic expert solves where the file says more
+/// than "J on a free final state, from the LQR at the target".
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Expert {
+    /// `maximize <expr>` or `minimize <expr>`; `None`: J of `[cost]`.
+    objective: Option<FinalObjective>,
+    terminal: FinalCondition,
+    /// One law per control, as written, compiled into one program (one output per control).
+    warm_start: Option<(Vec<String>, Program)>,
+}
+
+/// An objective in the final state: φ(T, s_N), as written.
+#[derive(Debug, Clone, PartialEq)]
+struct FinalObjective {
+    maximize: bool,
+    text: String,
+    program: Program,
+}
+
+/// The hard condition on the final state.
+#[derive(Debug, Clone, Default, PartialEq)]
+enum FinalCondition {
+    #[default]
+    Free,
+    /// `terminal = "target"`: s_N = the file's target.
+    Target,
+    /// `terminal = [...]`: each expression, as written, is zero at (T, s_N).
+    Zero(Vec<String>, Program),
 }
 
 // ---- the file as written -------------------------------------------------------------------
@@ -170,6 +203,47 @@ struct RawFile {
     initial: Option<BTreeMap<Spanned<String>, Spanned<Vec<f64>>>>,
     #[serde(default)]
     prompt: RawPrompt,
+    #[serde(default)]
+    expert: RawExpert,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawExpert {
+    objective: Option<Spanned<String>>,
+    terminal: Option<Spanned<Texts>>,
+    warm_start: Option<Spanned<Texts>>,
+}
+
+/// One string, or a list of strings each with its own place in the file. (A derived untagged
+/// enum would buffer the value and lose the inner spans, so this visits the value itself.)
+#[derive(Debug)]
+enum Texts {
+    One(String),
+    Many(Vec<Spanned<String>>),
+}
+
+impl<'de> Deserialize<'de> for Texts {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Texts;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a string or a list of strings")
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<Texts, E> {
+                Ok(Texts::One(v.to_string()))
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Texts, A::Error> {
+                let mut out = Vec::new();
+                while let Some(x) = seq.next_element::<Spanned<String>>()? {
+                    out.push(x);
+                }
+                Ok(Texts::Many(out))
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -360,6 +434,29 @@ impl FileSystem {
         &self.prompt
     }
 
+    /// `[expert] objective` as written: `Some((true, "r"))` for `maximize r`; `None` for J.
+    pub fn objective_text(&self) -> Option<(bool, &str)> {
+        self.expert
+            .objective
+            .as_ref()
+            .map(|o| (o.maximize, o.text.as_str()))
+    }
+
+    /// `[expert] terminal` as written: `None` for a free final state, `Some([])` for
+    /// `"target"`, else the expressions.
+    pub fn terminal_text(&self) -> Option<&[String]> {
+        match &self.expert.terminal {
+            FinalCondition::Free => None,
+            FinalCondition::Target => Some(&[]),
+            FinalCondition::Zero(texts, _) => Some(texts),
+        }
+    }
+
+    /// `[expert] warm_start` as written, one law per control; `None`: the LQR warm start.
+    pub fn warm_start_text(&self) -> Option<&[String]> {
+        self.expert.warm_start.as_ref().map(|(t, _)| t.as_slice())
+    }
+
     /// This system over `steps` held controls and `horizon_s` seconds: what is left of the
     /// problem when a closed loop replans part-way (the built-ins do this through their
     /// config's `steps` and `horizon_s`).
@@ -434,10 +531,70 @@ impl FileSystem {
                 at: format!("with {}", set.join(", ")),
             }));
         }
+        let expert = self
+            .expert
+            .recompile(&self.states, &parameters)
+            .map_err(|(field, e)| {
+                fault(FileErrorKind::Expression {
+                    field,
+                    error: e.kind,
+                })
+            })?;
         Ok(Self {
             parameters,
             program,
+            expert,
             ..self.clone()
+        })
+    }
+}
+
+impl Expert {
+    /// The same section compiled with other parameter values (they are folded into the
+    /// programs as constants). The texts compiled once already, so an error here is one the
+    /// new values cause; it names the field.
+    fn recompile(
+        &self,
+        states: &[Channel],
+        parameters: &[(&str, f64)],
+    ) -> Result<Expert, (String, ExprError)> {
+        let mut scope = Scope::new(states.len(), 0);
+        for (i, c) in states.iter().enumerate() {
+            scope.bind(&c.symbol, Binding::State(i));
+        }
+        for (k, v) in parameters {
+            scope.bind(k, Binding::Value(*v));
+        }
+        let compile = |texts: &[&str], field: &dyn Fn(usize) -> String| {
+            Program::compile(texts, &scope).map_err(|e| (field(e.expr), e))
+        };
+        let objective = match &self.objective {
+            None => None,
+            Some(o) => Some(FinalObjective {
+                program: compile(&[o.text.as_str()], &|_| "expert.objective".into())?,
+                ..o.clone()
+            }),
+        };
+        let terminal = match &self.terminal {
+            FinalCondition::Zero(texts, _) => {
+                let t: Vec<&str> = texts.iter().map(String::as_str).collect();
+                let program = compile(&t, &|i| format!("expert.terminal[{i}]"))?;
+                FinalCondition::Zero(texts.clone(), program)
+            }
+            other => other.clone(),
+        };
+        let warm_start = match &self.warm_start {
+            None => None,
+            Some((texts, _)) => {
+                let t: Vec<&str> = texts.iter().map(String::as_str).collect();
+                let program = compile(&t, &|i| format!("expert.warm_start[{i}]"))?;
+                Some((texts.clone(), program))
+            }
+        };
+        Ok(Expert {
+            objective,
+            terminal,
+            warm_start,
         })
     }
 }
@@ -715,6 +872,24 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
         }
     }
 
+    // 7. The expert's problem, where `[expert]` states one.
+    let param_values: Vec<(&str, f64)> = params
+        .iter()
+        .map(|(k, v)| (k.get_ref().as_str(), *v.get_ref()))
+        .collect();
+    let expert = expert_section(
+        src,
+        &raw.expert,
+        &ProblemShape {
+            states: &states,
+            controls: &controls,
+            parameters: &param_values,
+            target: &target,
+            steps: steps as usize,
+            horizon_s,
+        },
+    )?;
+
     let unit_words = |raw: &[Spanned<RawChannel>]| -> Vec<String> {
         raw.iter()
             .map(|c| {
@@ -759,7 +934,310 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
         target,
         initial,
         prompt,
+        expert,
     })
+}
+
+// ---- the [expert] section -----------------------------------------------------------------
+
+/// What the `[expert]` checks need to know of the rest of the file.
+struct ProblemShape<'a> {
+    states: &'a [Channel],
+    controls: &'a [Channel],
+    parameters: &'a [(&'a str, f64)],
+    target: &'a [f64],
+    steps: usize,
+    horizon_s: f64,
+}
+
+impl ProblemShape<'_> {
+    /// The names `[expert]` expressions may use: t, the states and the parameters. Controls
+    /// are left out: the objective and terminal conditions see the final state only, and a
+    /// warm-start law computes the controls.
+    fn scope(&self) -> Scope {
+        let mut scope = Scope::new(self.states.len(), 0);
+        for (i, c) in self.states.iter().enumerate() {
+            scope.bind(&c.symbol, Binding::State(i));
+        }
+        for (k, v) in self.parameters {
+            scope.bind(k, Binding::Value(*v));
+        }
+        scope
+    }
+
+    /// "r = 1.8, u = 0, v = 0.745, t = 4" for messages.
+    fn at_words(&self, t: f64) -> String {
+        let pairs: Vec<String> = self
+            .states
+            .iter()
+            .zip(self.target)
+            .map(|(c, x)| format!("{} = {x}", c.symbol))
+            .collect();
+        format!("{}, t = {t}", pairs.join(", "))
+    }
+}
+
+/// One `[expert]` expression: its name in messages, its text, and where that text starts in
+/// the file (`None`: the text is not verbatim in the file, e.g. it has escapes; errors then
+/// point at `fallback`).
+struct Piece<'a> {
+    field: String,
+    text: &'a str,
+    start: Option<usize>,
+    fallback: usize,
+}
+
+impl Piece<'_> {
+    /// The position in the file of byte `offset` of the text.
+    fn at(&self, offset: usize) -> usize {
+        self.start.map_or(self.fallback, |s| s + offset)
+    }
+}
+
+/// The pieces of a string value at `span` holding `value`, from byte `skip` on (after a
+/// keyword such as `maximize`).
+fn piece<'a>(
+    src: &Source,
+    field: String,
+    span: &Range<usize>,
+    value: &'a str,
+    skip: usize,
+) -> Piece<'a> {
+    let (start, exact) = src.string_start(span, value);
+    Piece {
+        field,
+        text: &value[skip..],
+        start: exact.then_some(start + skip),
+        fallback: start,
+    }
+}
+
+/// What a control's name means in each kind of `[expert]` expression, for the error.
+const NO_CONTROLS_OBJECTIVE: &str =
+    "the objective is a function of the final state: the states, the parameters and t (= T)";
+const NO_CONTROLS_TERMINAL: &str =
+    "a terminal condition is a function of the final state: the states, the parameters and t (= T)";
+const NO_CONTROLS_WARM_START: &str =
+    "a warm-start law gives the controls from t, the states and the parameters";
+
+/// Compiles `pieces` (one output each) in the `[expert]` scope.
+fn compile_pieces(
+    src: &Source,
+    pieces: &[Piece],
+    shape: &ProblemShape,
+    no_controls: &str,
+) -> Result<Program, SystemFileError> {
+    let texts: Vec<&str> = pieces.iter().map(|p| p.text).collect();
+    Program::compile(&texts, &shape.scope()).map_err(|ExprError { expr, offset, kind }| {
+        let p = &pieces[expr];
+        if let ExprErrorKind::UnknownName { name, .. } = &kind {
+            if shape.controls.iter().any(|c| &c.symbol == name) {
+                return src.invalid(
+                    p.at(offset),
+                    format!("in `{}`: `{name}` is a control; {no_controls}", p.field),
+                );
+            }
+        }
+        src.error(
+            p.at(offset),
+            FileErrorKind::Expression {
+                field: p.field.clone(),
+                error: kind,
+            },
+        )
+    })
+}
+
+/// The program's values must be finite at the target (at time `t`), and with `jacobian` its
+/// derivatives too (the SQP linearises the objective and the terminal conditions): a NaN
+/// there is almost always a mistake in the file, as for the dynamics.
+fn check_finite_at_target(
+    src: &Source,
+    pieces: &[Piece],
+    program: &Program,
+    shape: &ProblemShape,
+    t: f64,
+    jacobian: bool,
+) -> Result<(), SystemFileError> {
+    let n = shape.states.len();
+    if let Some(nf) = program.find_non_finite(t, shape.target, &[]) {
+        let p = &pieces[nf.expr];
+        return Err(src.error(
+            p.at(nf.span.start),
+            FileErrorKind::NonFiniteAtTarget {
+                field: p.field.clone(),
+                text: p.text[nf.span.clone()].to_string(),
+                what: nf.what,
+                at: shape.at_words(t),
+            },
+        ));
+    }
+    if !jacobian {
+        return Ok(());
+    }
+    let rows = program.outputs();
+    let (mut f, mut ds) = (vec![0.0; rows], vec![0.0; rows * n]);
+    program.eval_jacobian(t, shape.target, &[], &mut f, &mut ds, &mut []);
+    for (i, p) in pieces.iter().enumerate() {
+        if let Some(j) = (0..n).find(|&j| !ds[i * n + j].is_finite()) {
+            return Err(src.error(
+                p.at(0),
+                FileErrorKind::NonFiniteAtTarget {
+                    field: p.field.clone(),
+                    text: p.text.to_string(),
+                    what: format!(
+                        "has a derivative with respect to `{}` that is not finite (sqrt or a power below 1 at zero?)",
+                        shape.states[j].symbol
+                    ),
+                    at: shape.at_words(t),
+                },
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Reads and checks `[expert]`: `objective`, `terminal` and `warm_start` (docs/systems.md).
+fn expert_section(
+    src: &Source,
+    raw: &RawExpert,
+    shape: &ProblemShape,
+) -> Result<Expert, SystemFileError> {
+    let (n, m) = (shape.states.len(), shape.controls.len());
+    let mut expert = Expert::default();
+
+    if let Some(obj) = &raw.objective {
+        let value = obj.get_ref();
+        let rest = value.trim_start();
+        let word_end =
+            value.len() - rest.len() + rest.find(char::is_whitespace).unwrap_or(rest.len());
+        let word = value[..word_end].trim_start();
+        let expected = "expected \"cost\" (J of [cost], the default), \"maximize <expression>\" or \"minimize <expression>\" in the final state";
+        let maximize = match word {
+            "cost" if value[word_end..].trim().is_empty() => None,
+            "cost" => {
+                return Err(src.invalid(
+                    obj.span().start,
+                    format!("expert.objective = {value:?}: `cost` takes no expression (it is J of [cost]); {expected}"),
+                ))
+            }
+            "maximize" | "maximise" => Some(true),
+            "minimize" | "minimise" => Some(false),
+            _ => {
+                return Err(src.invalid(
+                    obj.span().start,
+                    format!("expert.objective = {value:?}: unknown objective `{word}`; {expected}"),
+                ))
+            }
+        };
+        if let Some(maximize) = maximize {
+            let p = piece(src, "expert.objective".into(), &obj.span(), value, word_end);
+            let pieces = [p];
+            let program = compile_pieces(src, &pieces, shape, NO_CONTROLS_OBJECTIVE)?;
+            check_finite_at_target(src, &pieces, &program, shape, shape.horizon_s, true)?;
+            expert.objective = Some(FinalObjective {
+                maximize,
+                text: pieces[0].text.trim().to_string(),
+                program,
+            });
+        }
+    }
+
+    if let Some(term) = &raw.terminal {
+        let at = term.span().start;
+        let count = match term.get_ref() {
+            Texts::One(word) if word == "target" => {
+                expert.terminal = FinalCondition::Target;
+                n
+            }
+            Texts::One(word) => {
+                return Err(src.invalid(
+                    at,
+                    format!("expert.terminal = {word:?}: expected \"target\" (the final state equals the target) or a list of expressions in the final state that must be zero, e.g. [\"{}\"]", shape.states[0].symbol),
+                ))
+            }
+            Texts::Many(list) if list.is_empty() => {
+                return Err(src.invalid(
+                    at,
+                    "expert.terminal = []: expected at least one expression (leave `terminal` out for a free final state)".into(),
+                ))
+            }
+            Texts::Many(list) => {
+                let pieces: Vec<Piece> = list
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| piece(src, format!("expert.terminal[{i}]"), &e.span(), e.get_ref(), 0))
+                    .collect();
+                let program = compile_pieces(src, &pieces, shape, NO_CONTROLS_TERMINAL)?;
+                check_finite_at_target(src, &pieces, &program, shape, shape.horizon_s, true)?;
+                expert.terminal = FinalCondition::Zero(
+                    list.iter().map(|e| e.get_ref().clone()).collect(),
+                    program,
+                );
+                list.len()
+            }
+        };
+        // The conditions are equalities on the n final states, met by N·m controls: more
+        // than either and the linearised conditions cannot all be met (their Jacobian has
+        // rank below the count), so the SQP's subproblem has no solution.
+        if count > n {
+            return Err(src.invalid(
+                at,
+                format!("expert.terminal: {count} conditions on {n} final states: over-determined; expected at most {n} (one per state)"),
+            ));
+        }
+        if count > shape.steps * m {
+            return Err(src.invalid(
+                at,
+                format!(
+                    "expert.terminal: {count} conditions but only {} controls ({} steps x {m}) to meet them: over-determined; expected at most {}",
+                    shape.steps * m,
+                    shape.steps,
+                    shape.steps * m
+                ),
+            ));
+        }
+    }
+
+    if let Some(ws) = &raw.warm_start {
+        let at = ws.span().start;
+        let pieces: Vec<Piece> = match ws.get_ref() {
+            Texts::One(text) if m == 1 => {
+                vec![piece(src, "expert.warm_start".into(), &ws.span(), text, 0)]
+            }
+            Texts::Many(list) if list.len() == m => list
+                .iter()
+                .enumerate()
+                .map(|(i, e)| {
+                    piece(
+                        src,
+                        format!("expert.warm_start[{i}]"),
+                        &e.span(),
+                        e.get_ref(),
+                        0,
+                    )
+                })
+                .collect(),
+            other => {
+                let got = match other {
+                    Texts::One(_) => 1,
+                    Texts::Many(list) => list.len(),
+                };
+                let s = if got == 1 { "" } else { "s" };
+                return Err(src.invalid(
+                    at,
+                    format!(
+                        "expert.warm_start: {got} law{s} for {m} controls; expected one expression per control, in order: {}",
+                        symbols(shape.controls)
+                    ),
+                ));
+            }
+        };
+        let program = compile_pieces(src, &pieces, shape, NO_CONTROLS_WARM_START)?;
+        check_finite_at_target(src, &pieces, &program, shape, 0.0, false)?;
+        expert.warm_start = Some((pieces.iter().map(|p| p.text.to_string()).collect(), program));
+    }
+    Ok(expert)
 }
 
 /// The one namespace of states, controls and parameters, which also excludes `t`, `pi`, `e`
@@ -875,5 +1353,30 @@ impl System for FileSystem {
     /// The file's fixed target, whatever the start.
     fn target(&self, _s0: &[f64]) -> Vec<f64> {
         self.target.clone()
+    }
+    /// `[expert] terminal`: `"target"` is s_N = target; a list is c(T, s_N) = 0.
+    fn terminal_condition(&self, target: &[f64]) -> Terminal {
+        match &self.expert.terminal {
+            FinalCondition::Free => Terminal::Free,
+            FinalCondition::Target => Terminal::State(target.to_vec()),
+            FinalCondition::Zero(_, program) => Terminal::Expressions(program.clone()),
+        }
+    }
+    /// `[expert] objective`, when it is not `cost`.
+    fn expert_objective(&self) -> Option<Objective> {
+        self.expert
+            .objective
+            .as_ref()
+            .map(|o| Objective::FinalExpression {
+                program: o.program.clone(),
+                maximize: o.maximize,
+            })
+    }
+    /// `[expert] warm_start` at (t, s), before the controls are brought into their bounds.
+    fn warm_start_control(&self, t: f64, s: &[f64]) -> Option<Vec<f64>> {
+        let (_, program) = self.expert.warm_start.as_ref()?;
+        let mut a = vec![0.0; program.outputs()];
+        program.eval(t, s, &[], &mut a);
+        Some(a)
     }
 }

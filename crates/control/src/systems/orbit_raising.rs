@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::experts::sqp::Terminal;
 use crate::system::{default_check_state, Channel, Interval, System};
 
 /// Parameters of the orbit-raising problem; `Default` holds the classic values (DESIGN.md §3).
@@ -181,6 +182,11 @@ impl System for OrbitRaising {
             ));
         }
         Ok(())
+    }
+    /// The maximum-radius transfer ends on a circular orbit of any radius (DESIGN.md §4):
+    /// u_r = 0 and v = √(μ/r).
+    fn terminal_condition(&self, _target: &[f64]) -> Terminal {
+        Terminal::CircularOrbit { mu: self.params.mu }
     }
     /// The circular orbit the maximum-radius expert reaches from `s0` (DESIGN.md §3).
     fn target(&self, s0: &[f64]) -> Vec<f64> {
