@@ -614,6 +614,12 @@ fn evaluate(
                 .map_err(fault)?;
             if let Some(dir) = &out {
                 llmctrl_eval::write(&eval, Path::new(dir)).map_err(fault)?;
+                if let Some(file) = &loaded.file {
+                    // As `llmctrl eval` does: the report rebuilds the system from this copy.
+                    let copy = Path::new(dir).join(llmctrl_eval::output::SYSTEM_FILE);
+                    llmctrl_eval::output::write_atomic(&copy, file.text.as_bytes())
+                        .map_err(fault)?;
+                }
             }
             let per_state = eval
                 .results

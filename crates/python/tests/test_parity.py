@@ -7,7 +7,7 @@ import json
 import pytest
 
 import llmctrl
-from conftest import PENDULUM, STARTS, state_text
+from conftest import PENDULUM, REPO, STARTS, state_text
 
 SYSTEMS = list(STARTS)
 
@@ -56,6 +56,19 @@ def test_simulate_rolls_out_as_the_command_does(cli, system, tmp_path):
     assert llmctrl.simulate(system, state_text(s0), json.dumps(controls)) == mine
     if len(controls[0]) == 1:
         assert llmctrl.simulate(system, s0, [row[0] for row in controls]) == mine
+
+
+def test_a_relative_system_file_path_simulates_as_the_command_does(cli, monkeypatch):
+    # The path as a user types it in the repository, for the package and the command alike.
+    monkeypatch.chdir(REPO)
+    system, s0 = "examples/systems/pendulum.toml", [0.3, -0.2]
+    controls = [[4.0], [-2.5], [1.0], [0.0], [-1.0], [0.5], [0.25], [0.0], [-0.5], [0.0]]
+    mine = llmctrl.simulate(system, s0, controls)
+    theirs = cli.json(
+        "simulate", "--system", system, "--state", state_text(s0), "--controls", "-", stdin=json.dumps(controls)
+    )
+    assert mine == theirs
+    assert mine == llmctrl.simulate(PENDULUM, s0, controls)
 
 
 @pytest.mark.parametrize("system", SYSTEMS)
@@ -116,8 +129,8 @@ def test_dataset_is_the_commands_byte_for_byte(cli, system, tmp_path):
     assert len(data["train"]) + len(data["eval"]) == 12
 
 
-def test_evaluate_is_eval_completions(cli, tmp_path):
-    system = "van_der_pol"
+@pytest.mark.parametrize("system", ["van_der_pol", PENDULUM])
+def test_evaluate_is_eval_completions(cli, tmp_path, system):
     cli.json("data", "--system", system, "--samples", 40, "--seed", 2, "--out", tmp_path / "d")
     records = [json.loads(l) for l in (tmp_path / "d" / "eval.jsonl").read_text().splitlines()]
     assert len(records) == 4
@@ -142,3 +155,6 @@ def test_evaluate_is_eval_completions(cli, tmp_path):
     llmctrl.evaluate(system, records, texts, source=str(comp), out=str(tmp_path / "e2"))
     assert (tmp_path / "e2" / "per_state.jsonl").read_bytes() == (out / "per_state.jsonl").read_bytes()
     assert json.loads((tmp_path / "e2" / "summary.json").read_text()) == theirs["summary"]
+    if system.endswith(".toml"):
+        # The copy `llmctrl report` rebuilds a system file from.
+        assert (tmp_path / "e2" / "system.toml").read_bytes() == (out / "system.toml").read_bytes()
