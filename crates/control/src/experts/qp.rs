@@ -171,11 +171,15 @@ fn solve_box_qp_primal(
         })
         .collect();
     let max_iter = 50 * n + 50;
+    // After a full step that no bound blocked, x minimises the QP on the working set: the
+    // next step is zero in exact arithmetic, but computed it is rounding noise of the size
+    // cond(H)·ε·|x|, which can exceed any fixed threshold and would be taken again and again.
+    let mut at_minimum = false;
     for iter in 0..max_iter {
         let grad = h * &x + g;
         let free: Vec<usize> = (0..n).filter(|&i| state[i] == Bound::Free).collect();
         let mut step = DVector::zeros(n);
-        if !free.is_empty() {
+        if !free.is_empty() && !at_minimum {
             let hff = DMatrix::from_fn(free.len(), free.len(), |a, b| h[(free[a], free[b])]);
             let rhs = DVector::from_iterator(free.len(), free.iter().map(|&i| -grad[i]));
             let pf = hff.cholesky().ok_or(QpError::Singular)?.solve(&rhs);
@@ -183,7 +187,8 @@ fn solve_box_qp_primal(
                 step[i] = pf[a];
             }
         }
-        if step.amax() <= 1e-14 * (1.0 + x.amax()) {
+        if at_minimum || step.amax() <= 1e-14 * (1.0 + x.amax()) {
+            at_minimum = false;
             // At the minimiser on the working set: release the bound whose multiplier has
             // the wrong sign (a lower bound wants grad ≥ 0, an upper bound grad ≤ 0).
             let mut worst: Option<(usize, f64)> = None;
@@ -243,9 +248,12 @@ fn solve_box_qp_primal(
             }
         }
         x += &step * alpha;
-        if let Some((i, b)) = blocking {
-            x[i] = if b == Bound::Lower { lo[i] } else { hi[i] };
-            state[i] = b;
+        match blocking {
+            Some((i, b)) => {
+                x[i] = if b == Bound::Lower { lo[i] } else { hi[i] };
+                state[i] = b;
+            }
+            None => at_minimum = true,
         }
     }
     Err(QpError::NoConvergence(max_iter))
@@ -295,6 +303,41 @@ mod tests {
                 assert!(grad[i] >= -1e-10);
             } else {
                 assert!(grad[i] <= 1e-10);
+            }
+        }
+    }
+
+    #[test]
+    fn primal_active_set_stops_on_an_unstable_systems_hessian() {
+        // The condensed Hessian of J for an unstable scalar system s_{k+1} = a s_k + u_k held
+        // over 16 steps: H = 2 (TᵀT + r I) with T_ij = a^(i−j) below the diagonal, a = e^0.78
+        // (the upright pendulum's growth over 0.25 s), so its condition number grows like
+        // a^(2(n−1)), about 1e10. After a
+        // full step the recomputed step on the working set is rounding noise far above a
+        // fixed 1e-14, which the method once took again and again until it ran out of
+        // iterations.
+        let (n, a, r) = (16, 0.78f64.exp(), 0.01);
+        let t = DMatrix::from_fn(
+            n,
+            n,
+            |i, j| if i >= j { a.powi((i - j) as i32) } else { 0.0 },
+        );
+        let h = (t.transpose() * &t + DMatrix::identity(n, n) * r) * 2.0;
+        // The gradient of J at u = 0 from s_0 = 3: 2 Tᵀ (a^(k+1) s_0)_k.
+        let g = t.transpose() * DVector::from_fn(n, |i, _| 2.0 * a.powi(i as i32 + 1) * 3.0);
+        let (lo, hi) = ([-6.0; 16], [6.0; 16]);
+        let s = solve_box_qp_primal(&h, &g, &lo, &hi).unwrap();
+        let grad = &h * &s.x + &g;
+        let tol = 1e-9 * (g.amax() + h.amax() * s.x.amax());
+        for i in 0..n {
+            let x = s.x[i];
+            assert!((-6.0..=6.0).contains(&x), "x[{i}] = {x}");
+            if x > -6.0 && x < 6.0 {
+                assert!(grad[i].abs() < tol, "free x[{i}]: gradient {}", grad[i]);
+            } else if x == -6.0 {
+                assert!(grad[i] >= -tol, "x[{i}] at its lower bound: {}", grad[i]);
+            } else {
+                assert!(grad[i] <= tol, "x[{i}] at its upper bound: {}", grad[i]);
             }
         }
     }
