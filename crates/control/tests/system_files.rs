@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use llmctrl_control::cost::{evaluate, signed_angle, CostWeights};
+use llmctrl_control::experts::sqp::Terminal;
 use llmctrl_control::experts::{self, Method};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::{jacobians_by_differences, System};
@@ -28,8 +29,8 @@ fn all_examples() -> Vec<FileSystem> {
         .collect();
     paths.sort();
     assert!(
-        paths.len() >= 7,
-        "expected the seven example files, found {paths:?}"
+        paths.len() >= 8,
+        "expected the eight example files, found {paths:?}"
     );
     paths
         .iter()
@@ -299,6 +300,140 @@ fn the_orbit_file_gets_the_built_in_maximum_radius_transfer() {
         "{:?}",
         sf.final_state()
     );
+}
+
+#[test]
+fn expert_expressions_compute_what_they_say_with_exact_jacobians() {
+    // orbit_raising.toml's terminal ["u", "v - sqrt(mu/r)"] against the built-in circular
+    // orbit condition, and both Jacobians against central differences.
+    let f = example("orbit_raising.toml");
+    let b = by_name("orbit_raising").unwrap();
+    assert_eq!(f.objective_text(), Some((true, "r")));
+    assert_eq!(
+        f.terminal_text(),
+        Some(&["u".to_string(), "v - sqrt(mu/r)".to_string()][..])
+    );
+    let (file_term, builtin_term) = (f.terminal_condition(&[]), b.terminal_condition(&[]));
+    assert!(matches!(file_term, Terminal::Expressions(_)));
+    let mut rng = Rng(31);
+    for _ in 0..50 {
+        let s = rng.state(b.as_ref());
+        let (cf, jf) = file_term.eval(4.0, &s);
+        let (cb, jb) = builtin_term.eval(4.0, &s);
+        assert_relative(&cf, &cb, 1e-15, "terminal values");
+        assert_relative(&jf, &jb, 1e-14, "terminal Jacobians");
+        for j in 0..3 {
+            let h = 1e-6;
+            let (mut sp, mut sm) = (s.clone(), s.clone());
+            sp[j] += h;
+            sm[j] -= h;
+            let (cp, cm) = (file_term.eval(4.0, &sp).0, file_term.eval(4.0, &sm).0);
+            for r in 0..2 {
+                let cd = (cp[r] - cm[r]) / (2.0 * h);
+                assert!(
+                    (jf[r * 3 + j] - cd).abs() < 1e-8,
+                    "dc{r}/ds{j}: {} vs {cd}",
+                    jf[r * 3 + j]
+                );
+            }
+        }
+    }
+    // The warm start is tangential_guess's 0.6 - 1.4 k/N: t/T = k/N at each step's start,
+    // and the angle is wrapped into [0, 2 pi).
+    let init = experts::warm_start(&f, &[1.0, 0.0, 1.0]).unwrap().unwrap();
+    for (k, phi) in init.iter().enumerate() {
+        let want = (0.6 - 1.4 * k as f64 / 10.0).rem_euclid(std::f64::consts::TAU);
+        assert!((phi - want).abs() < 1e-14, "step {k}: {phi} vs {want}");
+    }
+    // detumbling.toml: the final state equals the target.
+    let d = example("detumbling.toml");
+    assert_eq!(
+        d.terminal_condition(&[0.0; 3]),
+        Terminal::State(vec![0.0; 3])
+    );
+    assert_eq!(d.warm_start_text(), None);
+    // A file without [expert] keeps the generic problem: J, a free final state, the LQR.
+    let p = example("pendulum.toml");
+    assert_eq!(p.terminal_condition(&[0.0; 2]), Terminal::Free);
+    assert!(p.expert_objective().is_none() && p.warm_start_control(0.0, &[0.1, 0.0]).is_none());
+}
+
+#[test]
+fn the_swing_up_warm_start_pumps_energy_by_its_formula() {
+    let sys = example("pendulum_swingup.toml");
+    let p: std::collections::HashMap<_, _> = sys.parameters().into_iter().collect();
+    let (m, l, g, b) = (p["m"], p["l"], p["g"], p["b"]);
+    let energy = |s: &[f64]| 0.5 * m * l * l * s[1] * s[1] + m * g * l * (s[0].cos() - 1.0);
+    // The torque bound is below m g l: it cannot hold the pendulum horizontal.
+    let u_max = sys.controls()[0].bounds.hi;
+    assert!(u_max < 0.7 * m * g * l && u_max > 0.5 * m * g * l);
+    let mut rng = Rng(8);
+    for _ in 0..20 {
+        let s = rng.state(&sys);
+        let law = sys.warm_start_control(0.0, &s).unwrap()[0];
+        let want = 6.0 * (-energy(&s) / (m * g * l) * (s[1] + 1.0)).tanh();
+        assert!((law - want).abs() < 1e-13, "{law} vs {want} at {s:?}");
+        // dE/dt = u omega - b omega^2 (the dynamics' own energy balance).
+        let mut ds = [0.0; 2];
+        sys.dynamics(0.0, &s, &[law], &mut ds);
+        let de = m * l * l * s[1] * ds[1] - m * g * l * s[0].sin() * ds[0];
+        assert!(
+            (de - (law * s[1] - b * s[1] * s[1])).abs() < 1e-12,
+            "dE/dt = {de}"
+        );
+    }
+}
+
+#[test]
+fn the_swing_up_expert_brings_the_pendulum_upright_from_its_initial_box() {
+    let sys = example("pendulum_swingup.toml");
+    let w = CostWeights::for_system(&sys);
+    let b = sys.initial_box().to_vec();
+    let mut starts: Vec<Vec<f64>> = vec![
+        vec![std::f64::consts::PI, 0.0],
+        vec![b[0].lo, b[1].lo],
+        vec![b[0].lo, b[1].hi],
+        vec![b[0].hi, b[1].lo],
+        vec![b[0].hi, b[1].hi],
+    ];
+    let mut rng = Rng(77);
+    starts.extend((0..5).map(|_| {
+        vec![
+            rng.in_range(b[0].lo, b[0].hi),
+            rng.in_range(b[1].lo, b[1].hi),
+        ]
+    }));
+    for s0 in starts {
+        let sol = experts::solve(&sys, &s0, None, &w).unwrap_or_else(|e| panic!("{s0:?}: {e}"));
+        eprintln!(
+            "swing-up from {s0:?}: final {:?}, error {:.1e}, J {:.2}, {} SQP iterations",
+            sol.final_state(),
+            sol.metrics.final_error,
+            sol.metrics.cost,
+            sol.sqp_iterations
+        );
+        // Upright at rest: ||s_N - (0, 0)|| (the final_error metric), within 0.01.
+        assert!(
+            sol.metrics.final_error < 0.01,
+            "{s0:?}: final {:?}",
+            sol.final_state()
+        );
+        assert!(
+            sol.metrics.satisfies_constraints(),
+            "{s0:?}: {:?}",
+            sol.metrics.violations
+        );
+        // It had to swing: from hanging the angle crosses pi/2 only with speed, so some step
+        // boundary before the last sees the pendulum moving fast.
+        let fastest = (0..sol.trajectory.steps())
+            .map(|k| sol.trajectory.state(k)[1].abs())
+            .fold(0.0, f64::max);
+        assert!(fastest > 1.0, "{s0:?}: at most {fastest} rad/s");
+        // The SQP improves on its start.
+        let init = experts::warm_start(&sys, &s0).unwrap().unwrap();
+        let traj = Simulator::default().rollout(&sys, &s0, &init).unwrap();
+        assert!(sol.metrics.cost < evaluate(&sys, &traj, &[0.0, 0.0], &w).cost);
+    }
 }
 
 #[test]
@@ -760,4 +895,157 @@ fn other_mistakes_get_their_own_messages() {
             .starts_with("/nonexistent/system.toml: cannot read"),
         "{e}"
     );
+}
+
+// ---- bad [expert] sections: one clear error each ------------------------------------------
+
+/// The valid bad_pendulum file with an `[expert]` section.
+fn pendulum_expert(expert: &str) -> String {
+    pendulum_with(
+        STATES,
+        &format!(
+            "theta_dot = \"omega\"\nomega_dot = \"-g/l*sin(theta) + u\"\n\n[expert]\n{expert}"
+        ),
+    )
+}
+
+#[test]
+fn a_good_expert_section_loads() {
+    let text = pendulum_expert(
+        "objective = \"minimize theta^2\"\nterminal = [\"omega\"]\nwarm_start = \"-2*theta - omega\"",
+    );
+    let sys = FileSystem::from_toml(&text, "ok.toml").unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(sys.objective_text(), Some((false, "theta^2")));
+    assert_eq!(sys.warm_start_control(0.0, &[0.5, 0.25]), Some(vec![-1.25]));
+    let text = pendulum_expert("terminal = \"target\"\nobjective = \"cost\"");
+    let sys = FileSystem::from_toml(&text, "ok.toml").unwrap();
+    assert_eq!(
+        sys.terminal_condition(&[0.0, 0.0]),
+        Terminal::State(vec![0.0, 0.0])
+    );
+    assert!(sys.expert_objective().is_none());
+}
+
+#[test]
+fn an_unknown_name_in_an_expert_expression_is_reported_at_it() {
+    let text = pendulum_expert("terminal = [\"omega\", \"theta - omgea\"]");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "omgea", 0)));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("in `expert.terminal[1]`: unknown name `omgea`")
+            && msg.contains("did you mean `omega`?"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_control_in_a_terminal_condition_or_warm_start_is_reported_as_such() {
+    let text = pendulum_expert("terminal = [\"theta + u\"]");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "u\"]", 0)));
+    assert!(
+        e.to_string().contains("in `expert.terminal[0]`: `u` is a control; a terminal condition is a function of the final state"),
+        "{e}"
+    );
+    let e = load_err(&pendulum_expert("warm_start = \"-u\""));
+    assert!(
+        e.to_string()
+            .contains("`u` is a control; a warm-start law gives the controls"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_arity_mismatch_in_the_objective_is_reported_at_the_call() {
+    let text = pendulum_expert("objective = \"maximize atan2(theta)\"");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "atan2", 0)));
+    assert!(
+        e.to_string()
+            .contains("in `expert.objective`: arity mismatch: `atan2` takes 2 arguments, got 1"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_unknown_objective_is_rejected() {
+    let text = pendulum_expert("objective = \"maximum theta\"");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "\"maximum", 0)));
+    let msg = e.to_string();
+    assert!(msg.contains("unknown objective `maximum`"), "{msg}");
+    assert!(msg.contains("expected \"cost\""), "{msg}");
+    assert!(msg.contains("\"maximize <expression>\""), "{msg}");
+}
+
+#[test]
+fn more_terminal_conditions_than_states_are_over_determined() {
+    let text = pendulum_expert("terminal = [\"theta\", \"omega\", \"theta + omega\"]");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "[\"theta\", ", 0)));
+    assert!(
+        e.to_string().contains(
+            "expert.terminal: 3 conditions on 2 final states: over-determined; expected at most 2"
+        ),
+        "{e}"
+    );
+}
+
+#[test]
+fn more_terminal_conditions_than_controls_are_over_determined() {
+    // One step of one control cannot meet two conditions.
+    let text = pendulum_expert("terminal = \"target\"").replace("steps = 10", "steps = 1");
+    let e = load_err(&text);
+    assert!(
+        e.to_string().contains("expert.terminal: 2 conditions but only 1 controls (1 steps x 1) to meet them: over-determined"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_terminal_that_is_neither_target_nor_a_list_is_rejected() {
+    let e = load_err(&pendulum_expert("terminal = \"origin\""));
+    assert!(
+        e.to_string()
+            .contains("expert.terminal = \"origin\": expected \"target\""),
+        "{e}"
+    );
+    let e = load_err(&pendulum_expert("terminal = []"));
+    assert!(
+        e.to_string().contains("expected at least one expression"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_warm_start_needs_one_law_per_control() {
+    let text = pendulum_expert("warm_start = [\"-theta\", \"-omega\"]");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "[\"-theta\"", 0)));
+    assert!(
+        e.to_string().contains("expert.warm_start: 2 laws for 1 controls; expected one expression per control, in order: u"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_expert_expression_not_finite_at_the_target_is_rejected() {
+    // The terminal conditions are evaluated at the target and t = T.
+    let text = pendulum_expert("terminal = [\"omega + log(theta)\"]");
+    let e = load_err(&text);
+    assert_eq!(e.position, Some(position_of(&text, "log(theta)", 0)));
+    assert!(
+        e.to_string().contains("`expert.terminal[0]` is not finite at the target (theta = 0, omega = 0, t = 5): `log(theta)` takes the log of 0"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_unknown_expert_key_is_rejected() {
+    let text = pendulum_expert("warmstart = \"-theta\"");
+    let e = load_err(&text);
+    assert!(matches!(*e.kind, FileErrorKind::Toml(_)));
+    assert!(e.to_string().contains("unknown field `warmstart`"), "{e}");
+    assert_eq!(e.line(), Some(position_of(&text, "warmstart", 0).0));
 }

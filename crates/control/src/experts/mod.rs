@@ -136,19 +136,33 @@ pub fn solve(
             if saturated || own_problem {
                 // Clipped LQR is no longer optimal, and LQR knows neither another objective
                 // nor a hard terminal condition: polish it on the true problem.
-                optimise(sys, s0, &target, w, &sol.controls, Method::Lqr)
+                optimise(
+                    sys,
+                    s0,
+                    &target,
+                    w,
+                    &sol.controls,
+                    Method::Lqr,
+                    Penalty::Monotone,
+                )
             } else {
                 Ok(sol)
             }
         }
         Method::Sqp => {
-            let init = match warm_start(sys, s0)? {
-                Some(controls) => controls,
-                None => lqr_saturated(sys, s0, &target, w)
-                    .map(|s| s.controls)
-                    .unwrap_or_else(|_| vec![0.0; sys.steps() * sys.control_dim()]),
+            // A warm-start law is a rough guess (a swing-up's energy pumping ends anywhere near
+            // upright): Powell's penalty rule, as for the orbit from its tangential guess. From
+            // the LQR the settings stay those the demonstrations were made with.
+            let (init, penalty) = match warm_start(sys, s0)? {
+                Some(controls) => (controls, Penalty::Powell),
+                None => (
+                    lqr_saturated(sys, s0, &target, w)
+                        .map(|s| s.controls)
+                        .unwrap_or_else(|_| vec![0.0; sys.steps() * sys.control_dim()]),
+                    Penalty::Monotone,
+                ),
             };
-            optimise(sys, s0, &target, w, &init, Method::Sqp)
+            optimise(sys, s0, &target, w, &init, Method::Sqp, penalty)
         }
         Method::Pmp => {
             let d = sys
@@ -208,7 +222,8 @@ fn bfgs_from_a_guess() -> SqpOptions {
 
 /// The SQP from `init` on the system's own problem: its objective where it states one (with
 /// the BFGS Hessian, since such an objective has no curvature model of its own, as for orbit
-/// raising), J with weights `w` otherwise; its terminal condition either way.
+/// raising), J with weights `w` and the ℓ1 merit's `penalty` rule otherwise; its terminal
+/// condition either way.
 fn optimise(
     sys: &dyn System,
     s0: &[f64],
@@ -216,12 +231,23 @@ fn optimise(
     w: &CostWeights,
     init: &[f64],
     method: Method,
+    penalty: Penalty,
 ) -> Result<Solution, ExpertError> {
-    let Some(objective) = sys.expert_objective() else {
-        return polish(sys, s0, target, w, init, method, None);
+    let (objective, opts) = match sys.expert_objective() {
+        Some(objective) => (objective, bfgs_from_a_guess()),
+        None => (
+            Objective::Quadratic {
+                weights: w.clone(),
+                target: target.to_vec(),
+            },
+            SqpOptions {
+                penalty,
+                ..SqpOptions::default()
+            },
+        ),
     };
     let terminal = sys.terminal_condition(target);
-    let res = solve_sqp(sys, s0, init, &objective, &terminal, &bfgs_from_a_guess())?;
+    let res = solve_sqp(sys, s0, init, &objective, &terminal, &opts)?;
     solution(
         sys,
         s0,

@@ -66,7 +66,7 @@ impl Terminal {
     }
 
     /// c(t, s) and its Jacobian C (rows × n, row-major), at the final time `t`.
-    fn eval(&self, t: f64, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    pub fn eval(&self, t: f64, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let n = s.len();
         match self {
             Terminal::Free => (Vec::new(), Vec::new()),
