@@ -170,9 +170,16 @@ pub fn generate_record(
     let weights = CostWeights::for_system(sys);
     let mut rng = record_rng(seed, index as u64);
     let mut why = String::from("no attempt made");
+    // An expert with an objective of its own (a file's `maximize r`) pushes the state as far
+    // as the bounds let it, so from most starts near a bound it breaks one (orbit raising from
+    // r = 1.9 passes r = 2): its recovery starts move halfway back towards the initial
+    // distribution after each such failure, to the nearest start it recovers from. Every
+    // other expert keeps the boundary starts as drawn.
+    let pulls_back = sys.expert_objective().is_some();
+    let mut reach = 1.0;
     for _ in 0..MAX_ATTEMPTS {
         let s0 = if strategy == Strategy::Recovery {
-            strategy::sample_boundary_state(sys, &mut rng)
+            strategy::sample_boundary_state_within(sys, &mut rng, reach)
         } else {
             strategy::sample_initial_state(sys, &mut rng)
         };
@@ -185,6 +192,9 @@ pub fn generate_record(
         };
         if !optimal.metrics.violations.is_empty() {
             why = format!("the expert breaks a bound from {s0:?}");
+            if pulls_back {
+                reach *= 0.5;
+            }
             continue;
         }
         let plan = match strategy::demonstrate(sys, &s0, strategy, &optimal, &mut rng) {

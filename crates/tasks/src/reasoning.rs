@@ -141,7 +141,15 @@ fn predicted_state(sys: &dyn System, s: &[f64]) -> String {
 
 fn method_name(sys: &dyn System) -> &'static str {
     if sys.as_any().is::<FileSystem>() {
-        return "SQP warm-started by LQR";
+        // The generic expert starts from the file's `[expert] warm_start` law where it has one.
+        return if sys
+            .warm_start_control(0.0, &vec![0.0; sys.state_dim()])
+            .is_some()
+        {
+            "SQP warm-started by the file's own control law"
+        } else {
+            "SQP warm-started by LQR"
+        };
     }
     match sys.name() {
         "double_integrator" => "finite-horizon LQR",
@@ -589,7 +597,32 @@ fn strategy_file<R: rand::Rng + ?Sized>(w: &mut Writer<R>, ctx: &Context) -> Opt
     let expert_j = fmt3(ctx.expert.cost);
     let base = CostWeights::for_system(ctx.sys);
     let mut out = Vec::new();
+    let own_objective = ctx.sys.as_any().downcast_ref::<FileSystem>().and_then(|f| {
+        f.objective_text()
+            .map(|(max, e)| (max, e.to_string(), f.terminal_text().map(|t| t.to_vec())))
+    });
     match ctx.variant {
+        Variant::Expert if own_objective.is_some() => {
+            // `[expert] objective`: the plan optimises that, not J.
+            let (max, expr, terminal) = own_objective?;
+            let verb = if max { "maximise" } else { "minimise" };
+            let conditions = match terminal.as_deref() {
+                None => String::new(),
+                Some([]) => " with the final state at the target".to_string(),
+                Some(t) => {
+                    let zeros: Vec<String> = t.iter().map(|c| format!("{c} = 0")).collect();
+                    format!(" subject to {} at the end", zeros.join(" and "))
+                }
+            };
+            out.push(w.pick(vec![
+                format!("Strategy: optimal. I use {method} to {verb} {expr} at the final time{conditions}."),
+                format!("Strategy: optimal ({method}): {verb} {expr} at the end of the horizon{conditions}."),
+            ]));
+            out.push(
+                "The weights of J do not shape this plan; J and the final error are measured against the target."
+                    .to_string(),
+            );
+        }
         Variant::Expert => {
             out.push(w.pick(vec![
                 format!("Strategy: optimal. I use {method} on the cost with {}.", weights_text(&base)),

@@ -140,6 +140,17 @@ pub fn sample_initial_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R
 /// A start near the state bounds for recovery demonstrations: one channel at 85–97 % of its
 /// bound (orbit raising: a strongly eccentric start near radius 1).
 pub fn sample_boundary_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
+    sample_boundary_state_within(sys, rng, 1.0)
+}
+
+/// [`sample_boundary_state`] with the chosen channel moved back by `reach` ∈ (0, 1] of the way
+/// from a start drawn like the others (from the initial distribution) to its 85–97 % point:
+/// `reach = 1` is the boundary start itself.
+pub fn sample_boundary_state_within<R: rand::Rng + ?Sized>(
+    sys: &dyn System,
+    rng: &mut R,
+    reach: f64,
+) -> Vec<f64> {
     if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
         let r = rng.random_range(0.9..1.1);
         let sign = |rng: &mut R| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -153,10 +164,15 @@ pub fn sample_boundary_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut 
     let frac = rng.random_range(0.85..0.97);
     let mid = 0.5 * (b.lo + b.hi);
     let half = 0.5 * (b.hi - b.lo);
-    s[i] = if rng.random_bool(0.5) {
+    let near = if rng.random_bool(0.5) {
         mid + frac * half
     } else {
         mid - frac * half
+    };
+    s[i] = if reach >= 1.0 {
+        near
+    } else {
+        s[i] + reach * (near - s[i])
     };
     s
 }
@@ -188,9 +204,10 @@ fn reweighted(
     optimal: &Solution,
     weights: &CostWeights,
 ) -> Result<Vec<f64>, TaskError> {
-    let sol = if sys.as_any().is::<OrbitRaising>() {
-        // The orbit expert maximises the radius and reads no weights: the variant tracks the
-        // expert's circular target on the re-weighted quadratic cost instead.
+    let sol = if sys.as_any().is::<OrbitRaising>() || sys.expert_objective().is_some() {
+        // The orbit expert maximises the radius and reads no weights, as does a file's
+        // `[expert] objective`: the variant tracks the expert's target on the re-weighted
+        // quadratic cost instead (with the problem's terminal condition).
         experts::polish(
             sys,
             s0,
