@@ -338,6 +338,13 @@ fn expert_expressions_compute_what_they_say_with_exact_jacobians() {
             }
         }
     }
+    // Another plant recompiles the expressions with its parameters: v - sqrt(mu/r) at mu = 2.
+    let heavy = f.with_parameters(&[("mu", 2.0)]).unwrap();
+    let (c, _) = heavy.terminal_condition(&[]).eval(4.0, &[1.5, 0.1, 0.9]);
+    assert!(
+        (c[1] - (0.9 - (2.0f64 / 1.5).sqrt())).abs() < 1e-15,
+        "{c:?}"
+    );
     // The warm start is tangential_guess's 0.6 - 1.4 k/N: t/T = k/N at each step's start,
     // and the angle is wrapped into [0, 2 pi).
     let init = experts::warm_start(&f, &[1.0, 0.0, 1.0]).unwrap().unwrap();

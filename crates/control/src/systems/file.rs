@@ -1,5 +1,7 @@
 //! A system declared in a TOML file: channels, parameters, dynamics as expressions, horizon,
-//! cost weights, target, initial-state box and prompt wording (format in `docs/systems.md`).
+//! cost weights, target, initial-state box, prompt wording and, optionally, the expert's own
+//! problem (`[expert]`: objective, terminal condition, warm-start law) (format in
+//! `docs/systems.md`).
 //!
 //! The dynamics are compiled once into an [`expr::Program`](crate::expr::Program); the
 //! Jacobians come from its forward-mode automatic differentiation, not from differences.
