@@ -55,16 +55,6 @@ pub enum Terminal {
 }
 
 impl Terminal {
-    /// Number of conditions.
-    pub fn count(&self, state_dim: usize) -> usize {
-        match self {
-            Terminal::Free => 0,
-            Terminal::State(_) => state_dim,
-            Terminal::CircularOrbit { .. } => 2,
-            Terminal::Expressions(p) => p.outputs(),
-        }
-    }
-
     /// c(t, s) and its Jacobian C (rows × n, row-major), at the final time `t`.
     pub fn eval(&self, t: f64, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let n = s.len();
