@@ -32,8 +32,9 @@ pub enum Preset {
     Smoke,
     /// Minutes per system on 2 CPU cores with the `tiny` model (the CPU default).
     Quick,
-    /// The quick recipe with six times the pretraining, three times the SFT and GRPO: under
-    /// two hours per system on 2 CPU cores (issue 11's longer CPU preset).
+    /// The quick SFT and GRPO on a pretraining of 76,800 short prompted examples on a narrower
+    /// model (docs/control-quality.md, row 37): about 40 minutes per system on 2 CPU cores
+    /// (issue 11's longer CPU preset).
     Long,
     /// The paper's step counts.
     Paper,
@@ -263,12 +264,26 @@ impl PretrainConfig {
                 value_weights: true,
                 ..base
             },
+            // Row 37 of docs/control-quality.md: 76,800 short prompted examples (a prompt, the
+            // plan line and the controls, all scored but the prompt) on a narrower model learn
+            // the map behind the prompt to 0.17 (16x better than zero control); the quick mix,
+            // half of it long examples, reaches 1.05. Measured on the double integrator only.
             Preset::Long => Self {
-                steps: 2400,
+                steps: 600,
                 samples: samples * 4,
-                warmup_steps: 60,
-                eval_every: 400,
-                ..Self::preset(Preset::Quick, system, full_parameters)
+                batch_size: if system == "detumbling" { 64 } else { 128 },
+                warmup_steps: 30,
+                eval_every: 100,
+                reasoning_every: 0,
+                bare_share: 0.0,
+                value_weights: true,
+                model: llmctrl_lm::TinySpec {
+                    hidden_size: 192,
+                    intermediate_size: 576,
+                    head_dim: 48,
+                    ..llmctrl_lm::TinySpec::default()
+                },
+                ..base
             },
             Preset::Paper => Self {
                 steps: 6000,
@@ -441,12 +456,9 @@ impl SftConfig {
                 checkpoint_every: 100,
                 ..base
             },
-            Preset::Long => Self {
-                steps: 1200,
-                eval_every: 400,
-                checkpoint_every: 200,
-                ..Self::preset(Preset::Quick, system, full_parameters)
-            },
+            // Row 37: on the long pretraining the quick SFT is measured (1.09) and already
+            // loses most of the map (4.6x worse after the plan line); more steps would lose more.
+            Preset::Long => Self::preset(Preset::Quick, system, full_parameters),
             Preset::Smoke => Self {
                 steps: 6,
                 lr: if full_parameters { 2e-3 } else { base.lr },
@@ -481,11 +493,8 @@ impl GrpoConfig {
                 checkpoint_every: 20,
                 ..base
             },
-            Preset::Long => Self {
-                steps: 180,
-                checkpoint_every: 30,
-                ..Self::preset(Preset::Quick, system, full_parameters)
-            },
+            // Row 37 measured the quick GRPO on the long pretraining: −17 % final error on SFT.
+            Preset::Long => Self::preset(Preset::Quick, system, full_parameters),
             Preset::Smoke => Self {
                 steps: 4,
                 lr: if full_parameters { 2e-5 } else { 5e-6 },
