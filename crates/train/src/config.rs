@@ -32,9 +32,9 @@ pub enum Preset {
     Smoke,
     /// Minutes per system on 2 CPU cores with the `tiny` model (the CPU default).
     Quick,
-    /// The quick SFT and GRPO on a pretraining of 76,800 short prompted examples on a narrower
-    /// model (docs/control-quality.md, row 37): about 40 minutes per system on 2 CPU cores
-    /// (issue 11's longer CPU preset).
+    /// A pretraining of 76,800 short prompted examples on a narrower model, then the quick SFT
+    /// at twice its replay and the quick GRPO (docs/control-quality.md, rows 37-38): under an
+    /// hour per system on 2 CPU cores (issue 11's longer CPU preset).
     Long,
     /// The paper's step counts.
     Paper,
@@ -456,9 +456,17 @@ impl SftConfig {
                 checkpoint_every: 100,
                 ..base
             },
-            // Row 37: on the long pretraining the quick SFT is measured (1.09) and already
-            // loses most of the map (4.6x worse after the plan line); more steps would lose more.
-            Preset::Long => Self::preset(Preset::Quick, system, full_parameters),
+            // Rows 37-38: on the long pretraining the quick SFT loses most of the map (its
+            // controls 4.6x worse after the plan line, 1.09); twice the replayed compact
+            // examples keep more of it (2.7x better after the plan line: 0.020 against
+            // 0.054) and give 0.80. A lower rate (3e-4) kept the map and missed the gate.
+            Preset::Long => {
+                let quick = Self::preset(Preset::Quick, system, full_parameters);
+                Self {
+                    replay: 2 * quick.replay,
+                    ..quick
+                }
+            }
             Preset::Smoke => Self {
                 steps: 6,
                 lr: if full_parameters { 2e-3 } else { base.lr },
