@@ -10,6 +10,7 @@ use llmctrl_lm::tiny::{tiny_model, TinySpec};
 use llmctrl_lm::tokenizer::train_bpe;
 use llmctrl_lm::weights::load_path;
 use llmctrl_lm::{Model, Tokenizer};
+use llmctrl_tasks::prompt;
 use serde::{Deserialize, Serialize};
 
 use crate::error::EvalError;
@@ -45,8 +46,8 @@ pub enum Decoding {
 /// evaluation must use the same rendering.
 #[derive(Debug, Clone, Copy)]
 pub enum PromptStyle {
-    /// `system + "\n\n" + user + "\n"`: the record's `prompt` field and the newline the
-    /// training stage puts before the answer (`llmctrl_train::policy::PROMPT_SEPARATOR`).
+    /// `system + "\n\n" + user + "\n"`: the record's `prompt` field rendered as the training
+    /// stage renders it (`llmctrl_tasks::prompt::render_prompt`).
     Plain,
     /// The tokenizer's ChatML template (system and user turns, then the assistant's turn);
     /// plain when the tokenizer has none.
@@ -58,12 +59,17 @@ pub enum PromptStyle {
 /// The model's input text for one problem.
 pub fn render_prompt(tok: &Tokenizer, system: &str, user: &str, style: PromptStyle) -> String {
     match style {
-        PromptStyle::Plain => format!("{system}\n\n{user}\n"),
+        PromptStyle::Plain => plain_prompt(system, user),
         PromptStyle::Chat => tok
             .chat_prompt(Some(system), user)
-            .unwrap_or_else(|| format!("{system}\n\n{user}\n")),
+            .unwrap_or_else(|| plain_prompt(system, user)),
         PromptStyle::Custom(f) => f(tok, system, user),
     }
+}
+
+/// The plain rendering: the training stage's text for a record with these prompts.
+fn plain_prompt(system: &str, user: &str) -> String {
+    prompt::render_prompt(&prompt::prompt_text(system, user))
 }
 
 /// A language-model controller.
@@ -305,4 +311,31 @@ pub fn load_model(
             .map_err(|e| err(format!("adapter {}: {e}", dir.display())))?;
     }
     Ok((model, tok))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use llmctrl_tasks::dataset::generate_record;
+    use llmctrl_tasks::{Strategy, Task};
+
+    #[test]
+    fn plain_prompt_is_the_text_training_encodes() {
+        let task = Task::new("double_integrator").unwrap();
+        let r = generate_record(&task, 7, 0, Strategy::Optimal).unwrap();
+        let tok = train_bpe(&[r.prompt.clone()], 300).unwrap();
+        // The text `llmctrl_train::policy::Policy::prompt_ids` encodes for this record.
+        let trained_on = prompt::render_prompt(&r.prompt);
+        let plain = render_prompt(&tok, &r.system_prompt, &r.user_prompt, PromptStyle::Plain);
+        assert_eq!(plain, trained_on);
+        assert_eq!(plain, format!("{}\n\n{}\n", r.system_prompt, r.user_prompt));
+        // A tokenizer without a chat template falls back to the same text.
+        if tok
+            .chat_prompt(Some(&r.system_prompt), &r.user_prompt)
+            .is_none()
+        {
+            let chat = render_prompt(&tok, &r.system_prompt, &r.user_prompt, PromptStyle::Chat);
+            assert_eq!(chat, trained_on);
+        }
+    }
 }

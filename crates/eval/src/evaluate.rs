@@ -286,7 +286,7 @@ pub fn answer_prompts(
         let encoded: Vec<Result<Vec<u32>, String>> = texts
             .iter()
             .map(|t| {
-                // No BOS is added: the training stage encodes `prompt + "\n"` as it is
+                // No BOS is added: the training stage encodes `render_prompt(prompt)` as it is
                 // (llmctrl_train::policy::Policy::prompt_ids), and answers must see the same ids.
                 let ids = tok.encode(t).map_err(|e| e.to_string())?;
                 if ids.is_empty() {

@@ -22,8 +22,22 @@ pub struct Prompt {
 impl Prompt {
     /// System and user prompt as one text, the `prompt` field of a dataset record.
     pub fn text(&self) -> String {
-        format!("{}\n\n{}", self.system, self.user)
+        prompt_text(&self.system, &self.user)
     }
+}
+
+/// System and user prompt joined by a blank line: a record's `prompt` field.
+pub fn prompt_text(system: &str, user: &str) -> String {
+    format!("{system}\n\n{user}")
+}
+
+/// The separator between the prompt and the answer: the answer starts on its own line.
+pub const PROMPT_SEPARATOR: &str = "\n";
+
+/// The model's input text for a plain (non-chat) prompt: the prompt, then the separator the
+/// answer follows. Training encodes this text and evaluation feeds it, so both see the same ids.
+pub fn render_prompt(prompt: &str) -> String {
+    format!("{prompt}{PROMPT_SEPARATOR}")
 }
 
 const ANSWER_TAGS: &str = "Explain your approach between <REASONING> and </REASONING>.";

@@ -33,8 +33,7 @@ pub struct Policy {
     pub lora: bool,
 }
 
-/// The separator between the prompt and the answer: the answer starts on its own line.
-pub const PROMPT_SEPARATOR: &str = "\n";
+pub use llmctrl_tasks::prompt::{render_prompt, PROMPT_SEPARATOR};
 
 impl Policy {
     /// Loads a HF directory or a `.gguf` file as a policy to fine-tune.
@@ -104,7 +103,7 @@ impl Policy {
 
     /// Token ids of a prompt, ready for the answer to follow.
     pub fn prompt_ids(&self, prompt: &str) -> Result<Vec<u32>, PolicyError> {
-        Ok(self.tok.encode(&format!("{prompt}{PROMPT_SEPARATOR}"))?)
+        Ok(self.tok.encode(&render_prompt(prompt))?)
     }
 
     pub fn eos(&self) -> u32 {
@@ -222,4 +221,20 @@ pub fn tensors_from_bytes(
     device: &Device,
 ) -> Result<HashMap<String, Tensor>, PolicyError> {
     Ok(candle_core::safetensors::load_buffer(bytes, device)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prompt_ids_encode_the_rendered_prompt() {
+        let prompt = "System.\n\nUser: x = 1 m.";
+        let p = Policy::tiny(&[prompt.to_string()], 0, &Device::Cpu).unwrap();
+        assert_eq!(render_prompt(prompt), format!("{prompt}\n"));
+        assert_eq!(
+            p.prompt_ids(prompt).unwrap(),
+            p.tok.encode(&render_prompt(prompt)).unwrap()
+        );
+    }
 }
