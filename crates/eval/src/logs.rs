@@ -1,7 +1,6 @@
 //! Readers of the training logs (`logs/sft.jsonl`, `logs/grpo.jsonl`). Fields the plots do not
 //! use are ignored and missing optional fields are `None`, so the logs can grow.
 
-use std::collections::BTreeMap;
 use std::io::BufRead;
 use std::path::Path;
 
@@ -51,28 +50,8 @@ pub struct SftLog {
     pub eval: Vec<SftEval>,
 }
 
-/// One line of `logs/grpo.jsonl`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct GrpoStep {
-    pub step: usize,
-    pub reward_mean: f64,
-    #[serde(default)]
-    pub reward_std: Option<f64>,
-    /// The G rewards of the step's group.
-    #[serde(default)]
-    pub rewards: Vec<f64>,
-    /// Weighted reward components (lqr, terminal, constraint, format, aux).
-    #[serde(default)]
-    pub components: BTreeMap<String, f64>,
-    #[serde(default)]
-    pub kl: Option<f64>,
-    #[serde(default)]
-    pub format_compliance: Option<f64>,
-    #[serde(default)]
-    pub final_error_mean: Option<f64>,
-    #[serde(default)]
-    pub completion_len: Option<f64>,
-}
+/// One line of `logs/grpo.jsonl`, the type the training stage writes.
+pub use llmctrl_train::logs::GrpoStep;
 
 /// Reads a JSONL file (blank lines skipped; a bad line names its number).
 pub(crate) fn read_lines<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, EvalError> {
@@ -148,6 +127,61 @@ mod tests {
         let g = read_grpo(&grpo).unwrap();
         assert_eq!(g[0].rewards, vec![0.0, 0.2]);
         assert_eq!(g[0].components["lqr"], 0.05);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_grpo_line_written_by_training_reads_back_field_for_field() {
+        let dir = std::env::temp_dir().join(format!("llmctrl-eval-grpo-{}", std::process::id()));
+        let path = dir.join("grpo.jsonl");
+        let written = GrpoStep {
+            clip_fraction: Some(0.125),
+            completion_len: Some(381.5),
+            components: [
+                ("aux", 0.0),
+                ("constraint", -0.5),
+                ("format", 1.0),
+                ("lqr", 0.731),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+            final_error_mean: Some(0.0042),
+            format_compliance: Some(0.75),
+            grad_norm: Some(12.5),
+            kl: Some(3.2e-5),
+            lr: Some(1e-4),
+            policy_loss: Some(-0.1 - 0.2),
+            reward_mean: 0.123456789,
+            reward_std: Some(1.0 / 3.0),
+            rewards: vec![0.0, 1.5, -2.25e-3, 1e21],
+            step: 7,
+            time_backward_s: Some(3.0),
+            time_generation_s: Some(17.25),
+            time_simulation_s: Some(0.5),
+            updates: Some(8),
+            zero_std_fraction: Some(0.25),
+        };
+        let mut log = llmctrl_train::logs::JsonlLog::open(&path, None).unwrap();
+        log.write(&written).unwrap();
+        // No parsed answer: the mean final error is NaN, written as null, read as None.
+        log.write(&GrpoStep {
+            step: 8,
+            final_error_mean: Some(f64::NAN),
+            ..written.clone()
+        })
+        .unwrap();
+        drop(log);
+        let read = read_grpo(&path).unwrap();
+        assert_eq!(read[0], written);
+        assert_eq!(
+            read[1],
+            GrpoStep {
+                step: 8,
+                final_error_mean: None,
+                ..written
+            }
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

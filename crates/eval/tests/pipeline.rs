@@ -263,11 +263,7 @@ fn training_curves_survive_a_single_step() {
         reward_mean: 0.5,
         reward_std: None,
         rewards: vec![0.4, 0.6],
-        components: Default::default(),
-        kl: None,
-        format_compliance: None,
-        final_error_mean: None,
-        completion_len: None,
+        ..Default::default()
     }];
     let g = grpo_reward_curve(&one, &dir, "grpo").unwrap();
     assert_eq!(g.panels, 1);

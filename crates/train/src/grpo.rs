@@ -14,12 +14,11 @@ use candle_core::{Device, Tensor, Var};
 use llmctrl_lm::{Completion, Model, PackedBatch, SamplingConfig, Tape};
 use llmctrl_tasks::{Record, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::checkpoint::{self, Position};
 use crate::config::GrpoConfig;
 use crate::grpo_loss::{group_advantages, GrpoObjective};
-use crate::logs::JsonlLog;
+use crate::logs::{GrpoStep, JsonlLog};
 use crate::policy::Policy;
 use crate::step::{
     clip_and_step, mix_seed, optimizer, progress_bar, restore_state, save_state, TrainError,
@@ -413,32 +412,38 @@ pub fn run_grpo(
                 .iter()
                 .flat_map(|(g, _)| g.completions.iter().map(|c| c.tokens.len() as f64)),
         );
-        log.write(&json!({
-            "step": done,
-            "reward_mean": reward_mean,
-            "reward_std": reward_std,
-            "rewards": totals,
-            "components": {
-                "lqr": mean(all_rewards.iter().map(|r| r.lqr)),
-                "terminal": mean(all_rewards.iter().map(|r| r.terminal)),
-                "constraint": mean(all_rewards.iter().map(|r| r.constraint)),
-                "format": mean(all_rewards.iter().map(|r| r.format)),
-                "aux": mean(all_rewards.iter().map(|r| r.aux)),
-            },
-            "zero_std_fraction": zero_std_groups as f64 / cfg.states_per_step as f64,
-            "kl": kl_sum / upd,
-            "clip_fraction": clip_sum / upd,
-            "policy_loss": pl_sum / upd,
-            "grad_norm": gn_sum / upd,
-            "updates": n_upd,
-            "lr": lr,
-            "completion_len": completion_len,
-            "format_compliance": mean(all_rewards.iter().map(|r| (r.format >= 1.0) as u8 as f64)),
-            "final_error_mean": mean(all_rewards.iter().filter_map(|r| r.final_error)),
-            "time_generation_s": t_gen,
-            "time_simulation_s": t_sim,
-            "time_backward_s": t_back,
-        }))?;
+        let components = [
+            ("lqr", mean(all_rewards.iter().map(|r| r.lqr))),
+            ("terminal", mean(all_rewards.iter().map(|r| r.terminal))),
+            ("constraint", mean(all_rewards.iter().map(|r| r.constraint))),
+            ("format", mean(all_rewards.iter().map(|r| r.format))),
+            ("aux", mean(all_rewards.iter().map(|r| r.aux))),
+        ];
+        log.write(&GrpoStep {
+            step: done,
+            reward_mean,
+            reward_std: Some(reward_std),
+            rewards: totals,
+            components: components
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
+            zero_std_fraction: Some(zero_std_groups as f64 / cfg.states_per_step as f64),
+            kl: Some(kl_sum / upd),
+            clip_fraction: Some(clip_sum / upd),
+            policy_loss: Some(pl_sum / upd),
+            grad_norm: Some(gn_sum / upd),
+            updates: Some(n_upd),
+            lr: Some(lr),
+            completion_len: Some(completion_len),
+            format_compliance: Some(mean(
+                all_rewards.iter().map(|r| (r.format >= 1.0) as u8 as f64),
+            )),
+            final_error_mean: Some(mean(all_rewards.iter().filter_map(|r| r.final_error))),
+            time_generation_s: Some(t_gen),
+            time_simulation_s: Some(t_sim),
+            time_backward_s: Some(t_back),
+        })?;
         if let Some(b) = &bar {
             b.set_position(done as u64);
             b.set_message(format!("reward {reward_mean:.3}"));

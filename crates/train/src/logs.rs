@@ -1,9 +1,73 @@
 //! Training logs: one JSON object per line, cut back to the checkpoint's position on resume
 //! so that a resumed run's log reads like an uninterrupted one.
 
+use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// One line of `logs/grpo.jsonl`: what a GRPO step measured (TRL's logged quantities).
+///
+/// The fields are declared in alphabetical order because that is the key order of the lines:
+/// they were first written through `serde_json::json!`, which sorts keys (no `preserve_order`).
+/// Every field but `step` and `reward_mean` may be missing from a line (logs written before it
+/// existed) and reads as `None`; unknown fields are ignored, so the log can grow. A non-finite
+/// value is written as `null` and reads back as `None`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct GrpoStep {
+    /// Mean fraction of clipped probability ratios over the step's updates.
+    #[serde(default)]
+    pub clip_fraction: Option<f64>,
+    /// Mean completion length, tokens.
+    #[serde(default)]
+    pub completion_len: Option<f64>,
+    /// Weighted reward components (lqr, terminal, constraint, format, aux), means over the step.
+    #[serde(default)]
+    pub components: BTreeMap<String, f64>,
+    /// Mean final error of the answers that parsed.
+    #[serde(default)]
+    pub final_error_mean: Option<f64>,
+    /// Fraction of answers that follow the protocol (format reward 1).
+    #[serde(default)]
+    pub format_compliance: Option<f64>,
+    /// Mean gradient norm before clipping over the step's updates.
+    #[serde(default)]
+    pub grad_norm: Option<f64>,
+    /// Mean KL to the reference over the step's updates.
+    #[serde(default)]
+    pub kl: Option<f64>,
+    /// Learning rate of the step.
+    #[serde(default)]
+    pub lr: Option<f64>,
+    /// Mean clipped policy loss over the step's updates.
+    #[serde(default)]
+    pub policy_loss: Option<f64>,
+    pub reward_mean: f64,
+    #[serde(default)]
+    pub reward_std: Option<f64>,
+    /// The total reward of every completion of the step (G per state).
+    #[serde(default)]
+    pub rewards: Vec<f64>,
+    /// Steps done, counting this one.
+    pub step: usize,
+    /// Seconds spent in the backward passes.
+    #[serde(default)]
+    pub time_backward_s: Option<f64>,
+    /// Seconds spent generating completions.
+    #[serde(default)]
+    pub time_generation_s: Option<f64>,
+    /// Seconds spent simulating answers for their rewards.
+    #[serde(default)]
+    pub time_simulation_s: Option<f64>,
+    /// Optimizer updates made (groups with a zero advantage everywhere make none).
+    #[serde(default)]
+    pub updates: Option<usize>,
+    /// Fraction of the step's groups whose rewards were all equal.
+    #[serde(default)]
+    pub zero_std_fraction: Option<f64>,
+}
 
 pub struct JsonlLog {
     path: PathBuf,
@@ -41,9 +105,11 @@ impl JsonlLog {
         })
     }
 
-    pub fn write(&mut self, value: &serde_json::Value) -> std::io::Result<()> {
+    /// Appends `record` as one compact JSON line.
+    pub fn write<T: Serialize>(&mut self, record: &T) -> std::io::Result<()> {
+        let mut line = serde_json::to_string(record)?;
+        line.push('\n');
         // One write call per line: a concurrent reader or a kill never sees half a line.
-        let line = format!("{value}\n");
         self.file.write_all(line.as_bytes())?;
         self.lines += 1;
         Ok(())
@@ -84,5 +150,127 @@ mod tests {
             .collect();
         assert_eq!(steps, vec![0, 1, 2, 3]);
         fs::remove_file(&p).unwrap();
+    }
+
+    /// The line as grpo.rs wrote it before [`GrpoStep`] existed, key for key.
+    fn json_macro_line(v: &[f64; 17], rewards: &[f64], step: usize, updates: usize) -> String {
+        serde_json::json!({
+            "step": step,
+            "reward_mean": v[0],
+            "reward_std": v[1],
+            "rewards": rewards,
+            "components": {
+                "lqr": v[2],
+                "terminal": v[3],
+                "constraint": v[4],
+                "format": v[5],
+                "aux": v[6],
+            },
+            "zero_std_fraction": v[7],
+            "kl": v[8],
+            "clip_fraction": v[9],
+            "policy_loss": v[10],
+            "grad_norm": v[11],
+            "updates": updates,
+            "lr": v[12],
+            "completion_len": v[13],
+            "format_compliance": v[14],
+            "final_error_mean": v[15],
+            "time_generation_s": v[16],
+            "time_simulation_s": v[16] * 0.5,
+            "time_backward_s": v[16] * 3.0,
+        })
+        .to_string()
+    }
+
+    fn struct_line(v: &[f64; 17], rewards: &[f64], step: usize, updates: usize) -> String {
+        let components = [
+            ("lqr", v[2]),
+            ("terminal", v[3]),
+            ("constraint", v[4]),
+            ("format", v[5]),
+            ("aux", v[6]),
+        ];
+        serde_json::to_string(&GrpoStep {
+            step,
+            reward_mean: v[0],
+            reward_std: Some(v[1]),
+            rewards: rewards.to_vec(),
+            components: components
+                .into_iter()
+                .map(|(k, x)| (k.to_string(), x))
+                .collect(),
+            zero_std_fraction: Some(v[7]),
+            kl: Some(v[8]),
+            clip_fraction: Some(v[9]),
+            policy_loss: Some(v[10]),
+            grad_norm: Some(v[11]),
+            updates: Some(updates),
+            lr: Some(v[12]),
+            completion_len: Some(v[13]),
+            format_compliance: Some(v[14]),
+            final_error_mean: Some(v[15]),
+            time_generation_s: Some(v[16]),
+            time_simulation_s: Some(v[16] * 0.5),
+            time_backward_s: Some(v[16] * 3.0),
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn a_grpo_step_writes_the_bytes_the_json_macro_wrote() {
+        let cases: [[f64; 17]; 3] = [
+            [
+                0.123456789,
+                0.5,
+                -0.25,
+                1.0,
+                0.0,
+                1.0,
+                1e-17,
+                0.0,
+                3.2e-5,
+                0.01,
+                -0.731,
+                12.5,
+                1e-4,
+                381.0,
+                1.0,
+                0.0042,
+                17.25,
+            ],
+            // Non-finite values (no answer parsed, a diverged loss) become `null` both ways.
+            [
+                f64::NAN,
+                f64::INFINITY,
+                -0.0,
+                f64::MAX,
+                f64::MIN_POSITIVE,
+                -1.0,
+                0.1 + 0.2,
+                1.0 / 3.0,
+                f64::NEG_INFINITY,
+                2.0f64.powi(60),
+                -1e300,
+                5e-324,
+                3e-4,
+                0.0,
+                0.0,
+                f64::NAN,
+                0.0,
+            ],
+            [1.0; 17],
+        ];
+        let rewards = [0.0, 1.5, -2.25e-3, f64::NAN, 1e21];
+        for (i, v) in cases.iter().enumerate() {
+            for (step, updates) in [(0, 0), (1, 8), (usize::MAX, 123)] {
+                let r = &rewards[..i + 2];
+                assert_eq!(
+                    struct_line(v, r, step, updates),
+                    json_macro_line(v, r, step, updates),
+                    "case {i}, step {step}"
+                );
+            }
+        }
     }
 }
