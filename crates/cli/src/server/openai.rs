@@ -565,7 +565,7 @@ pub fn render_chat(messages: &[Message], chatml: bool) -> String {
         s
     } else {
         let parts: Vec<&str> = messages.iter().map(|m| m.content.as_str()).collect();
-        format!("{}\n", parts.join("\n\n"))
+        llmctrl_tasks::prompt::render_prompt(&parts.join("\n\n"))
     }
 }
 
