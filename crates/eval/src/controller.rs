@@ -323,7 +323,7 @@ mod tests {
     fn plain_prompt_is_the_text_training_encodes() {
         let task = Task::new("double_integrator").unwrap();
         let r = generate_record(&task, 7, 0, Strategy::Optimal).unwrap();
-        let tok = train_bpe(&[r.prompt.clone()], 300).unwrap();
+        let tok = train_bpe(std::slice::from_ref(&r.prompt), 300).unwrap();
         // The text `llmctrl_train::policy::Policy::prompt_ids` encodes for this record.
         let trained_on = prompt::render_prompt(&r.prompt);
         let plain = render_prompt(&tok, &r.system_prompt, &r.user_prompt, PromptStyle::Plain);
