@@ -246,18 +246,7 @@ fn optimise(
             },
         ),
     };
-    let terminal = sys.terminal_condition(target);
-    let res = solve_sqp(sys, s0, init, &objective, &terminal, &opts)?;
-    solution(
-        sys,
-        s0,
-        method,
-        res.controls,
-        target.to_vec(),
-        w,
-        res.iterations,
-        None,
-    )
+    sqp_solution(sys, s0, target, w, init, method, &objective, &opts, None)
 }
 
 /// Saturated finite-horizon LQR about the target, run in closed loop on the true dynamics.
@@ -330,8 +319,36 @@ pub fn polish(
         weights: w.clone(),
         target: target.to_vec(),
     };
+    let opts = SqpOptions::default();
+    sqp_solution(
+        sys,
+        s0,
+        target,
+        w,
+        init,
+        method,
+        &objective,
+        &opts,
+        pmp_residual,
+    )
+}
+
+/// The SQP from `init` on `objective` under the system's terminal condition, as a [`Solution`]
+/// scored on J with weights `w` about `target`.
+#[allow(clippy::too_many_arguments)]
+fn sqp_solution(
+    sys: &dyn System,
+    s0: &[f64],
+    target: &[f64],
+    w: &CostWeights,
+    init: &[f64],
+    method: Method,
+    objective: &Objective,
+    opts: &SqpOptions,
+    pmp_residual: Option<f64>,
+) -> Result<Solution, ExpertError> {
     let terminal = sys.terminal_condition(target);
-    let res = solve_sqp(sys, s0, init, &objective, &terminal, &SqpOptions::default())?;
+    let res = solve_sqp(sys, s0, init, objective, &terminal, opts)?;
     solution(
         sys,
         s0,
