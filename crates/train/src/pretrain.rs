@@ -599,6 +599,12 @@ pub fn run_pretrain(
         checkpoint: paths.checkpoint(),
         stage: "pretraining",
     };
+    // Both phases evaluate the same held-out examples into the same log.
+    let mut eval_at = |policy: &Policy, done: usize, log: &mut JsonlLog| {
+        let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+        log.write(&eval_line(&e))?;
+        Ok(())
+    };
     let mut last_loss = f64::NAN;
     if start_step < cfg.map_steps {
         let map = NllLoop {
@@ -617,11 +623,7 @@ pub fn run_pretrain(
             &mut log,
             start_step,
             bar.as_ref(),
-            |policy, done, log| {
-                let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
-                log.write(&eval_line(&e))?;
-                Ok(())
-            },
+            &mut eval_at,
         )?;
     }
     if cfg.steps > 0 {
@@ -636,11 +638,7 @@ pub fn run_pretrain(
             &mut log,
             start_step.max(cfg.map_steps),
             bar.as_ref(),
-            |policy, done, log| {
-                let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
-                log.write(&eval_line(&e))?;
-                Ok(())
-            },
+            &mut eval_at,
         )?;
     }
     let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, total)?;
