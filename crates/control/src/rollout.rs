@@ -220,10 +220,44 @@ impl Simulator {
         s0: &[f64],
         controls: &[f64],
         ws: &mut Workspace,
-        mut observe: O,
+        observe: O,
     ) -> Result<Trajectory, RolloutError>
     where
         O: FnMut(f64, &[f64], &[f64]),
+    {
+        self.rollout_with(sys, s0, controls, ws, observe, |_, _| {})
+    }
+
+    /// Simulates `controls` with a process disturbance: `disturb(k, y)` adds w_k to the state
+    /// at the end of step k, before it is recorded and step k + 1 starts from it, the
+    /// discrete-time model s_{k+1} = φ(s_k, a_k) + w_k. A `disturb` that adds nothing gives
+    /// [`Simulator::rollout`]'s trajectory bit for bit.
+    pub fn rollout_disturbed<D>(
+        &self,
+        sys: &dyn System,
+        s0: &[f64],
+        controls: &[f64],
+        disturb: D,
+    ) -> Result<Trajectory, RolloutError>
+    where
+        D: FnMut(usize, &mut [f64]),
+    {
+        let mut ws = Workspace::new(sys.state_dim());
+        self.rollout_with(sys, s0, controls, &mut ws, |_, _, _| {}, disturb)
+    }
+
+    fn rollout_with<O, D>(
+        &self,
+        sys: &dyn System,
+        s0: &[f64],
+        controls: &[f64],
+        ws: &mut Workspace,
+        mut observe: O,
+        mut disturb: D,
+    ) -> Result<Trajectory, RolloutError>
+    where
+        O: FnMut(f64, &[f64], &[f64]),
+        D: FnMut(usize, &mut [f64]),
     {
         validate(sys, s0, controls)?;
         let (n, m, steps) = (sys.state_dim(), sys.control_dim(), sys.steps());
@@ -248,6 +282,13 @@ impl Simulator {
             )
             .map_err(|source| RolloutError::Integration { step: k, source })?;
             integrators::accumulate(&mut stats, part);
+            disturb(k, &mut y);
+            if y.iter().any(|v| !v.is_finite()) {
+                return Err(RolloutError::Integration {
+                    step: k,
+                    source: IntegrationError::NonFinite { t: t1 },
+                });
+            }
             states.extend_from_slice(&y);
         }
         Ok(Trajectory {

@@ -2,9 +2,10 @@
 
 use llmctrl_control::integrators::{IntegrationError, Method, Tolerances};
 use llmctrl_control::rollout::{RolloutError, Simulator};
-use llmctrl_control::system::jacobians_by_differences;
+use llmctrl_control::system::{jacobians_by_differences, System};
 use llmctrl_control::systems::{
-    by_name, Detumbling, DoubleIntegrator, OrbitRaising, OrbitRaisingParams, NAMES,
+    by_name, Detumbling, DoubleIntegrator, FullInertiaDetumbling, OrbitRaising, OrbitRaisingParams,
+    NAMES,
 };
 use proptest::prelude::*;
 
@@ -28,6 +29,51 @@ proptest! {
     }
 }
 
+/// A disturbance that adds nothing is the plain rollout bit for bit; on the linear double
+/// integrator, disturbances superpose: s_N = s_N(undisturbed) + Σ_k Φ^(N−1−k) w_k with the
+/// one-step transition Φ = [[1, Δt], [0, 1]].
+#[test]
+fn a_disturbed_rollout_adds_each_step_end_disturbance_through_the_flow() {
+    let sys = DoubleIntegrator::default();
+    let sim = Simulator::default();
+    let (s0, u) = (
+        [0.4, -0.7],
+        [0.3, -1.2, 2.0, 0.0, -0.5, 1.1, -2.5, 0.7, 0.2, -0.1],
+    );
+    let plain = sim.rollout(&sys, &s0, &u).unwrap();
+    let none = sim.rollout_disturbed(&sys, &s0, &u, |_, _| {}).unwrap();
+    assert_eq!(plain, none);
+    let w = |k: usize| [0.01 * (k as f64 + 1.0), -0.02 * (k as f64 - 4.0)];
+    let noisy = sim
+        .rollout_disturbed(&sys, &s0, &u, |k, y| {
+            y[0] += w(k)[0];
+            y[1] += w(k)[1];
+        })
+        .unwrap();
+    let dt = 0.5;
+    let mut expected = [plain.final_state()[0], plain.final_state()[1]];
+    for k in 0..10 {
+        let after = (9 - k) as f64;
+        // Φ^j = [[1, jΔt], [0, 1]].
+        expected[0] += w(k)[0] + after * dt * w(k)[1];
+        expected[1] += w(k)[1];
+    }
+    let got = noisy.final_state();
+    assert!((got[0] - expected[0]).abs() < 1e-9 && (got[1] - expected[1]).abs() < 1e-9);
+    // Each recorded state is the state after the disturbance, the start of the next step.
+    assert!((noisy.state(1)[0] - plain.state(1)[0] - w(0)[0]).abs() < 1e-12);
+    // A disturbance that makes the state non-finite is an error, not a NaN trajectory.
+    let bad = sim.rollout_disturbed(&sys, &s0, &u, |k, y| {
+        if k == 3 {
+            y[1] = f64::NAN;
+        }
+    });
+    assert!(matches!(
+        bad,
+        Err(RolloutError::Integration { step: 3, .. })
+    ));
+}
+
 #[test]
 fn detumbling_conserves_momentum_and_energy_without_torque() {
     let d = Detumbling::default();
@@ -49,6 +95,125 @@ fn detumbling_conserves_momentum_and_energy_without_torque() {
     }
     // The motion is not trivial: the body rates actually exchange momentum.
     assert!((traj.final_state()[0] - s0[0]).abs() > 1e-2);
+}
+
+/// An inertia tensor with products of inertia: diag(14, 10, 8) turned by 0.3 rad about
+/// (1, 2, 2)/3, with its rotation R (Rodrigues' formula).
+fn rotated_inertia() -> ([[f64; 3]; 3], [[f64; 3]; 3]) {
+    let (k, th) = ([1.0 / 3.0, 2.0 / 3.0, 2.0 / 3.0], 0.3f64);
+    let kx = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
+    let r: [[f64; 3]; 3] = std::array::from_fn(|i| {
+        std::array::from_fn(|j| {
+            let kk: f64 = (0..3).map(|m| kx[i][m] * kx[m][j]).sum();
+            f64::from(u8::from(i == j)) + th.sin() * kx[i][j] + (1.0 - th.cos()) * kk
+        })
+    });
+    let d = [14.0, 10.0, 8.0];
+    let j = std::array::from_fn(|a| {
+        std::array::from_fn(|b| (0..3).map(|m| r[a][m] * d[m] * r[b][m]).sum())
+    });
+    (j, r)
+}
+
+fn mul(m: &[[f64; 3]; 3], v: &[f64]) -> Vec<f64> {
+    (0..3)
+        .map(|i| (0..3).map(|j| m[i][j] * v[j]).sum())
+        .collect()
+}
+
+#[test]
+fn a_full_inertia_tensor_follows_eulers_equations() {
+    // A diagonal tensor is the principal-axis body of `Detumbling`.
+    let d = Detumbling::default();
+    let diag = FullInertiaDetumbling::new(
+        d.clone(),
+        [[14.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 8.0]],
+    )
+    .unwrap();
+    let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
+    for (w, u) in [
+        ([0.6, -0.8, 0.9], [1.0, -2.0, 0.5]),
+        ([-1.0, 0.3, 0.2], [0.0, 0.0, -4.0]),
+    ] {
+        d.dynamics(0.0, &w, &u, &mut a);
+        diag.dynamics(0.0, &w, &u, &mut b);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-15 * x.abs().max(1.0), "{a:?} vs {b:?}");
+        }
+    }
+    // With products of inertia and no torque, ½ωᵀJω and |Jω| are conserved.
+    let (j, r) = rotated_inertia();
+    assert!(j[0][1].abs() > 0.5 && j[0][2].abs() > 0.5, "{j:?}");
+    let body = FullInertiaDetumbling::new(d.clone(), j).unwrap();
+    let s0 = [0.6, -0.8, 0.9];
+    let traj = Simulator::default()
+        .rollout(&body, &s0, &[0.0; 30])
+        .unwrap();
+    let h = |w: &[f64]| body.momentum(w).iter().map(|x| x * x).sum::<f64>().sqrt();
+    for k in 0..=10 {
+        let w = traj.state(k);
+        let (e, e0) = (body.kinetic_energy(w), body.kinetic_energy(&s0));
+        assert!((e - e0).abs() < 1e-8 * e0, "energy drifts at step {k}");
+        assert!(
+            (h(w) - h(&s0)).abs() < 1e-8 * h(&s0),
+            "|Jω| drifts at step {k}"
+        );
+    }
+    // J = R D Rᵀ is the principal-axis body seen in turned axes: from ω = R ω_D under torques
+    // τ = R τ_D, the rates stay R times the principal-axis rates.
+    let u_d: Vec<f64> = (0..30).map(|i| 3.0 * ((i as f64) * 0.7).sin()).collect();
+    let u: Vec<f64> = u_d.chunks(3).flat_map(|c| mul(&r, c)).collect();
+    let w0_d = [0.5, -0.4, 0.7];
+    let principal = Simulator::default().rollout(&d, &w0_d, &u_d).unwrap();
+    let turned = Simulator::default()
+        .rollout(&body, &mul(&r, &w0_d), &u)
+        .unwrap();
+    for k in 0..=10 {
+        let want = mul(&r, principal.state(k));
+        for (got, want) in turned.state(k).iter().zip(&want) {
+            assert!((got - want).abs() < 1e-7, "step {k}");
+        }
+    }
+    // The analytic Jacobians are the derivatives of the dynamics.
+    let (mut fs, mut fa, mut gs, mut ga) = ([0.0; 9], [0.0; 9], [0.0; 9], [0.0; 9]);
+    body.jacobians(0.0, &[0.3, -0.7, 0.5], &[1.0, 0.5, -2.0], &mut fs, &mut fa);
+    jacobians_by_differences(
+        &body,
+        0.0,
+        &[0.3, -0.7, 0.5],
+        &[1.0, 0.5, -2.0],
+        &mut gs,
+        &mut ga,
+    );
+    for (f, g) in fs.iter().chain(&fa).zip(gs.iter().chain(&ga)) {
+        assert!((f - g).abs() < 1e-8, "{fs:?} {fa:?} vs {gs:?} {ga:?}");
+    }
+}
+
+#[test]
+fn an_impossible_inertia_tensor_is_an_error_that_says_why() {
+    let d = Detumbling::default();
+    for (j, needle) in [
+        (
+            [[14.0, 1.0, 0.0], [0.5, 10.0, 0.0], [0.0, 0.0, 8.0]],
+            "not symmetric: J[0][1] = 1 but J[1][0] = 0.5",
+        ),
+        (
+            [[14.0, 20.0, 0.0], [20.0, 10.0, 0.0], [0.0, 0.0, 8.0]],
+            "not positive definite",
+        ),
+        (
+            [[20.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 8.0]],
+            "no rigid body has the principal moments 8.000000, 10.000000, 20.000000",
+        ),
+        (
+            [[14.0, 0.0, 0.0], [0.0, f64::NAN, 0.0], [0.0, 0.0, 8.0]],
+            "J[1][1] = NaN",
+        ),
+    ] {
+        let e = FullInertiaDetumbling::new(d.clone(), j).unwrap_err();
+        assert!(e.contains(needle), "{e}");
+    }
 }
 
 #[test]

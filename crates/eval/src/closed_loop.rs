@@ -182,20 +182,26 @@ fn state_after(
     if k == 0 {
         return Ok(s0.to_vec());
     }
-    let prefix = shortened_system(
-        plant_sys,
-        plant.and_then(|p| p.spec()),
-        plant_sys.step_s(),
-        k,
-    )?;
-    // The actuator acts on the whole sequence so far (its delay and noise are causal).
-    let applied = match plant {
-        Some(p) => p.actuate(plant_sys, u, index),
-        None => crate::plant::Actuator::default().apply(plant_sys, u, index),
+    let prefix = match plant {
+        Some(p) => p
+            .first_steps(k)
+            .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?,
+        None => shortened_system(plant_sys, None, plant_sys.step_s(), k)?,
     };
-    let traj = Simulator::default()
-        .rollout(prefix.as_ref(), s0, &applied[..k * plant_sys.control_dim()])
-        .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?;
+    // The actuator acts on the whole sequence so far (its delay and noise are causal), and
+    // the process noise of the first k steps is the one the whole horizon's simulation draws.
+    let prefix_controls = k * plant_sys.control_dim();
+    let traj = match plant {
+        Some(p) => {
+            let applied = p.actuate(plant_sys, u, index);
+            p.rollout(prefix.as_ref(), s0, &applied[..prefix_controls], index)
+        }
+        None => {
+            let applied = crate::plant::Actuator::default().apply(plant_sys, u, index);
+            Simulator::default().rollout(prefix.as_ref(), s0, &applied[..prefix_controls])
+        }
+    }
+    .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?;
     Ok(traj.final_state().to_vec())
 }
 

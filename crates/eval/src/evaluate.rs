@@ -211,25 +211,30 @@ fn simulate(
     controls: &[f64],
     answer: Option<Answer>,
 ) -> StateResult {
-    let sim = Simulator::default();
     let w = CostWeights::for_system(sys);
-    // The plan as the plant receives it, on the plant's dynamics (the nominal ones by default).
-    let (dynamics, applied) = match plant {
-        Some((p_sys, p)) => (p_sys, p.actuate(p_sys, controls, index)),
-        None => (sys, controls.to_vec()),
+    // The plan as the plant receives it, on the plant's dynamics (the nominal ones by default)
+    // with the plant's process noise.
+    let (dynamics, outcome) = match plant {
+        Some((p_sys, p)) => {
+            let applied = p.actuate(p_sys, controls, index);
+            (p_sys, p.rollout(p_sys, &rec.initial_state, &applied, index))
+        }
+        None => (
+            sys,
+            Simulator::default().rollout(sys, &rec.initial_state, controls),
+        ),
     };
-    let (final_state, metrics, simulation_error) =
-        match sim.rollout(dynamics, &rec.initial_state, &applied) {
-            Ok(traj) => {
-                let m = trajectory_metrics(dynamics, &traj, &rec.target, &w);
-                (
-                    Some(traj.final_state().to_vec()),
-                    Some(StateMetrics::from(&m)),
-                    None,
-                )
-            }
-            Err(e) => (None, None, Some(e.to_string())),
-        };
+    let (final_state, metrics, simulation_error) = match outcome {
+        Ok(traj) => {
+            let m = trajectory_metrics(dynamics, &traj, &rec.target, &w);
+            (
+                Some(traj.final_state().to_vec()),
+                Some(StateMetrics::from(&m)),
+                None,
+            )
+        }
+        Err(e) => (None, None, Some(e.to_string())),
+    };
     // What the reasoning claims against what its controls did (model rows that simulated).
     let faithfulness = match (&answer, &final_state, &metrics) {
         (Some(a), Some(fs), Some(m)) => a.reasoning.as_deref().map(|r| {
@@ -407,15 +412,17 @@ pub fn evaluate(
             return Err(EvalError::DuplicateController(c.name().to_string()));
         }
     }
-    // J of the expert from every state: the denominator of every ratio.
+    // J of the expert from every state: the denominator of every ratio. Each state draws its
+    // own actuator and process noise, as the expert's row does, so that row's ratio is 1.
     let expert_cost: Vec<Option<f64>> = records
         .par_iter()
-        .map(|rec| {
+        .enumerate()
+        .map(|(i, rec)| {
             let r = simulate(
                 system,
                 plant,
                 rec,
-                0,
+                i,
                 &Controller::Expert,
                 &rec.expert_controls_flat(),
                 None,

@@ -4,13 +4,18 @@
 //!
 //! ```toml
 //! [plant]            # the true plant's parameters, keys as in the system's config
-//! mu = 1.6           # van_der_pol; detumbling: inertia_kg_m2 = [120.0, 80.0, 60.0]; …
+//! mu = 1.6           # van_der_pol; detumbling: inertia_kg_m2 = [16.8, 8.0, 9.6], or the
+//!                    # whole tensor inertia_matrix_kg_m2 = [[14, 0.7, 0], [0.7, 10, 0], [0, 0, 8]]
 //!
 //! [actuator]
 //! gain = 0.9         # every control is scaled by this
 //! delay_steps = 1    # each control acts this many steps late (zero before)
 //! noise = 0.05       # Gaussian noise, as a fraction of each channel's half-range
 //! seed = 0
+//!
+//! [noise]
+//! process_std = [0.01, 0.02]  # w_k ~ N(0, diag(σ²)) added to the state at each step end,
+//! seed = 0                    # σ in each state's own units, one per state
 //! ```
 //!
 //! On a system file (`--system path.toml`) the `[plant]` keys are the file's `[parameters]`:
@@ -21,8 +26,9 @@
 
 use std::path::Path;
 
+use llmctrl_control::rollout::{RolloutError, Simulator, Trajectory};
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{FileSystem, SystemSpec};
+use llmctrl_control::systems::{Detumbling, FileSystem, FullInertiaDetumbling, SystemSpec};
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -47,6 +53,59 @@ impl Default for Actuator {
     }
 }
 
+/// Process noise: a seeded Gaussian disturbance w_k ~ N(0, diag(σ²)) added to the plant's
+/// state at the end of every control step, s_{k+1} = φ(s_k, a_k) + w_k (φ: the plant's flow
+/// over one held step). This is the discrete-time disturbance of a Kalman filter's model: σ
+/// is per state, in that state's own units, per step (not per √s), so that it reads like the
+/// diagonal of the covariance Q_w a control engineer writes down.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Noise {
+    /// Standard deviation of w_k for each state, in the state's units (empty: no noise).
+    pub process_std: Vec<f64>,
+    pub seed: u64,
+}
+
+impl Noise {
+    /// σ_i = `fraction` × the half-range of state i's bounds: `--process-noise`, on the same
+    /// scale as `--sensor-noise` and the actuator's noise.
+    pub fn fraction_of_range(sys: &dyn System, fraction: f64, seed: u64) -> Self {
+        Self {
+            process_std: sys
+                .states()
+                .iter()
+                .map(|c| fraction * 0.5 * (c.bounds.hi - c.bounds.lo))
+                .collect(),
+            seed,
+        }
+    }
+
+    /// Whether any state is disturbed.
+    pub fn is_active(&self) -> bool {
+        self.process_std.iter().any(|&s| s > 0.0)
+    }
+
+    /// w_k of eval state `index`, added to `y`. Each (seed, state, step) has its own stream,
+    /// so the first k steps draw the same disturbances whether they are simulated alone (a
+    /// closed loop's measurement at step k) or as part of the whole horizon.
+    fn disturb(&self, index: usize, k: usize, y: &mut [f64]) {
+        // Distinct (index, k) give distinct seeds for index < 2^40 and k < 2^24; the constant
+        // keeps this stream apart from the actuator's and the sensor's for the same seed.
+        const PROCESS_STREAM: u64 = 0x7072_6f63_0000_0000;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(
+            self.seed ^ PROCESS_STREAM ^ ((index as u64) << 24) ^ k as u64,
+        );
+        for (x, &sd) in y.iter_mut().zip(&self.process_std) {
+            // Every state draws, zero σ or not, so a state's stream does not depend on which
+            // others are disturbed.
+            let z = standard_normal(&mut rng);
+            if sd > 0.0 {
+                *x += sd * z;
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PerturbFile {
@@ -54,6 +113,8 @@ struct PerturbFile {
     plant: toml::Table,
     #[serde(default)]
     actuator: Actuator,
+    #[serde(default)]
+    noise: Noise,
 }
 
 /// The plant the controls act on.
@@ -61,6 +122,8 @@ struct PerturbFile {
 pub struct Plant {
     pub model: PlantModel,
     pub actuator: Actuator,
+    /// Process noise on the plant's state.
+    pub noise: Noise,
 }
 
 /// The plant's dynamics: a built-in system's config, or a system file with its parameters.
@@ -69,6 +132,9 @@ pub enum PlantModel {
     Builtin(SystemSpec),
     /// The file's system with the perturbed parameter values compiled in.
     File(Box<FileSystem>),
+    /// Detumbling on a body whose inertia tensor has products of inertia (`[plant]
+    /// inertia_matrix_kg_m2`); a diagonal tensor is a [`PlantModel::Builtin`].
+    FullInertia(Box<FullInertiaDetumbling>),
 }
 
 impl PartialEq for PlantModel {
@@ -79,6 +145,13 @@ impl PartialEq for PlantModel {
             (Self::Builtin(a), Self::Builtin(b)) => a == b,
             (Self::File(a), Self::File(b)) => {
                 a.path() == b.path() && a.parameters() == b.parameters()
+            }
+            (Self::FullInertia(a), Self::FullInertia(b)) => {
+                a.inertia_kg_m2() == b.inertia_kg_m2()
+                    && a.horizon_s() == b.horizon_s()
+                    && a.steps() == b.steps()
+                    && a.states() == b.states()
+                    && a.controls() == b.controls()
             }
             _ => false,
         }
@@ -93,26 +166,52 @@ impl Plant {
         Ok(Self {
             model: PlantModel::Builtin(spec),
             actuator: Actuator::default(),
+            noise: Noise::default(),
         })
     }
 
     /// The plant a perturbation file (TOML text) describes for the built-in `system`.
     pub fn from_toml(system: &str, text: &str) -> Result<Self, String> {
-        let file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
+        let mut file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
         let nominal = Self::nominal(system)?;
         let PlantModel::Builtin(nominal_spec) = &nominal.model else {
             unreachable!("Plant::nominal builds a built-in")
+        };
+        let tensor = match file.plant.remove(INERTIA_MATRIX) {
+            Some(v) => Some(inertia_matrix(system, &file.plant, &v)?),
+            None => None,
         };
         let mut spec = serde_json::to_value(nominal_spec).map_err(|e| e.to_string())?;
         for (k, v) in file.plant {
             nominal_only(&k)?;
             spec[k] = serde_json::to_value(v).map_err(|e| e.to_string())?;
         }
-        let spec: SystemSpec = serde_json::from_value(spec).map_err(|e| format!("[plant]: {e}"))?;
-        check_actuator(&file.actuator, nominal.system().steps())?;
+        let mut spec: SystemSpec =
+            serde_json::from_value(spec).map_err(|e| format!("[plant]: {e}"))?;
+        let sys = nominal.system();
+        check_actuator(&file.actuator, sys.steps())?;
+        check_noise(&file.noise, sys.as_ref())?;
+        let model = match (tensor, &mut spec) {
+            (Some(j), SystemSpec::Detumbling(p)) => {
+                let off_diagonal = [j[0][1], j[0][2], j[1][2], j[1][0], j[2][0], j[2][1]];
+                let body = FullInertiaDetumbling::new(Detumbling::new(p.clone()), j)
+                    .map_err(|e| format!("[plant] {INERTIA_MATRIX}: {e}"))?;
+                if off_diagonal.iter().all(|&x| x == 0.0) {
+                    // The principal-axis body: the built-in's own equations, so that a
+                    // diagonal tensor gives exactly the results of inertia_kg_m2.
+                    p.inertia_kg_m2 = [j[0][0], j[1][1], j[2][2]];
+                    PlantModel::Builtin(spec)
+                } else {
+                    PlantModel::FullInertia(Box::new(body))
+                }
+            }
+            (Some(_), _) => unreachable!("inertia_matrix checks the system"),
+            (None, _) => PlantModel::Builtin(spec),
+        };
         Ok(Self {
-            model: PlantModel::Builtin(spec),
+            model,
             actuator: file.actuator,
+            noise: file.noise,
         })
     }
 
@@ -163,9 +262,11 @@ impl Plant {
             .with_parameters(&values)
             .map_err(|e| format!("[plant]: {}", e.kind))?;
         check_actuator(&file.actuator, nominal.steps())?;
+        check_noise(&file.noise, nominal)?;
         Ok(Self {
             model: PlantModel::File(Box::new(perturbed)),
             actuator: file.actuator,
+            noise: file.noise,
         })
     }
 
@@ -174,14 +275,29 @@ impl Plant {
         match &self.model {
             PlantModel::Builtin(spec) => spec.build(),
             PlantModel::File(f) => Box::new(f.as_ref().clone()),
+            PlantModel::FullInertia(b) => Box::new(b.as_ref().clone()),
         }
     }
 
-    /// The built-in config of this plant (`None` for a system file).
+    /// The plant over its first `steps` control steps only (the same step length, the clock
+    /// starting at 0): where a closed loop finds the state at a replan.
+    pub fn first_steps(&self, steps: usize) -> Result<Box<dyn System>, String> {
+        let step_s = self.system().step_s();
+        let horizon_s = steps as f64 * step_s;
+        Ok(match &self.model {
+            PlantModel::Builtin(spec) => {
+                crate::closed_loop::shortened(spec, step_s, steps).map_err(|e| e.to_string())?
+            }
+            PlantModel::File(f) => Box::new(f.with_horizon(steps, horizon_s)),
+            PlantModel::FullInertia(b) => Box::new(b.with_horizon(steps, horizon_s)),
+        })
+    }
+
+    /// The built-in config of this plant (`None` for a system file or a full inertia tensor).
     pub fn spec(&self) -> Option<&SystemSpec> {
         match &self.model {
             PlantModel::Builtin(spec) => Some(spec),
-            PlantModel::File(_) => None,
+            PlantModel::File(_) | PlantModel::FullInertia(_) => None,
         }
     }
 
@@ -195,6 +311,25 @@ impl Plant {
     /// (its noise stream): scaled, delayed, noisy, and brought into the bounds.
     pub fn actuate(&self, sys: &dyn System, plan: &[f64], index: usize) -> Vec<f64> {
         self.actuator.apply(sys, plan, index)
+    }
+
+    /// The plant's trajectory under the actuated controls `applied` from `s0` on `plant_sys`
+    /// (this plant's [`Plant::system`], or the first steps of it), with eval state `index`'s
+    /// process noise. Without process noise it is [`Simulator::rollout`] itself.
+    pub fn rollout(
+        &self,
+        plant_sys: &dyn System,
+        s0: &[f64],
+        applied: &[f64],
+        index: usize,
+    ) -> Result<Trajectory, RolloutError> {
+        let sim = Simulator::default();
+        if !self.noise.is_active() {
+            return sim.rollout(plant_sys, s0, applied);
+        }
+        sim.rollout_disturbed(plant_sys, s0, applied, |k, y| {
+            self.noise.disturb(index, k, y)
+        })
     }
 }
 
@@ -228,6 +363,46 @@ impl Actuator {
     }
 }
 
+/// The `[plant]` key of detumbling's full inertia tensor, kg·m².
+const INERTIA_MATRIX: &str = "inertia_matrix_kg_m2";
+
+/// `[plant] inertia_matrix_kg_m2 = [[J11, J12, J13], [J21, J22, J23], [J31, J32, J33]]`:
+/// three rows of three numbers, detumbling only, not together with `inertia_kg_m2`.
+fn inertia_matrix(
+    system: &str,
+    rest: &toml::Table,
+    v: &toml::Value,
+) -> Result<[[f64; 3]; 3], String> {
+    if system != "detumbling" {
+        return Err(format!(
+            "[plant] {INERTIA_MATRIX}: only detumbling has an inertia tensor, not {system}"
+        ));
+    }
+    if rest.contains_key("inertia_kg_m2") {
+        return Err(format!(
+            "[plant] inertia_kg_m2 and {INERTIA_MATRIX} both set the inertia: give one (the diagonal or the whole tensor)"
+        ));
+    }
+    let shape = || {
+        format!(
+            "[plant] {INERTIA_MATRIX} = {v}: expected three rows of three numbers in kg*m^2, e.g. [[14.0, 0.5, 0.0], [0.5, 10.0, 0.0], [0.0, 0.0, 8.0]]"
+        )
+    };
+    let rows = v.as_array().filter(|r| r.len() == 3).ok_or_else(shape)?;
+    let mut j = [[0.0; 3]; 3];
+    for (r, row) in rows.iter().enumerate() {
+        let row = row.as_array().filter(|c| c.len() == 3).ok_or_else(shape)?;
+        for (c, x) in row.iter().enumerate() {
+            j[r][c] = match x {
+                toml::Value::Float(x) => *x,
+                toml::Value::Integer(i) => *i as f64,
+                _ => return Err(shape()),
+            };
+        }
+    }
+    Ok(j)
+}
+
 /// A `[plant]` key that names the problem rather than the physics.
 fn nominal_only(key: &str) -> Result<(), String> {
     if key == "name" || key == "horizon_s" || key == "steps" {
@@ -247,6 +422,39 @@ fn check_actuator(a: &Actuator, steps: usize) -> Result<(), String> {
         return Err(format!(
             "[actuator] delay_steps = {} leaves no control acting in {steps} steps",
             a.delay_steps
+        ));
+    }
+    Ok(())
+}
+
+fn check_noise(n: &Noise, sys: &dyn System) -> Result<(), String> {
+    if n.process_std.is_empty() {
+        return Ok(());
+    }
+    if n.process_std.len() != sys.state_dim() {
+        let names: Vec<String> = sys
+            .states()
+            .iter()
+            .map(|c| format!("{} ({})", c.symbol, c.unit))
+            .collect();
+        return Err(format!(
+            "[noise] process_std has {} values; {} has {} states: {}",
+            n.process_std.len(),
+            sys.name(),
+            sys.state_dim(),
+            names.join(", ")
+        ));
+    }
+    if let Some((i, x)) = n
+        .process_std
+        .iter()
+        .enumerate()
+        .find(|(_, x)| !(x.is_finite() && **x >= 0.0))
+    {
+        return Err(format!(
+            "[noise] process_std[{i}] = {x} ({}): expected a standard deviation >= 0 in {}",
+            sys.states()[i].symbol,
+            sys.states()[i].unit
         ));
     }
     Ok(())
@@ -279,6 +487,135 @@ mod tests {
             let e = Plant::from_toml("van_der_pol", bad).unwrap_err();
             assert!(e.contains(needle), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn a_detumbling_plant_takes_a_full_inertia_tensor() {
+        let diag = "[plant]\ninertia_matrix_kg_m2 = [[16.8, 0, 0], [0, 8.0, 0], [0, 0, 9.6]]\n";
+        let principal = "[plant]\ninertia_kg_m2 = [16.8, 8.0, 9.6]\n";
+        assert_eq!(
+            Plant::from_toml("detumbling", diag).unwrap(),
+            Plant::from_toml("detumbling", principal).unwrap()
+        );
+        let full = Plant::from_toml(
+            "detumbling",
+            "[plant]\ninertia_matrix_kg_m2 = [[14, 0.7, -0.4], [0.7, 10, 0.3], [-0.4, 0.3, 8]]\nhorizon_s = 5.0\n",
+        );
+        assert!(full.unwrap_err().contains("horizon_s"));
+        let full = Plant::from_toml(
+            "detumbling",
+            "[plant]\ninertia_matrix_kg_m2 = [[14, 0.7, -0.4], [0.7, 10, 0.3], [-0.4, 0.3, 8]]\n",
+        )
+        .unwrap();
+        assert!(matches!(full.model, PlantModel::FullInertia(_)));
+        let sys = full.system();
+        assert_eq!(sys.name(), "detumbling");
+        assert_eq!(
+            &sys.parameters()[3..],
+            &[("J12", 0.7), ("J13", -0.4), ("J23", 0.3)]
+        );
+        // The closed loop's first steps are the same body.
+        let first = full.first_steps(3).unwrap();
+        assert_eq!(first.steps(), 3);
+        assert_eq!(first.parameters(), sys.parameters());
+        assert!((first.step_s() - sys.step_s()).abs() < 1e-15);
+        for (system, bad, needle) in [
+            (
+                "van_der_pol",
+                "[plant]\ninertia_matrix_kg_m2 = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n",
+                "only detumbling has an inertia tensor, not van_der_pol",
+            ),
+            (
+                "detumbling",
+                "[plant]\ninertia_kg_m2 = [14, 10, 8]\ninertia_matrix_kg_m2 = [[14, 0, 0], [0, 10, 0], [0, 0, 8]]\n",
+                "both set the inertia",
+            ),
+            (
+                "detumbling",
+                "[plant]\ninertia_matrix_kg_m2 = [14, 10, 8]\n",
+                "expected three rows of three numbers",
+            ),
+            (
+                "detumbling",
+                "[plant]\ninertia_matrix_kg_m2 = [[14, 0, 0], [0, 10, \"x\"], [0, 0, 8]]\n",
+                "expected three rows of three numbers",
+            ),
+            (
+                "detumbling",
+                "[plant]\ninertia_matrix_kg_m2 = [[14, 1, 0], [0, 10, 0], [0, 0, 8]]\n",
+                "[plant] inertia_matrix_kg_m2: the inertia tensor is not symmetric: J[0][1] = 1 but J[1][0] = 0",
+            ),
+            (
+                "detumbling",
+                "[plant]\ninertia_matrix_kg_m2 = [[14, 0, 0], [0, -10, 0], [0, 0, 8]]\n",
+                "not positive definite",
+            ),
+        ] {
+            let e = Plant::from_toml(system, bad).unwrap_err();
+            assert!(e.contains(needle), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn process_noise_is_checked_and_seeded() {
+        let p = Plant::from_toml(
+            "van_der_pol",
+            "[noise]\nprocess_std = [0.01, 0.02]\nseed = 4\n",
+        )
+        .unwrap();
+        assert_eq!(p.noise.process_std, vec![0.01, 0.02]);
+        for (bad, needle) in [
+            ("[noise]\nprocess = 0.1\n", "process"),
+            (
+                "[noise]\nprocess_std = [0.1]\n",
+                "process_std has 1 values; van_der_pol has 2 states: x",
+            ),
+            (
+                "[noise]\nprocess_std = [0.1, -0.1]\n",
+                "process_std[1] = -0.1 (v)",
+            ),
+            (
+                "[noise]\nprocess_std = [0.1, nan]\n",
+                "process_std[1] = NaN",
+            ),
+        ] {
+            let e = Plant::from_toml("van_der_pol", bad).unwrap_err();
+            assert!(e.contains(needle), "{bad}: {e}");
+        }
+        // The same seed draws the same disturbances; another seed others; a prefix of the
+        // horizon draws what the whole horizon draws in those steps.
+        let sys = p.system();
+        let u = [0.5; 10];
+        let run = |p: &Plant, index| p.rollout(sys.as_ref(), &[0.3, -0.2], &u, index).unwrap();
+        assert_eq!(run(&p, 2), run(&p, 2));
+        assert_ne!(run(&p, 2).final_state(), run(&p, 3).final_state());
+        let mut q = p.clone();
+        q.noise.seed = 5;
+        assert_ne!(run(&p, 2).final_state(), run(&q, 2).final_state());
+        // Over many states and steps, w_k has mean 0 and standard deviation σ per state, and
+        // the two states' draws are uncorrelated (5 % and 0.05 are ~3.5 standard errors at
+        // 8000 draws).
+        let draws: Vec<[f64; 2]> = (0..800)
+            .flat_map(|i| (0..10).map(move |k| (i, k)))
+            .map(|(i, k)| {
+                let mut y = [0.0, 0.0];
+                p.noise.disturb(i, k, &mut y);
+                y
+            })
+            .collect();
+        let n = draws.len() as f64;
+        for (j, sd) in [0.01, 0.02].into_iter().enumerate() {
+            let mean = draws.iter().map(|d| d[j]).sum::<f64>() / n;
+            let var = draws.iter().map(|d| (d[j] - mean).powi(2)).sum::<f64>() / n;
+            assert!(mean.abs() < 0.05 * sd, "state {j}: mean {mean}");
+            assert!(
+                (var.sqrt() / sd - 1.0).abs() < 0.05,
+                "state {j}: sd {}",
+                var.sqrt()
+            );
+        }
+        let corr = draws.iter().map(|d| d[0] * d[1]).sum::<f64>() / n / (0.01 * 0.02);
+        assert!(corr.abs() < 0.05, "correlation {corr}");
     }
 
     #[test]

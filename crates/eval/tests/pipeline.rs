@@ -383,6 +383,117 @@ fn the_closed_loop_with_k_equal_n_is_the_open_loop_and_replanning_helps_off_nomi
     }
 }
 
+/// Detumbling on a body with products of inertia: the nominal (diagonal) expert's open-loop
+/// plan misses rest, and re-solving every step from the measured rates on the same nominal
+/// model gets much closer.
+#[test]
+fn products_of_inertia_hurt_the_open_loop_and_replanning_recovers() {
+    use llmctrl_eval::closed_loop::ClosedLoop;
+    use llmctrl_eval::plant::Plant;
+    let recs = records("detumbling", 4);
+    let sys = by_name("detumbling").unwrap();
+    let plant = Plant::from_toml(
+        "detumbling",
+        "[plant]\ninertia_matrix_kg_m2 = [[14, 1.5, -1.0], [1.5, 10, 0.8], [-1.0, 0.8, 8]]\n",
+    )
+    .unwrap();
+    let run = |plant: Option<Plant>, every: Option<usize>| {
+        let opts = EvalOptions {
+            plant,
+            closed_loop: every.map(|k| ClosedLoop {
+                every: k,
+                sensor_noise: 0.0,
+                seed: 0,
+            }),
+            ..EvalOptions::default()
+        };
+        let e = evaluate(sys.as_ref(), &recs, &[Controller::Expert], &opts).unwrap();
+        e.summary.controllers[0].final_error.as_ref().unwrap().mean
+    };
+    let (nominal, open, closed) = (
+        run(None, None),
+        run(Some(plant.clone()), None),
+        run(Some(plant), Some(1)),
+    );
+    assert!(
+        open > 10.0 * nominal.max(1e-4) && closed < 0.5 * open,
+        "nominal {nominal}, open {open}, closed {closed}"
+    );
+}
+
+/// Process noise: zero σ reproduces the noise-free evaluation bit for bit, open and closed
+/// loop; the same seed gives the same trajectories, another seed others; the expert replanning
+/// every step from the disturbed state ends closer than its open-loop plan, which cannot see
+/// the disturbances.
+#[test]
+fn process_noise_is_seeded_and_zero_noise_changes_nothing() {
+    use llmctrl_eval::closed_loop::ClosedLoop;
+    use llmctrl_eval::plant::Plant;
+    let recs = records("double_integrator", 6);
+    let sys = by_name("double_integrator").unwrap();
+    let run = |plant: Option<Plant>, every: Option<usize>| {
+        let opts = EvalOptions {
+            plant,
+            closed_loop: every.map(|k| ClosedLoop {
+                every: k,
+                sensor_noise: 0.0,
+                seed: 0,
+            }),
+            ..EvalOptions::default()
+        };
+        evaluate(
+            sys.as_ref(),
+            &recs,
+            &[Controller::Expert, Controller::Zero],
+            &opts,
+        )
+        .unwrap()
+    };
+    let plant = |text: &str| Some(Plant::from_toml("double_integrator", text).unwrap());
+    for every in [None, Some(1)] {
+        let clean = run(None, every);
+        for quiet in [
+            "[noise]\nprocess_std = [0.0, 0.0]\nseed = 9\n",
+            "[noise]\nprocess_std = []\n",
+        ] {
+            assert_eq!(clean.results, run(plant(quiet), every).results, "{quiet}");
+        }
+    }
+    let noisy = "[noise]\nprocess_std = [0.02, 0.05]\nseed = 1\n";
+    let a = run(plant(noisy), None);
+    assert_eq!(a.results, run(plant(noisy), None).results);
+    let other = run(plant(&noisy.replace("seed = 1", "seed = 2")), None);
+    let finals = |e: &Evaluation| -> Vec<Vec<f64>> {
+        e.results
+            .iter()
+            .map(|r| r.final_state.clone().unwrap())
+            .collect()
+    };
+    assert_ne!(finals(&a), finals(&other));
+    // The expert's row is its own denominator under the same noise: ratio 1 on every state.
+    for r in a.of("expert") {
+        assert_eq!(r.cost_ratio, Some(1.0), "{}", r.record_id);
+    }
+    let fe = |e: &Evaluation| {
+        e.summary
+            .controller("expert")
+            .unwrap()
+            .final_error
+            .as_ref()
+            .unwrap()
+            .mean
+    };
+    let clean = run(None, None);
+    let closed = run(plant(noisy), Some(1));
+    assert!(
+        fe(&a) > 5.0 * fe(&clean) && fe(&closed) < 0.5 * fe(&a),
+        "clean {}, noisy open {}, noisy closed {}",
+        fe(&clean),
+        fe(&a),
+        fe(&closed)
+    );
+}
+
 /// Completions generated elsewhere get the same metrics as a local model: the demonstrations
 /// themselves, read back from a JSONL file, simulate to their own controls, follow the format
 /// and name the right start; a record the file does not answer is a defect of that state only.

@@ -134,6 +134,12 @@ pub struct Args {
     /// --seed).
     #[arg(long, default_value_t = 0.0)]
     pub sensor_noise: f64,
+    /// Process noise on the plant, open or closed loop: a Gaussian disturbance added to the
+    /// state at the end of every step, its standard deviation this fraction of each state's
+    /// half-range (seeded by --seed). For σ per state in its own units, write
+    /// `[noise] process_std = [...]` in the --perturb file instead.
+    #[arg(long, default_value_t = 0.0)]
+    pub process_noise: f64,
     /// Replace an evaluation already in OUT (its summary.json).
     #[arg(long)]
     pub force: bool,
@@ -320,12 +326,41 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "--sensor-noise needs --closed-loop: an open-loop plan never measures the state",
         ));
     }
-    let plant = args
+    if !(args.process_noise.is_finite() && args.process_noise >= 0.0) {
+        return Err(input_error(format!(
+            "--process-noise {}: expected a number >= 0 (a fraction of each state's half-range)",
+            args.process_noise
+        )));
+    }
+    let mut plant = args
         .perturb
         .as_deref()
         .map(|p| llmctrl_eval::plant::Plant::from_file(sys.as_ref(), p))
         .transpose()
         .map_err(|e| input_error(format!("--perturb {e}")))?;
+    if args.process_noise > 0.0 {
+        if let (Some(p), Some(path)) = (&plant, &args.perturb) {
+            if !p.noise.process_std.is_empty() {
+                return Err(input_error(format!(
+                    "--process-noise {}: {} already sets [noise] process_std; give one",
+                    args.process_noise,
+                    path.display()
+                )));
+            }
+        }
+        // Without --perturb, the noise acts on the nominal plant.
+        let mut p = match plant {
+            Some(p) => p,
+            None => llmctrl_eval::plant::Plant::from_toml_for(sys.as_ref(), "")
+                .map_err(|e| input_error(format!("--process-noise: {e}")))?,
+        };
+        p.noise = llmctrl_eval::plant::Noise::fraction_of_range(
+            sys.as_ref(),
+            args.process_noise,
+            args.seed,
+        );
+        plant = Some(p);
+    }
     if args.limit == Some(0) {
         return Err(input_error("--limit 0: expected at least one state"));
     }

@@ -6,7 +6,7 @@ mod file;
 mod orbit_raising;
 mod van_der_pol;
 
-pub use detumbling::{Detumbling, DetumblingParams};
+pub use detumbling::{Detumbling, DetumblingParams, FullInertiaDetumbling};
 pub use double_integrator::{DoubleIntegrator, DoubleIntegratorParams};
 pub use file::{FileErrorKind, FileSystem, PromptWords, SystemFileError};
 pub use orbit_raising::{OrbitRaising, OrbitRaisingParams};
