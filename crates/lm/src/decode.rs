@@ -10,6 +10,8 @@
 //! matmul.
 
 use crate::error::{LmError, Result};
+use crate::kernels::q8::Q8Matrix;
+use crate::kernels::Isa;
 use crate::kv_cache::{KvCache, RowCache};
 use crate::linear::Linear;
 use crate::model::Model;
@@ -22,37 +24,76 @@ const PANEL: usize = 16;
 /// the FMA latency with room left in the 16 AVX2 registers for the panel row and broadcasts.
 const TILE_ROWS: usize = 4;
 
-/// A linear layer y = x·Wᵀ + b with W (out, in) repacked as ⌈out/16⌉ panels, each (in, 16)
-/// row-major and zero-padded past `out`: the product streams one panel contiguously while a
-/// tile of rows of x accumulates its 16 outputs in registers.
-struct PackedLinear {
-    panels: Vec<f32>,
+/// How `DecodeWeights` holds the weights of its linear layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DecodeFormat {
+    /// f32, as trained: a step computes what `Model::forward_decode` computes.
+    #[default]
+    F32,
+    /// 8-bit blocks of 32 (`kernels::q8`): a quarter of the bytes a step streams, each weight
+    /// off by at most half its block's scale. For serving large models, not for training.
+    Q8,
+}
+
+impl DecodeFormat {
+    /// `f32` or `q8`.
+    pub fn parse(s: &str) -> Option<DecodeFormat> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "f32" => Some(DecodeFormat::F32),
+            "q8" | "q8_0" => Some(DecodeFormat::Q8),
+            _ => None,
+        }
+    }
+}
+
+/// A linear layer y = x·Wᵀ + b for the decode step.
+struct DecodeLinear {
+    weight: DecodeMatrix,
     in_f: usize,
     out_f: usize,
     bias: Option<Vec<f32>>,
 }
 
-impl PackedLinear {
+enum DecodeMatrix {
+    /// W (out, in) repacked as ⌈out/16⌉ panels, each (in, 16) row-major and zero-padded past
+    /// `out`: the product streams one panel contiguously while a tile of rows of x accumulates
+    /// its 16 outputs in registers.
+    Panels(Vec<f32>),
+    Q8(Q8Matrix),
+}
+
+impl DecodeLinear {
     /// From a row-major (out, in) weight.
-    fn from_rows(w: &[f32], out_f: usize, in_f: usize, bias: Option<Vec<f32>>) -> Self {
-        let mut panels = vec![0f32; out_f.div_ceil(PANEL) * in_f * PANEL];
-        for (o, row) in w.chunks_exact(in_f).enumerate() {
-            let base = (o / PANEL) * in_f * PANEL + o % PANEL;
-            for (i, &v) in row.iter().enumerate() {
-                panels[base + i * PANEL] = v;
-            }
-        }
-        PackedLinear {
-            panels,
+    fn from_rows(
+        w: &[f32],
+        out_f: usize,
+        in_f: usize,
+        bias: Option<Vec<f32>>,
+        format: DecodeFormat,
+    ) -> Self {
+        let weight = match format {
+            DecodeFormat::F32 => DecodeMatrix::Panels(pack_panels(w, out_f, in_f)),
+            DecodeFormat::Q8 => DecodeMatrix::Q8(Q8Matrix::quantize(w, out_f, in_f)),
+        };
+        DecodeLinear {
+            weight,
             in_f,
             out_f,
             bias,
         }
     }
 
+    /// Bytes a step reads for this layer's weights.
+    fn bytes(&self) -> usize {
+        match &self.weight {
+            DecodeMatrix::Panels(p) => 4 * p.len(),
+            DecodeMatrix::Q8(q) => q.bytes(),
+        }
+    }
+
     /// Linears that read the same input stacked along their outputs (q|k|v, gate|up), so one
     /// pass over x computes all of them. Missing biases are zeros when any part has one.
-    fn stacked(parts: &[&Linear]) -> Result<Self> {
+    fn stacked(parts: &[&Linear], format: DecodeFormat) -> Result<Self> {
         let in_f = parts[0].in_features();
         let mut w = Vec::new();
         let mut out_f = 0;
@@ -79,8 +120,20 @@ impl PackedLinear {
         } else {
             None
         };
-        Ok(Self::from_rows(&w, out_f, in_f, bias))
+        Ok(Self::from_rows(&w, out_f, in_f, bias, format))
     }
+}
+
+/// W (out, in) row-major as ⌈out/16⌉ panels (in, 16), zero-padded past `out`.
+fn pack_panels(w: &[f32], out_f: usize, in_f: usize) -> Vec<f32> {
+    let mut panels = vec![0f32; out_f.div_ceil(PANEL) * in_f * PANEL];
+    for (o, row) in w.chunks_exact(in_f).enumerate() {
+        let base = (o / PANEL) * in_f * PANEL + o % PANEL;
+        for (i, &v) in row.iter().enumerate() {
+            panels[base + i * PANEL] = v;
+        }
+    }
+    panels
 }
 
 /// W + (α/r)·B·A when an adapter is attached and not merged, else W; row-major (out, in).
@@ -100,14 +153,14 @@ fn param_vec(p: &crate::linear::Param) -> Result<Vec<f32>> {
 struct DecodeLayer {
     input_norm: Vec<f32>,
     /// q | k | v: (H + 2·Hkv)·D outputs.
-    qkv: PackedLinear,
+    qkv: DecodeLinear,
     /// Qwen3 per-head RMSNorm weights (D each).
     qk_norm: Option<(Vec<f32>, Vec<f32>)>,
-    o: PackedLinear,
+    o: DecodeLinear,
     post_norm: Vec<f32>,
     /// gate | up: 2·I outputs.
-    gate_up: PackedLinear,
-    down: PackedLinear,
+    gate_up: DecodeLinear,
+    down: DecodeLinear,
 }
 
 /// The weights of a model in the layout of `step`, a snapshot: later changes to the model's
@@ -126,13 +179,28 @@ pub struct DecodeWeights {
     embed: Vec<f32>,
     layers: Vec<DecodeLayer>,
     norm: Vec<f32>,
-    head: PackedLinear,
+    head: DecodeLinear,
     /// Whether this CPU runs the AVX2 + FMA kernels.
     avx2_fma: bool,
+    /// The ISA of the 8-bit kernels.
+    isa: Isa,
+    /// Split each product's outputs across the threads instead of the batch's rows: set when
+    /// the weights are too large for the caches, where rows split across threads would each
+    /// stream every weight (twice the traffic on 2 cores) and a batch of 1 would use one core.
+    split_outputs: bool,
 }
 
+/// Above this many bytes of weights a step splits each product's outputs across threads.
+const SPLIT_OUTPUTS_BYTES: usize = 32 << 20;
+
 impl DecodeWeights {
+    /// The f32 weights of `model`.
     pub fn new(model: &Model) -> Result<Self> {
+        Self::with_format(model, DecodeFormat::F32)
+    }
+
+    /// The weights of `model` held as `format`.
+    pub fn with_format(model: &Model, format: DecodeFormat) -> Result<Self> {
         let cfg = &model.cfg;
         let (c, v, d) = (cfg.hidden_size, cfg.vocab_size, cfg.head_dim());
         let embed = param_vec(&model.embed_tokens)?;
@@ -146,23 +214,28 @@ impl DecodeWeights {
             };
             layers.push(DecodeLayer {
                 input_norm: param_vec(&layer.input_layernorm)?,
-                qkv: PackedLinear::stacked(&[&a.q_proj, &a.k_proj, &a.v_proj])?,
+                qkv: DecodeLinear::stacked(&[&a.q_proj, &a.k_proj, &a.v_proj], format)?,
                 qk_norm,
-                o: PackedLinear::stacked(&[&a.o_proj])?,
+                o: DecodeLinear::stacked(&[&a.o_proj], format)?,
                 post_norm: param_vec(&layer.post_attention_layernorm)?,
-                gate_up: PackedLinear::stacked(&[&m.gate_proj, &m.up_proj])?,
-                down: PackedLinear::stacked(&[&m.down_proj])?,
+                gate_up: DecodeLinear::stacked(&[&m.gate_proj, &m.up_proj], format)?,
+                down: DecodeLinear::stacked(&[&m.down_proj], format)?,
             });
         }
         let head = match &model.lm_head {
-            Some(lin) => PackedLinear::stacked(&[lin])?,
-            None => PackedLinear::from_rows(&embed, v, c, None),
+            Some(lin) => DecodeLinear::stacked(&[lin], format)?,
+            None => DecodeLinear::from_rows(&embed, v, c, None, format),
         };
         let half = d / 2;
         let theta = cfg.rope_theta();
         let inv_freq = (0..half)
             .map(|i| 1.0 / (theta.powf((2 * i) as f64 / d as f64)) as f32)
             .collect();
+        let weight_bytes = head.bytes()
+            + layers
+                .iter()
+                .map(|l| l.qkv.bytes() + l.o.bytes() + l.gate_up.bytes() + l.down.bytes())
+                .sum::<usize>();
         Ok(DecodeWeights {
             hidden: c,
             vocab: v,
@@ -177,7 +250,26 @@ impl DecodeWeights {
             norm: param_vec(&model.norm)?,
             head,
             avx2_fma: crate::ops::has_avx2_fma(),
+            isa: Isa::detect(),
+            split_outputs: weight_bytes > SPLIT_OUTPUTS_BYTES,
         })
+    }
+
+    /// Whether each product splits its outputs across threads (on for weights past 32 MiB;
+    /// the rows of a step are split otherwise). Both compute the same bits; this overrides
+    /// the size rule, for benchmarks and tests.
+    pub fn set_split_outputs(&mut self, on: bool) {
+        self.split_outputs = on;
+    }
+
+    /// Bytes of linear-layer weights a step streams (the embedding is looked up, not read).
+    pub fn weight_bytes(&self) -> usize {
+        self.head.bytes()
+            + self
+                .layers
+                .iter()
+                .map(|l| l.qkv.bytes() + l.o.bytes() + l.gate_up.bytes() + l.down.bytes())
+                .sum::<usize>()
     }
 
     /// One decoding step, as `Model::forward_decode`: append `tokens[r]` to row r of `cache`
@@ -224,7 +316,7 @@ impl DecodeWeights {
         }
         let mut logits = vec![0f32; b * self.vocab];
         let chunk = b.div_ceil(rayon::current_num_threads().max(1)).max(1);
-        if chunk >= b {
+        if chunk >= b || self.split_outputs {
             self.step_rows(tokens, &mut cache.rows, &mut logits);
         } else {
             logits
@@ -275,38 +367,29 @@ impl DecodeWeights {
             // 2. Pre-norm attention block.
             rms_norm_rows(&x, &layer.input_norm, eps, &mut hn);
             self.matmul(&layer.qkv, &hn, b, &mut qkv); // (B, (H + 2·Hkv)·D)
-            for (r, row) in rows.iter_mut().enumerate() {
-                let (q, kv) = qkv[r * qkv_n..(r + 1) * qkv_n].split_at_mut(q_n);
-                let (k, v) = kv.split_at_mut(kv_n);
-                let (cs, sn) = (
-                    &cos[r * half..(r + 1) * half],
-                    &sin[r * half..(r + 1) * half],
-                );
-                let (q_norm, k_norm) = match &layer.qk_norm {
-                    Some((qw, kw)) => (Some(qw), Some(kw)),
-                    None => (None, None),
-                };
-                for (heads, norm) in [(&mut *q, q_norm), (&mut *k, k_norm)] {
-                    for hd in heads.chunks_exact_mut(d) {
-                        if let Some(w) = norm {
-                            rms_norm_in_place(hd, w, eps);
-                        }
-                        rope_in_place(hd, cs, sn);
-                    }
+            let pos = Positions {
+                cos: &cos,
+                sin: &sin,
+            };
+            if self.split_outputs && b > 1 {
+                // Rows are independent here: their attention runs in parallel while the
+                // products split their outputs.
+                rows.par_iter_mut()
+                    .zip(qkv.par_chunks_mut(qkv_n))
+                    .zip(att.par_chunks_mut(q_n))
+                    .enumerate()
+                    .for_each_init(Vec::new, |scores, (r, ((row, qkv_r), att_r))| {
+                        self.attend_new(li, layer, r, row, qkv_r, &pos, scores, att_r)
+                    });
+            } else {
+                for (r, ((row, qkv_r), att_r)) in rows
+                    .iter_mut()
+                    .zip(qkv.chunks_exact_mut(qkv_n))
+                    .zip(att.chunks_exact_mut(q_n))
+                    .enumerate()
+                {
+                    self.attend_new(li, layer, r, row, qkv_r, &pos, &mut scores, att_r);
                 }
-                let (kc, vc) = &mut row.layers[li];
-                kc.extend_from_slice(k);
-                vc.extend_from_slice(v);
-                let (ks, vs) = row.segments(li);
-                self.attend_row(
-                    q,
-                    ks,
-                    vs,
-                    nkv,
-                    d,
-                    &mut scores,
-                    &mut att[r * q_n..(r + 1) * q_n],
-                );
             }
             self.matmul(&layer.o, &att, b, &mut delta);
             add_assign(&mut x, &delta);
@@ -326,6 +409,55 @@ impl DecodeWeights {
         // 4. Final norm and head: (B, V)
         rms_norm_rows(&x, &self.norm, eps, &mut hn);
         self.matmul(&self.head, &hn, b, logits);
+    }
+}
+
+/// The rotary tables of the step's rows: (B, D/2) each.
+struct Positions<'a> {
+    cos: &'a [f32],
+    sin: &'a [f32],
+}
+
+impl DecodeWeights {
+    /// Row r's new token in layer `li`: norms and rotates its q and k heads, appends k and v to
+    /// its cache and attends, writing (H·D) into `att`.
+    #[allow(clippy::too_many_arguments)]
+    fn attend_new(
+        &self,
+        li: usize,
+        layer: &DecodeLayer,
+        r: usize,
+        row: &mut RowCache,
+        qkv: &mut [f32],
+        pos: &Positions,
+        scores: &mut Vec<f32>,
+        att: &mut [f32],
+    ) {
+        let (nh, nkv, d) = (self.n_heads, self.n_kv_heads, self.head_dim);
+        let half = d / 2;
+        let (q, kv) = qkv.split_at_mut(nh * d);
+        let (k, v) = kv.split_at_mut(nkv * d);
+        let (cs, sn) = (
+            &pos.cos[r * half..(r + 1) * half],
+            &pos.sin[r * half..(r + 1) * half],
+        );
+        let (q_norm, k_norm) = match &layer.qk_norm {
+            Some((qw, kw)) => (Some(qw), Some(kw)),
+            None => (None, None),
+        };
+        for (heads, norm) in [(&mut *q, q_norm), (&mut *k, k_norm)] {
+            for hd in heads.chunks_exact_mut(d) {
+                if let Some(w) = norm {
+                    rms_norm_in_place(hd, w, self.eps);
+                }
+                rope_in_place(hd, cs, sn);
+            }
+        }
+        let (kc, vc) = &mut row.layers[li];
+        kc.extend_from_slice(k);
+        vc.extend_from_slice(v);
+        let (ks, vs) = row.segments(li);
+        self.attend_row(q, ks, vs, nkv, d, scores, att);
     }
 }
 
@@ -381,12 +513,77 @@ fn store_tile(acc: &[[f32; PANEL]; TILE_ROWS], tile: usize, rows: usize, n0: usi
 
 impl DecodeWeights {
     /// y (rows, out) = x (rows, in)·Wᵀ + b.
-    fn matmul(&self, lin: &PackedLinear, x: &[f32], rows: usize, y: &mut [f32]) {
+    fn matmul(&self, lin: &DecodeLinear, x: &[f32], rows: usize, y: &mut [f32]) {
         let y = &mut y[..rows * lin.out_f];
-        self.product(&lin.panels, lin.in_f, x, rows, y);
+        let threads = rayon::current_num_threads();
+        if self.split_outputs && threads > 1 && lin.out_f >= 2 * PANEL {
+            // Whole panels per thread, so a split computes exactly what one thread would.
+            let chunk = lin.out_f.div_ceil(threads).next_multiple_of(PANEL);
+            let parts: Vec<(usize, Vec<f32>)> = (0..lin.out_f)
+                .step_by(chunk)
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .map(|o0| {
+                    let o1 = (o0 + chunk).min(lin.out_f);
+                    let mut part = vec![0f32; rows * (o1 - o0)];
+                    self.columns(lin, o0..o1, x, rows, &mut part);
+                    (o0, part)
+                })
+                .collect();
+            for (o0, part) in parts {
+                let w = part.len() / rows;
+                for (yr, pr) in y.chunks_exact_mut(lin.out_f).zip(part.chunks_exact(w)) {
+                    yr[o0..o0 + w].copy_from_slice(pr);
+                }
+            }
+        } else {
+            self.columns(lin, 0..lin.out_f, x, rows, y);
+        }
         if let Some(bias) = &lin.bias {
             for yr in y.chunks_exact_mut(lin.out_f) {
                 add_assign(yr, bias);
+            }
+        }
+    }
+
+    /// y (rows, o1 − o0) = the outputs o0..o1 of x (rows, in)·Wᵀ, no bias; o0 is a multiple of
+    /// the panel width.
+    fn columns(
+        &self,
+        lin: &DecodeLinear,
+        outputs: std::ops::Range<usize>,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+    ) {
+        let k = lin.in_f;
+        match &lin.weight {
+            DecodeMatrix::Panels(panels) => {
+                let (p0, p1) = (outputs.start / PANEL, outputs.end.div_ceil(PANEL));
+                let panels = &panels[p0 * k * PANEL..p1 * k * PANEL];
+                self.product(panels, k, x, rows, y);
+            }
+            DecodeMatrix::Q8(q) => {
+                // The kernels read x at the padded width and write output-major.
+                let padded;
+                let x = if q.k_padded == k {
+                    &x[..rows * k]
+                } else {
+                    let mut xp = vec![0f32; rows * q.k_padded];
+                    for (d, s) in xp.chunks_exact_mut(q.k_padded).zip(x.chunks_exact(k)) {
+                        d[..k].copy_from_slice(s);
+                    }
+                    padded = xp;
+                    &padded
+                };
+                let n = outputs.len();
+                let mut yt = vec![0f32; n * rows];
+                q.product(self.isa, outputs, x, rows, &mut yt);
+                for (j, col) in yt.chunks_exact(rows).enumerate() {
+                    for (r, &v) in col.iter().enumerate() {
+                        y[r * n + j] = v;
+                    }
+                }
             }
         }
     }

@@ -8,6 +8,7 @@ pub mod attention;
 pub mod config;
 pub mod decode;
 pub mod error;
+pub mod kernels;
 pub mod kv_cache;
 pub mod linear;
 pub mod lora;
@@ -17,7 +18,7 @@ pub mod ops;
 pub mod train_pass;
 
 pub use config::{Config, Family};
-pub use decode::DecodeWeights;
+pub use decode::{DecodeFormat, DecodeWeights};
 pub use error::{LmError, Result};
 pub use kv_cache::{KvCache, RowCache};
 pub use lora::{LoraConfig, LoraLayer};

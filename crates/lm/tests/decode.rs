@@ -4,7 +4,7 @@
 use candle_core::{Device, Tensor};
 use llmctrl_lm::config::RopeParameters;
 use llmctrl_lm::weights::load_path;
-use llmctrl_lm::{Config, DecodeWeights, KvCache, LoraConfig, Model};
+use llmctrl_lm::{Config, DecodeFormat, DecodeWeights, KvCache, LoraConfig, Model};
 use std::path::Path;
 
 fn config(model_type: &str, attention_bias: bool, tie: bool) -> Config {
@@ -305,5 +305,86 @@ fn decode_matches_the_full_forward_at_tiny_shapes() {
             seq.push(next);
             logits = weights.step(&[next], &mut cache).unwrap();
         }
+    }
+}
+
+/// Prefilled rows of different lengths for the step tests below.
+fn prefilled(model: &Model, rows: usize) -> KvCache {
+    let v = model.cfg.vocab_size as u32;
+    let mut cache = KvCache::default();
+    for i in 0..rows as u32 {
+        let p: Vec<u32> = (0..3 + 5 * i).map(|t| (t * 7 + i * 13 + 1) % v).collect();
+        cache.rows.push(model.prefill(&p).unwrap().0);
+    }
+    cache
+}
+
+/// Splitting each product's outputs across threads (what large models do) computes the same
+/// bits as splitting the rows: whole panels per thread, each output summed in the same order.
+#[test]
+fn splitting_the_outputs_changes_no_bit() {
+    let model = tiny_shaped_model();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        for rows in [1usize, 2, 5] {
+            let mut by_rows = DecodeWeights::new(&model).unwrap();
+            by_rows.set_split_outputs(false);
+            let mut by_outputs = DecodeWeights::new(&model).unwrap();
+            by_outputs.set_split_outputs(true);
+            let mut a = prefilled(&model, rows);
+            let mut b = a.clone();
+            let mut tokens: Vec<u32> = (0..rows as u32).map(|r| r * 31 + 5).collect();
+            for step in 0..4 {
+                let la = by_rows.step(&tokens, &mut a).unwrap();
+                let lb = by_outputs.step(&tokens, &mut b).unwrap();
+                assert!(
+                    la.iter().zip(&lb).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{rows} rows, step {step}: the two splits differ"
+                );
+                for (ra, rb) in a.rows.iter().zip(&b.rows) {
+                    assert_eq!(ra.layers, rb.layers);
+                }
+                tokens = tokens.iter().map(|t| (t * 17 + step + 1) % 1024).collect();
+            }
+        }
+    });
+}
+
+/// 8-bit weights: a quarter of the bytes, and logits close to the f32 step's. Each weight is
+/// off by at most half its block's scale (amax/254), so a logit moves by a small fraction of
+/// its spread; the greedy token agrees on these random rows.
+#[test]
+fn q8_weights_track_the_f32_step() {
+    let model = tiny_shaped_model();
+    let f32w = DecodeWeights::new(&model).unwrap();
+    let q8w = DecodeWeights::with_format(&model, DecodeFormat::Q8).unwrap();
+    let ratio = q8w.weight_bytes() as f64 / f32w.weight_bytes() as f64;
+    assert!(
+        ratio < 0.3,
+        "8-bit weights hold {ratio:.3} of the f32 bytes"
+    );
+    let mut a = prefilled(&model, 4);
+    let mut b = a.clone();
+    let mut tokens = vec![5u32, 77, 300, 1000];
+    let v = model.cfg.vocab_size;
+    for step in 0..5 {
+        let lf = f32w.step(&tokens, &mut a).unwrap();
+        let lq = q8w.step(&tokens, &mut b).unwrap();
+        for (r, (rf, rq)) in lf.chunks(v).zip(lq.chunks(v)).enumerate() {
+            let spread = rf.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let err = max_diff(rf, rq);
+            assert!(
+                err < 0.02 * spread,
+                "step {step}, row {r}: max |Δlogit| {err} against a spread of {spread}"
+            );
+        }
+        // follow the f32 argmax on both, so the caches see the same tokens
+        tokens = lf
+            .chunks(v)
+            .map(|row| (0..v).max_by(|&i, &j| row[i].total_cmp(&row[j])).unwrap() as u32)
+            .collect();
     }
 }

@@ -10,6 +10,7 @@ use crate::input::input_error;
 use crate::server::engine::{Engine, EngineLimits};
 use crate::server::http::{self, Limits};
 use crate::server::App;
+use llmctrl_lm::DecodeFormat;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -61,6 +62,15 @@ pub struct Args {
     /// Print one line per request (method, path, status, time) on stderr.
     #[arg(long)]
     pub log_requests: bool,
+    /// How the decode step holds the weights: `f32` (what the model computes) or `q8` (8-bit
+    /// blocks of 32, a quarter of the bytes: faster on large models, each weight off by at
+    /// most half its block's scale). Prefill always runs in f32.
+    #[arg(long, default_value = "f32", value_parser = parse_decode_weights)]
+    pub decode_weights: DecodeFormat,
+}
+
+fn parse_decode_weights(s: &str) -> Result<DecodeFormat, String> {
+    DecodeFormat::parse(s).ok_or_else(|| format!("'{s}': expected f32 or q8"))
 }
 
 fn default_name(spec: &str, adapter: Option<&Path>) -> String {
@@ -92,17 +102,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (model, tok) =
         super::generate::load_model(&args.model, args.adapter.as_deref(), args.seed)?;
     eprintln!(
-        "serving {} as '{name}': {} parameters, context {}, up to {} completions per batch",
+        "serving {} as '{name}': {} parameters, context {}, up to {} completions per batch, \
+         {:?} decode weights",
         args.model,
         model.num_params(),
         model.cfg.max_position_embeddings,
-        args.max_batch
+        args.max_batch,
+        args.decode_weights
     );
     let limits = EngineLimits {
         max_batch: args.max_batch,
         max_queue: args.max_queue,
     };
-    let (engine, engine_thread) = Engine::start(model, tok, limits)?;
+    let (engine, engine_thread) = Engine::start(model, tok, limits, args.decode_weights)?;
     let stopping = Arc::new(AtomicBool::new(false));
     let app = Arc::new(App::new(
         engine,

@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use llmctrl_lm::generation::{sample_token, FinishReason, SamplingConfig};
-use llmctrl_lm::{DecodeWeights, KvCache, Model, Tokenizer};
+use llmctrl_lm::{DecodeFormat, DecodeWeights, KvCache, Model, Tokenizer};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
@@ -100,13 +100,15 @@ pub struct Engine {
 }
 
 impl Engine {
-    /// Starts the engine thread on `model`; its decode weights are built here, once.
+    /// Starts the engine thread on `model`; its decode weights are built here, once, held as
+    /// `format`.
     pub fn start(
         model: Model,
         tokenizer: Tokenizer,
         limits: EngineLimits,
+        format: DecodeFormat,
     ) -> anyhow::Result<(Engine, JoinHandle<()>)> {
-        let weights = DecodeWeights::new(&model)?;
+        let weights = DecodeWeights::with_format(&model, format)?;
         let (tx, rx) = mpsc::sync_channel(limits.max_queue.max(1));
         let stats = Arc::new(EngineStats::default());
         let tokenizer = Arc::new(tokenizer);
