@@ -411,3 +411,55 @@ fn unsupported_methods_are_refused_not_faked() {
         Err(experts::ExpertError::StateDimension { .. })
     ));
 }
+
+/// The rest of a transfer is a transfer with a later clock: from the state at step k of the
+/// expert's plan, the problem over the last N − k steps with t0 = k Δt has the mass
+/// m0 − ṁ k Δt at its start, its plan's tail lands where the whole plan does (and with the
+/// clock restarted at 0 it does not), and re-solving it gives that tail back (the principle of
+/// optimality on the discrete problem), cold or warm-started from the tail.
+#[test]
+fn the_rest_of_an_orbit_transfer_is_solved_with_its_own_clock() {
+    let full = OrbitRaising::default();
+    let s0 = [1.0, 0.0, 1.0];
+    let sol = experts::solve(&full, &s0, None, &CostWeights::for_system(&full)).unwrap();
+    let dt = full.step_s();
+    for k in [2usize, 5, 8] {
+        let rest = |start_s| {
+            OrbitRaising::new(OrbitRaisingParams {
+                steps: 10 - k,
+                horizon_s: (10 - k) as f64 * dt,
+                start_s,
+                ..Default::default()
+            })
+        };
+        let (later, restarted) = (rest(k as f64 * dt), rest(0.0));
+        assert!((later.mass(0.0) - (1.0 - 0.075 * k as f64 * dt)).abs() < 1e-15);
+        let sk = sol.trajectory.state(k);
+        let tail = &sol.controls[k..];
+        let sim = Simulator::default();
+        let end = sim.rollout(&later, sk, tail).unwrap();
+        let wrong = sim.rollout(&restarted, sk, tail).unwrap();
+        for i in 0..3 {
+            assert!(
+                (end.final_state()[i] - sol.final_state()[i]).abs() < 1e-8,
+                "k = {k}"
+            );
+        }
+        assert!((wrong.final_state()[0] - sol.final_state()[0]).abs() > 1e-3);
+        let w = CostWeights::for_system(&later);
+        let warm = experts::solve_from(&later, sk, tail, &w).unwrap();
+        let cold = experts::solve(&later, sk, None, &w);
+        // Where the cold solve converges: Pontryagin's shooting stalls from step 5 today
+        // (the steering turns through π there), which is why the closed loop has the warm
+        // start.
+        for again in std::iter::once(warm).chain(cold) {
+            for (a, b) in again.controls.iter().zip(tail) {
+                assert!(
+                    (a - b).abs() < 1e-5,
+                    "k = {k}: {:?} vs {tail:?}",
+                    again.controls
+                );
+            }
+        }
+    }
+}

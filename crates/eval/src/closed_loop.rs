@@ -4,9 +4,14 @@
 //! controls act on the plant. The expert is re-solved at each replan the same way, so the
 //! comparison with the model is fair.
 //!
+//! A replan's problem is the rest of the horizon with the clock where the plant stands:
+//! orbit raising's starts at t0 = k Δt, so its mass m0 − ṁ (t0 + t) is the transfer's.
+//!
 //! With K = N, a noise-free sensor and the nominal plant, the loop is the open loop exactly
 //! (tested).
 
+use llmctrl_control::cost::CostWeights;
+use llmctrl_control::experts;
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
 use llmctrl_control::systems::{FileSystem, SystemSpec};
@@ -30,22 +35,24 @@ pub struct ClosedLoop {
     pub seed: u64,
 }
 
-/// `spec`'s system with only `remaining` steps of `step_s` each.
+/// `spec`'s problem from step `start` on: `remaining` steps of `step_s` each. Orbit raising's
+/// thrust acceleration T/(m0 − ṁ t) depends on the clock, so its problem starts at
+/// t0 = start × step_s (its `start_s`, on top of any the spec has); the other built-ins are
+/// time-invariant and start at t = 0.
 pub fn shortened(
     spec: &SystemSpec,
     step_s: f64,
+    start: usize,
     remaining: usize,
 ) -> Result<Box<dyn System>, EvalError> {
-    if matches!(spec, SystemSpec::OrbitRaising(_)) {
-        // Its thrust acceleration T/(m0 − ṁt) depends on the absolute time, which a shortened
-        // problem starting at t = 0 would get wrong.
-        return Err(EvalError::Missing(
-            "closed loop is not available for orbit_raising: its dynamics depend on the absolute time".into(),
-        ));
-    }
     let mut v = serde_json::to_value(spec).map_err(|e| EvalError::Missing(e.to_string()))?;
     v["steps"] = remaining.into();
     v["horizon_s"] = (remaining as f64 * step_s).into();
+    if let SystemSpec::OrbitRaising(p) = spec {
+        if start > 0 {
+            v["start_s"] = (p.start_s + start as f64 * step_s).into();
+        }
+    }
     let spec: SystemSpec =
         serde_json::from_value(v).map_err(|e| EvalError::Missing(e.to_string()))?;
     Ok(spec.build())
@@ -57,6 +64,7 @@ fn shortened_system(
     sys: &dyn System,
     spec: Option<&SystemSpec>,
     step_s: f64,
+    start: usize,
     remaining: usize,
 ) -> Result<Box<dyn System>, EvalError> {
     if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
@@ -65,7 +73,7 @@ fn shortened_system(
         ));
     }
     match spec {
-        Some(spec) => shortened(spec, step_s, remaining),
+        Some(spec) => shortened(spec, step_s, start, remaining),
         None => Err(EvalError::Missing(format!(
             "closed loop: {} is neither a built-in system nor a system file",
             sys.name()
@@ -103,13 +111,15 @@ pub fn plans(
     let plant = plant.or(builtin_plant.as_ref());
     let plant_sys: Box<dyn System> = match plant {
         Some(p) => p.system(),
-        None => shortened_system(nominal, None, dt, n)?,
+        None => shortened_system(nominal, None, dt, 0, n)?,
     };
     let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); records.len()];
     let mut first: Vec<Option<Answer>> = vec![None; records.len()];
+    // What is left of each state's last plan after the steps that acted (None at the start).
+    let mut tails: Vec<Option<Vec<f64>>> = vec![None; records.len()];
     let mut k = 0;
     while k < n {
-        let short = shortened_system(nominal, nominal_spec.as_ref(), dt, n - k)?;
+        let short = shortened_system(nominal, nominal_spec.as_ref(), dt, k, n - k)?;
         // Where each start stands after the controls so far, measured through the sensor.
         let measured: Vec<Vec<f64>> = records
             .iter()
@@ -126,11 +136,23 @@ pub fn plans(
                 .collect(),
             Controller::Expert => measured
                 .iter()
-                .map(|s| {
-                    // From a state the expert cannot solve, it holds zero control.
-                    let u = llmctrl_tasks::strategy::expert(short.as_ref(), s)
-                        .map(|sol| sol.controls)
-                        .unwrap_or_else(|_| zero_control(short.as_ref()));
+                .zip(&tails)
+                .map(|(s, tail)| {
+                    // From a state where the cold solve fails, the expert re-solves from the
+                    // rest of its previous plan (MPC's warm start), and keeps that rest when
+                    // this fails too (with one step left, orbit raising's two circularity
+                    // conditions cannot be met by one angle); at the first plan it holds zero
+                    // control.
+                    let short = short.as_ref();
+                    let u = match (llmctrl_tasks::strategy::expert(short, s), tail) {
+                        (Ok(sol), _) => sol.controls,
+                        (Err(_), Some(t)) => {
+                            experts::solve_from(short, s, t, &CostWeights::for_system(short))
+                                .map(|sol| sol.controls)
+                                .unwrap_or_else(|_| t.clone())
+                        }
+                        (Err(_), None) => zero_control(short),
+                    };
                     (u, None)
                 })
                 .collect(),
@@ -160,6 +182,7 @@ pub fn plans(
         let take = every.min(n - k);
         for (i, (u, a)) in plans.into_iter().enumerate() {
             planned[i].extend_from_slice(&u[..take * m]);
+            tails[i] = (take < n - k).then(|| u[take * m..].to_vec());
             if k == 0 {
                 first[i] = a;
             }
@@ -186,7 +209,7 @@ fn state_after(
         Some(p) => p
             .first_steps(k)
             .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?,
-        None => shortened_system(plant_sys, None, plant_sys.step_s(), k)?,
+        None => shortened_system(plant_sys, None, plant_sys.step_s(), 0, k)?,
     };
     // The actuator acts on the whole sequence so far (its delay and noise are causal), and
     // the process noise of the first k steps is the one the whole horizon's simulation draws.
@@ -222,4 +245,37 @@ fn measure(sys: &dyn System, s: &[f64], lp: &ClosedLoop, index: usize, k: usize)
                 * crate::plant::standard_normal(&mut rng)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use llmctrl_control::systems::OrbitRaising;
+
+    /// The rest of an orbit transfer after step 5 of 10 starts its clock at t0 = 2 TU: its
+    /// mass there is m0 − ṁ t0 = 0.85, and its prompt says so; the time-invariant systems are
+    /// only shorter.
+    #[test]
+    fn a_shortened_orbit_transfer_starts_at_the_replan_time() {
+        let spec = SystemSpec::default_for("orbit_raising").unwrap();
+        let rest = shortened(&spec, 0.4, 5, 5).unwrap();
+        let o = rest.as_any().downcast_ref::<OrbitRaising>().unwrap();
+        assert_eq!((o.steps(), o.params.start_s), (5, 2.0));
+        assert!((o.horizon_s() - 2.0).abs() < 1e-15);
+        assert!((o.mass(0.0) - 0.85).abs() < 1e-15 && (o.mass(2.0) - 0.7).abs() < 1e-15);
+        let s0 = [1.0, 0.0, 1.0];
+        let prompt = |sys: &dyn System| {
+            llmctrl_tasks::prompt::encode(sys, &s0, &[1.5, 0.0, 0.8])
+                .unwrap()
+                .system
+        };
+        assert!(prompt(rest.as_ref()).contains("m = 0.85 - 0.075*t"));
+        assert!(prompt(spec.build().as_ref()).contains("m = 1 - 0.075*t"));
+        // From step 0 the transfer is the whole one, bit for bit.
+        let whole = shortened(&spec, 0.4, 0, 10).unwrap();
+        let o = whole.as_any().downcast_ref::<OrbitRaising>().unwrap();
+        assert_eq!(o.params.start_s, 0.0);
+        let vdp = shortened(&SystemSpec::default_for("van_der_pol").unwrap(), 0.5, 4, 6).unwrap();
+        assert_eq!(vdp.steps(), 6);
+    }
 }

@@ -286,7 +286,7 @@ impl Plant {
         let horizon_s = steps as f64 * step_s;
         Ok(match &self.model {
             PlantModel::Builtin(spec) => {
-                crate::closed_loop::shortened(spec, step_s, steps).map_err(|e| e.to_string())?
+                crate::closed_loop::shortened(spec, step_s, 0, steps).map_err(|e| e.to_string())?
             }
             PlantModel::File(f) => Box::new(f.with_horizon(steps, horizon_s)),
             PlantModel::FullInertia(b) => Box::new(b.with_horizon(steps, horizon_s)),
@@ -405,7 +405,7 @@ fn inertia_matrix(
 
 /// A `[plant]` key that names the problem rather than the physics.
 fn nominal_only(key: &str) -> Result<(), String> {
-    if key == "name" || key == "horizon_s" || key == "steps" {
+    if key == "name" || key == "horizon_s" || key == "steps" || key == "start_s" {
         return Err(format!(
             "[plant] {key}: the horizon and the system are the nominal model's; only physical parameters may differ"
         ));

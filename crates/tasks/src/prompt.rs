@@ -126,7 +126,9 @@ pub fn orbit_raising(sys: &OrbitRaising, s0: &[f64], target: &[f64]) -> Prompt {
          DYNAMICS: r_dot = u, u_dot = v^2/r - mu/r^2 + (T/m)*sin(phi), v_dot = -u*v/r + (T/m)*cos(phi)     with T = {}, m = {} - {}*t\n\n\
          CONSTRAINTS: {}, {}, {},\n            0 <= phi < 2*pi rad ({})\n\n{}",
         r.name, u.name, v.name, fmt_bound(p.mu),
-        fmt_bound(p.thrust), fmt_bound(p.mass0), fmt_bound(p.mass_rate),
+        // The mass at this problem's t = 0: m0 itself for the whole transfer, what is left of
+        // it at a closed loop's replan.
+        fmt_bound(p.thrust), fmt_bound(sys.mass(0.0)), fmt_bound(p.mass_rate),
         constraint(r), constraint(u), constraint(v), sys.controls()[0].name,
         scalar_answer_format(n, "thrust angles in radians"),
     );

@@ -187,6 +187,38 @@ pub fn solve(
     }
 }
 
+/// The expert's problem from `s0` (as [`solve`] states it), solved by the SQP from the
+/// controls `init` (row-major N × m) instead of the system's own start. A receding horizon
+/// re-solves this way from the tail of its previous plan when the cold solve fails: orbit
+/// raising's Pontryagin shooting can stall from a state part-way through the transfer (from
+/// step 5 of the classic one, where the optimal steering turns through π), while the SQP from
+/// the previous plan's last steps is already near the optimum the principle of optimality
+/// says is that tail.
+pub fn solve_from(
+    sys: &dyn System,
+    s0: &[f64],
+    init: &[f64],
+    w: &CostWeights,
+) -> Result<Solution, ExpertError> {
+    if s0.len() != sys.state_dim() {
+        return Err(ExpertError::StateDimension {
+            expected: sys.state_dim(),
+            got: s0.len(),
+        });
+    }
+    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+        // The settings `orbit_max_radius` polishes Pontryagin's near-optimal angles with.
+        let opts = SqpOptions {
+            hessian: Hessian::Bfgs,
+            max_iterations: 200,
+            ..SqpOptions::default()
+        };
+        return orbit_sqp(o, s0, init, &opts);
+    }
+    let target = sys.target(s0);
+    optimise(sys, s0, &target, w, init, Method::Sqp, Penalty::Monotone)
+}
+
 /// The system's own warm-start law ([`System::warm_start_control`]) run in closed loop on the
 /// zero-order hold, each control admitted to its bounds (clipped, angles wrapped); `None` when
 /// the system has no law of its own.

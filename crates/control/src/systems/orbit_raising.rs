@@ -3,7 +3,8 @@
 //! State (r, u_r, v): radius, radial and tangential velocity in canonical units (μ = 1).
 //! Control φ: thrust angle from the local horizontal, rad, periodic on [0, 2π).
 //! ṙ = u_r, u̇_r = v²/r − μ/r² + T sin φ / m(t), v̇ = −u_r v / r + T cos φ / m(t),
-//! m(t) = m0 − ṁ t.
+//! m(t) = m0 − ṁ (t0 + t), with t0 = 0 unless the problem is the rest of a transfer that
+//! started t0 earlier.
 
 use serde::{Deserialize, Serialize};
 
@@ -24,9 +25,19 @@ pub struct OrbitRaisingParams {
     pub mass_rate: f64,
     pub horizon_s: f64,
     pub steps: usize,
+    /// Clock time at the start of this problem, TU: 0 for the transfer itself, t0 > 0 for
+    /// what is left of it after t0 (a closed loop's replan), so that the mass is
+    /// m0 − ṁ (t0 + t) along the remaining horizon. Not written when 0, so configs and
+    /// demonstrations of the whole transfer read as before.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub start_s: f64,
     pub radius_bounds: [f64; 2],
     pub radial_velocity_bounds: [f64; 2],
     pub tangential_velocity_bounds: [f64; 2],
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for OrbitRaisingParams {
@@ -38,6 +49,7 @@ impl Default for OrbitRaisingParams {
             mass_rate: 0.075,
             horizon_s: 4.0,
             steps: 10,
+            start_s: 0.0,
             radius_bounds: [0.5, 2.0],
             radial_velocity_bounds: [-0.5, 0.5],
             tangential_velocity_bounds: [0.5, 1.5],
@@ -80,9 +92,10 @@ impl OrbitRaising {
         }
     }
 
-    /// Spacecraft mass at time t.
+    /// Spacecraft mass at time t of this problem (clock time start_s + t): m0 − ṁ (t0 + t).
     pub fn mass(&self, t: f64) -> f64 {
-        self.params.mass0 - self.params.mass_rate * t
+        // With t0 = 0, 0 + t is t exactly: the whole transfer is unchanged bit for bit.
+        self.params.mass0 - self.params.mass_rate * (self.params.start_s + t)
     }
 
     /// Thrust acceleration T / m(t).
