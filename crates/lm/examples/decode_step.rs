@@ -51,8 +51,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for format in formats {
         let weights = DecodeWeights::with_format(&model, format)?;
         for &b in &rows {
-            let mut cache = KvCache::default();
-            cache.rows = vec![row.clone(); b];
+            let mut cache = KvCache {
+                rows: vec![row.clone(); b],
+            };
             // Room for every new position, as `generate` and the server make.
             let kv_row = model.cfg.num_kv_heads() * model.cfg.head_dim();
             for r in cache.rows.iter_mut() {
