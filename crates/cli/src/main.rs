@@ -38,7 +38,8 @@ enum Command {
     Score(commands::score::Args),
     /// Evaluate the expert, zero control and models on a system's eval split.
     Eval(Box<commands::eval::Args>),
-    /// Write a run's report (report/index.html, README.md and plots) from its directory.
+    /// Write a run's report (report/index.html, README.md and plots) from its directory, or
+    /// with --eval the degradation plots of several evaluations against perturbation size.
     Report(commands::report_cmd::Args),
     /// One decision: the model's reasoning and controls from a state, simulated next to the expert's.
     Control(commands::control::Args),

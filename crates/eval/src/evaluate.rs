@@ -539,7 +539,8 @@ pub fn evaluate(
             ));
         }
     }
-    let summary = summarize(system.name(), records.len(), names, &results);
+    let mut summary = summarize(system.name(), records.len(), names, &results);
+    summary.conditions = Some(crate::summary::Conditions::of(system, opts));
     Ok(Evaluation { summary, results })
 }
 

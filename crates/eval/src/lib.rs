@@ -8,6 +8,8 @@
 //! - [`logs`]: readers of the SFT and GRPO training logs.
 //! - [`plots`]: the paper's figures as PNG and SVG.
 //! - [`report`]: `report/index.html` and `report/README.md` of a run directory.
+//! - [`degradation`]: final error and J ratio against the size of a perturbation, from
+//!   several evaluations (`llmctrl report --eval`).
 //! - [`decision`]: one state, one answer, simulated next to the expert's.
 //! - [`smoke`]: a check that a run directory holds every output and that each parses.
 //! - [`starts`]: eval records for starts the caller gives (another engine's states).
@@ -17,6 +19,7 @@
 pub mod closed_loop;
 pub mod controller;
 pub mod decision;
+pub mod degradation;
 pub mod error;
 pub mod evaluate;
 pub mod logs;
@@ -37,6 +40,7 @@ pub use controller::{
     PromptStyle,
 };
 pub use decision::{decide, Decision, Outcome};
+pub use degradation::write_degradation_report;
 pub use error::EvalError;
 pub use evaluate::{evaluate, Answer, EvalOptions, Evaluation, StateMetrics, StateResult};
 pub use output::{read, write, EvalFiles};

@@ -22,6 +22,9 @@
 //! a number sets the parameter, `{ scale = 1.2 }` multiplies the file's value; the dynamics
 //! are recompiled with them. The actuator is the same for every system.
 //!
+//! A top-level `size = 0.1` (before any table) says how large the perturbation is, for the
+//! degradation plots of `llmctrl report --eval`; the evaluation records it.
+//!
 //! Every key is checked: an unknown one is an error that names it.
 
 use std::path::Path;
@@ -109,6 +112,10 @@ impl Noise {
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PerturbFile {
+    /// How large the perturbation is, on the axis of `llmctrl report --eval`'s degradation
+    /// plots (a top-level key, before any table).
+    #[serde(default)]
+    size: Option<f64>,
     #[serde(default)]
     plant: toml::Table,
     #[serde(default)]
@@ -124,6 +131,9 @@ pub struct Plant {
     pub actuator: Actuator,
     /// Process noise on the plant's state.
     pub noise: Noise,
+    /// The perturbation's size as its file states it (`size = 0.1` for a 10 % change, in
+    /// whatever unit a sweep varies), for the degradation plots; `None` when it states none.
+    pub size: Option<f64>,
 }
 
 /// The plant's dynamics: a built-in system's config, or a system file with its parameters.
@@ -167,6 +177,7 @@ impl Plant {
             model: PlantModel::Builtin(spec),
             actuator: Actuator::default(),
             noise: Noise::default(),
+            size: None,
         })
     }
 
@@ -208,10 +219,12 @@ impl Plant {
             (Some(_), _) => unreachable!("inertia_matrix checks the system"),
             (None, _) => PlantModel::Builtin(spec),
         };
+        check_size(file.size)?;
         Ok(Self {
             model,
             actuator: file.actuator,
             noise: file.noise,
+            size: file.size,
         })
     }
 
@@ -263,10 +276,12 @@ impl Plant {
             .map_err(|e| format!("[plant]: {}", e.kind))?;
         check_actuator(&file.actuator, nominal.steps())?;
         check_noise(&file.noise, nominal)?;
+        check_size(file.size)?;
         Ok(Self {
             model: PlantModel::File(Box::new(perturbed)),
             actuator: file.actuator,
             noise: file.noise,
+            size: file.size,
         })
     }
 
@@ -427,6 +442,15 @@ fn check_actuator(a: &Actuator, steps: usize) -> Result<(), String> {
     Ok(())
 }
 
+fn check_size(size: Option<f64>) -> Result<(), String> {
+    match size {
+        Some(x) if !x.is_finite() => Err(format!(
+            "size = {x}: expected a finite number (the perturbation's size on a degradation plot)"
+        )),
+        _ => Ok(()),
+    }
+}
+
 fn check_noise(n: &Noise, sys: &dyn System) -> Result<(), String> {
     if n.process_std.is_empty() {
         return Ok(());
@@ -476,7 +500,11 @@ mod tests {
             Plant::from_toml("van_der_pol", "[plant]\nmu = 1.6\n[actuator]\ngain = 0.9\n").unwrap();
         assert!(matches!(p.spec(), Some(SystemSpec::VanDerPol(v)) if v.mu == 1.6));
         assert_eq!(p.actuator.gain, 0.9);
+        let sized = Plant::from_toml("van_der_pol", "size = 0.6\n[plant]\nmu = 1.6\n").unwrap();
+        assert_eq!(sized.size, Some(0.6));
         for (bad, needle) in [
+            ("size = nan\n", "size = NaN: expected a finite number"),
+            ("size = \"big\"\n", "size"),
             ("[plant]\nmuu = 1.6\n", "muu"),
             ("[actuator]\ngian = 0.9\n", "gian"),
             ("[plants]\nmu = 1.0\n", "plants"),

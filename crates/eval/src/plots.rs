@@ -74,6 +74,8 @@ struct Line {
     dashed: bool,
     alpha: f64,
     label: Option<String>,
+    /// A dot at every point (sparse data, such as one value per perturbation size).
+    dots: bool,
 }
 
 impl Line {
@@ -85,7 +87,12 @@ impl Line {
             dashed: false,
             alpha: 1.0,
             label: None,
+            dots: false,
         }
+    }
+    fn dots(mut self) -> Self {
+        self.dots = true;
+        self
     }
     fn width(mut self, w: u32) -> Self {
         self.width = w;
@@ -130,6 +137,8 @@ struct Panel {
     marks_label: Option<String>,
     /// x values are log10 of the quantity: ticks print 10^x.
     x_log10: bool,
+    /// y values are log10 of the quantity: ticks print 10^y.
+    y_log10: bool,
     /// y counts things: only whole-number ticks are labelled.
     y_integer: bool,
     y_range: Option<(f64, f64)>,
@@ -222,6 +231,19 @@ fn tick_label(v: f64, span: f64) -> String {
     format!("{v:.decimals$}")
 }
 
+/// The label of a tick at log10 value `v` on an axis `decades` wide: powers of ten across
+/// several decades, three significant digits on a narrow axis (a J ratio between 0.96 and
+/// 1.03 would otherwise read "1e0" at every tick).
+fn log_tick_label(v: f64, decades: f64) -> String {
+    let x = 10f64.powf(v);
+    if decades > 2.0 {
+        format!("{x:.0e}")
+    } else {
+        let digits = (2.0 - x.log10().floor()).clamp(0.0, 12.0) as usize;
+        format!("{x:.digits$}")
+    }
+}
+
 /// Text of a plotters error.
 trait PlotResult<T> {
     fn msg(self) -> Result<T, String>;
@@ -243,7 +265,9 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &Panel) -> R
         }
     };
     let y_fmt = |v: &f64| {
-        if p.y_integer {
+        if p.y_log10 {
+            log_tick_label(*v, y1 - y0)
+        } else if p.y_integer {
             // Counts: label whole numbers only.
             if (v - v.round()).abs() < 1e-9 {
                 format!("{:.0}", v)
@@ -327,6 +351,17 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &Panel) -> R
             .iter()
             .copied()
             .filter(|q| q.0.is_finite() && q.1.is_finite());
+        if line.dots {
+            let c = line.color.mix(line.alpha);
+            chart
+                .draw_series(
+                    line.points
+                        .iter()
+                        .filter(|q| q.0.is_finite() && q.1.is_finite())
+                        .map(|&q| Circle::new(q, 4, c.filled())),
+                )
+                .msg()?;
+        }
         let anno = if line.dashed {
             chart
                 .draw_series(DashedLineSeries::new(pts, 8, 5, style))
@@ -793,4 +828,57 @@ pub fn final_error_histogram(eval: &Evaluation, dir: &Path) -> Result<PlotFiles,
         panel_size: (1100, 260),
     }
     .save(dir, &format!("{}_final_error_hist", eval.summary.system))
+}
+
+/// One controller in one loop across perturbation sizes: (size, value) points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Curve {
+    pub label: String,
+    /// Replanned in a closed loop (drawn dashed), or open loop (solid).
+    pub closed_loop: bool,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Final error and J ratio against the size of the perturbation, one curve per controller
+/// and loop (open loop solid, closed loop dashed), both on log scales: `<system>_degradation`.
+pub fn degradation(
+    system: &str,
+    size_label: &str,
+    final_error: &[Curve],
+    cost_ratio: &[Curve],
+    dir: &Path,
+) -> Result<PlotFiles, EvalError> {
+    // A final error of exactly 0 has no logarithm: it is drawn at the floor.
+    const FLOOR: f64 = 1e-8;
+    let panel = |title: &str, y_label: &str, curves: &[Curve]| {
+        let mut p = Panel::new(title, size_label, y_label);
+        p.y_log10 = true;
+        for (i, c) in curves.iter().enumerate() {
+            let pts = c
+                .points
+                .iter()
+                .map(|&(x, y)| (x, y.max(FLOOR).log10()))
+                .collect();
+            let mut line = Line::new(pts, color(i)).label(c.label.as_str()).dots();
+            if c.closed_loop {
+                line = line.dashed();
+            }
+            p.lines.push(line);
+        }
+        p
+    };
+    Figure {
+        title: format!("{system}: degradation with the size of the perturbation"),
+        panels: vec![
+            panel("mean final error", "‖s_N − s*‖ (log scale)", final_error),
+            panel(
+                "mean J / J* (J* of the open-loop expert on the same plant)",
+                "J / J* (log scale)",
+                cost_ratio,
+            ),
+        ],
+        cols: 1,
+        panel_size: (1100, 420),
+    }
+    .save(dir, &format!("{system}_degradation"))
 }

@@ -253,14 +253,14 @@ pub fn sample_answers<'a>(
     }
 }
 
-fn esc(s: &str) -> String {
+pub(crate) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
         .replace('"', "&quot;")
 }
 
-fn num(x: f64) -> String {
+pub(crate) fn num(x: f64) -> String {
     let a = x.abs();
     if x == 0.0 {
         "0".into()
@@ -417,7 +417,7 @@ fn plot_rel(p: &Path) -> String {
     )
 }
 
-const CSS: &str = "body{font-family:-apple-system,'Segoe UI',Helvetica,Arial,sans-serif;margin:2em auto;max-width:1200px;padding:0 1em;color:#222}\
+pub(crate) const CSS: &str = "body{font-family:-apple-system,'Segoe UI',Helvetica,Arial,sans-serif;margin:2em auto;max-width:1200px;padding:0 1em;color:#222}\
 table{border-collapse:collapse;margin:1em 0;font-size:14px}th,td{border:1px solid #ccc;padding:4px 8px;text-align:right}\
 th{background:#f0f3f7}td:first-child,th:first-child{text-align:left;font-weight:600}\
 img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}pre{background:#f6f8fa;padding:0.8em;overflow-x:auto;white-space:pre-wrap;font-size:13px}\
@@ -561,7 +561,7 @@ impl Document<'_> {
     }
 }
 
-fn figure_html(h: &mut String, p: &PlotFiles) {
+pub(crate) fn figure_html(h: &mut String, p: &PlotFiles) {
     let _ = writeln!(
         h,
         "<figure><img src=\"{}\" alt=\"{}\"><figcaption>{} (<a href=\"{}\">SVG</a>)</figcaption></figure>",
@@ -572,7 +572,7 @@ fn figure_html(h: &mut String, p: &PlotFiles) {
     );
 }
 
-fn figure_md(m: &mut String, p: &PlotFiles) {
+pub(crate) fn figure_md(m: &mut String, p: &PlotFiles) {
     let _ = writeln!(
         m,
         "![{}]({})\n\n{} ([SVG]({}))\n",

@@ -62,6 +62,67 @@ pub struct ControllerSummary {
     pub shield_rate: Option<f64>,
 }
 
+/// What an evaluation ran under, recorded in `summary.json` so that evaluations of one system
+/// under different plants and loops can be set side by side (`llmctrl report --eval`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Conditions {
+    /// The plans acted on a plant other than the nominal model (`--perturb`,
+    /// `--process-noise`).
+    pub perturbed: bool,
+    /// How large the perturbation is: its file's `size` (`--process-noise σ` without a file:
+    /// σ); 0 on the nominal plant (an empty perturbation file included); `None` for a
+    /// perturbation that states none.
+    pub size: Option<f64>,
+    /// The plant's physical parameters (name, value), as the simulation used them.
+    pub plant_parameters: Vec<(String, f64)>,
+    pub actuator: crate::plant::Actuator,
+    /// Standard deviation of the process noise per state, in its units (empty: none).
+    pub process_std: Vec<f64>,
+    /// Replanned every K steps (`None`: open loop).
+    pub closed_loop: Option<usize>,
+    /// Measurement noise of the closed loop, a fraction of each state's half-range.
+    pub sensor_noise: f64,
+}
+
+impl Conditions {
+    /// The conditions of an evaluation of `nominal` with `opts`.
+    pub fn of(nominal: &dyn llmctrl_control::system::System, opts: &crate::EvalOptions) -> Self {
+        let params = |sys: &dyn llmctrl_control::system::System| {
+            sys.parameters()
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect()
+        };
+        // A perturbation that changes nothing (an empty file) has size 0 without saying so.
+        let unchanged = |p: &crate::plant::Plant| {
+            crate::plant::Plant::from_toml_for(nominal, "").is_ok_and(|n| n == *p)
+        };
+        let (size, plant_parameters, actuator, process_std) = match &opts.plant {
+            Some(p) => (
+                p.size.or(unchanged(p).then_some(0.0)),
+                params(p.system().as_ref()),
+                p.actuator,
+                p.noise.process_std.clone(),
+            ),
+            None => (
+                Some(0.0),
+                params(nominal),
+                crate::plant::Actuator::default(),
+                Vec::new(),
+            ),
+        };
+        Self {
+            perturbed: opts.plant.is_some(),
+            size,
+            plant_parameters,
+            actuator,
+            process_std,
+            closed_loop: opts.closed_loop.map(|c| c.every),
+            sensor_noise: opts.closed_loop.map_or(0.0, |c| c.sensor_noise),
+        }
+    }
+}
+
 /// The contents of `eval/summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -70,6 +131,10 @@ pub struct Summary {
     pub states: usize,
     pub ratio_definition: String,
     pub controllers: Vec<ControllerSummary>,
+    /// The plant and loop the evaluation ran under (`None` in a summary written before
+    /// llmctrl recorded them).
+    #[serde(default)]
+    pub conditions: Option<Conditions>,
 }
 
 impl Summary {
@@ -178,6 +243,7 @@ pub fn summarize(
         states,
         ratio_definition: RATIO_DEFINITION.to_string(),
         controllers: rows,
+        conditions: None,
     }
 }
 

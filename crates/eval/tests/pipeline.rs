@@ -383,6 +383,116 @@ fn the_closed_loop_with_k_equal_n_is_the_open_loop_and_replanning_helps_off_nomi
     }
 }
 
+/// Degradation plots: evaluations at three actuator gains (sizes 0, 0.1, 0.3), open loop and
+/// replanning every 5 steps, give one figure with a curve per controller and loop; the
+/// expert's open-loop error grows with the size; every bad input is an error naming it.
+#[test]
+fn degradation_plots_follow_the_size_of_the_perturbation() {
+    use llmctrl_eval::closed_loop::ClosedLoop;
+    use llmctrl_eval::degradation::read_points;
+    use llmctrl_eval::plant::Plant;
+    use llmctrl_eval::write_degradation_report;
+    let recs = records("double_integrator", 4);
+    let sys = by_name("double_integrator").unwrap();
+    let root = temp_dir("degradation");
+    let mut dirs = Vec::new();
+    for (size, text) in [
+        (0.0, None),
+        (0.1, Some("size = 0.1\n[actuator]\ngain = 0.9\n")),
+        (0.3, Some("size = 0.3\n[actuator]\ngain = 0.7\n")),
+    ] {
+        for every in [None, Some(5)] {
+            let opts = EvalOptions {
+                plant: text.map(|t| Plant::from_toml("double_integrator", t).unwrap()),
+                closed_loop: every.map(|k| ClosedLoop {
+                    every: k,
+                    sensor_noise: 0.0,
+                    seed: 0,
+                }),
+                ..EvalOptions::default()
+            };
+            let e = evaluate(
+                sys.as_ref(),
+                &recs,
+                &[Controller::Expert, Controller::Zero],
+                &opts,
+            )
+            .unwrap();
+            let c = e.summary.conditions.as_ref().unwrap();
+            assert_eq!(
+                (c.size, c.closed_loop),
+                (text.map_or(Some(0.0), |_| Some(size)), every)
+            );
+            let dir = root.join(format!("size{size}_k{}", every.unwrap_or(10)));
+            write(&e, &dir).unwrap();
+            dirs.push(dir);
+        }
+    }
+    let out = root.join("report");
+    let files = write_degradation_report(&dirs, &out).unwrap();
+    assert_eq!(files.plots.len(), 1);
+    let plot = &files.plots[0];
+    assert_eq!(plot.name, "double_integrator_degradation");
+    assert!(is_png(&plot.png));
+    check_svg(&plot.svg).unwrap();
+    let html = std::fs::read_to_string(&files.html).unwrap();
+    assert!(html.contains("expert, open loop") && html.contains("expert, closed loop K = 5"));
+    assert!(html.contains("plots/double_integrator_degradation.png"));
+    // Zero control is left out; the expert's open-loop error grows with the gain's error.
+    let points = read_points(&dirs).unwrap();
+    assert!(points.iter().all(|p| p.controller == "expert"));
+    let open: Vec<f64> = points
+        .iter()
+        .filter(|p| p.closed_loop.is_none())
+        .map(|p| p.final_error.unwrap())
+        .collect();
+    assert!(open[0] < open[1] && open[1] < open[2], "{open:?}");
+    // Bad inputs.
+    let err = |dirs: &[PathBuf]| {
+        write_degradation_report(dirs, &out)
+            .unwrap_err()
+            .to_string()
+    };
+    assert!(err(&dirs[..1]).contains("two or more perturbation sizes; got 1"));
+    let empty = root.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = err(&[dirs[0].clone(), empty.clone()]);
+    assert!(
+        e.contains("empty") && e.contains("no summary.json there"),
+        "{e}"
+    );
+    let e = err(&[dirs[0].clone(), dirs[0].clone()]);
+    assert!(
+        e.contains("both evaluate expert, open loop on double_integrator at size 0"),
+        "{e}"
+    );
+    let e = err(&[dirs[0].clone(), dirs[3].clone()]);
+    assert!(e.contains("at two sizes"), "{e}");
+    // A perturbation without a size, and a summary from before the conditions were recorded.
+    let unsized_dir = root.join("unsized");
+    let opts = EvalOptions {
+        plant: Some(Plant::from_toml("double_integrator", "[actuator]\ngain = 0.8\n").unwrap()),
+        ..EvalOptions::default()
+    };
+    let e = evaluate(sys.as_ref(), &recs, &[Controller::Expert], &opts).unwrap();
+    write(&e, &unsized_dir).unwrap();
+    let e = err(&[dirs[0].clone(), unsized_dir.clone()]);
+    assert!(
+        e.contains("unsized/summary.json") && e.contains("states no size"),
+        "{e}"
+    );
+    let old = root.join("old");
+    std::fs::create_dir_all(&old).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dirs[2].join("summary.json")).unwrap())
+            .unwrap();
+    v.as_object_mut().unwrap().remove("conditions");
+    std::fs::write(old.join("summary.json"), v.to_string()).unwrap();
+    let e = err(&[dirs[0].clone(), old]);
+    assert!(e.contains("records no conditions"), "{e}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
 /// Orbit raising in the loop: each replan is the rest of the transfer, its clock (and so the
 /// mass m0 − ṁ t) starting where the transfer stands. With K = N the loop is the open loop;
 /// on the nominal plant the expert's re-solve at step 5 continues its own plan (Bellman's

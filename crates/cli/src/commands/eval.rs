@@ -359,6 +359,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.process_noise,
             args.seed,
         );
+        if args.perturb.is_none() {
+            // A sweep over process noise alone plots against σ.
+            p.size = Some(args.process_noise);
+        }
         plant = Some(p);
     }
     if args.limit == Some(0) {
