@@ -124,6 +124,23 @@ struct PerturbFile {
     noise: Noise,
 }
 
+impl PerturbFile {
+    fn parse(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| size_hint(e.to_string()))
+    }
+}
+
+/// `why`, with a hint when it is a `size` that TOML put into a table: every key after a
+/// `[table]` header belongs to that table.
+fn size_hint(why: String) -> String {
+    if why.contains("unknown field `size`") {
+        let sep = if why.ends_with('\n') { "" } else { "; " };
+        format!("{why}{sep}`size` is a top-level key: write it before the first [table]")
+    } else {
+        why
+    }
+}
+
 /// The plant the controls act on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
@@ -183,7 +200,7 @@ impl Plant {
 
     /// The plant a perturbation file (TOML text) describes for the built-in `system`.
     pub fn from_toml(system: &str, text: &str) -> Result<Self, String> {
-        let mut file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
+        let mut file = PerturbFile::parse(text)?;
         let nominal = Self::nominal(system)?;
         let PlantModel::Builtin(nominal_spec) = &nominal.model else {
             unreachable!("Plant::nominal builds a built-in")
@@ -198,7 +215,7 @@ impl Plant {
             spec[k] = serde_json::to_value(v).map_err(|e| e.to_string())?;
         }
         let mut spec: SystemSpec =
-            serde_json::from_value(spec).map_err(|e| format!("[plant]: {e}"))?;
+            serde_json::from_value(spec).map_err(|e| size_hint(format!("[plant]: {e}")))?;
         let sys = nominal.system();
         check_actuator(&file.actuator, sys.steps())?;
         check_noise(&file.noise, sys.as_ref())?;
@@ -235,7 +252,7 @@ impl Plant {
         let Some(nominal) = sys.as_any().downcast_ref::<FileSystem>() else {
             return Self::from_toml(sys.name(), text);
         };
-        let file: PerturbFile = toml::from_str(text).map_err(|e| e.to_string())?;
+        let file = PerturbFile::parse(text)?;
         let known = nominal.parameters();
         let mut values: Vec<(&str, f64)> = Vec::new();
         for (k, v) in &file.plant {
@@ -505,6 +522,10 @@ mod tests {
         for (bad, needle) in [
             ("size = nan\n", "size = NaN: expected a finite number"),
             ("size = \"big\"\n", "size"),
+            (
+                "[plant]\nmu = 1.6\nsize = 0.6\n",
+                "`size` is a top-level key: write it before the first [table]",
+            ),
             ("[plant]\nmuu = 1.6\n", "muu"),
             ("[actuator]\ngian = 0.9\n", "gian"),
             ("[plants]\nmu = 1.0\n", "plants"),
