@@ -144,3 +144,44 @@ pub fn faithfulness(
         unfaithful,
     }
 }
+
+/// The scale of a claim's tolerance: 0.05 + 25 % of the simulated value, the threshold of
+/// [`Faithfulness::unfaithful`].
+fn claim_scale(simulated: f64) -> f64 {
+    0.05 + 0.25 * simulated.abs()
+}
+
+/// GRPO's faithfulness penalty, in [0, 1]: how far the claimed final state and final error
+/// are from the simulation of the answer's own controls, each distance divided by
+/// 0.05 + 0.25·|simulated| (the flag's tolerance), the larger of the two, capped at 1.
+///
+/// - 0 when the claims match the simulation, and when the reasoning claims neither (a claim
+///   not made cannot lie; the format reward judges what the reasoning holds).
+/// - 1 exactly from where [`faithfulness`] flags the answer as unfaithful, so the cap bounds
+///   the term and one absurd claim (1e308) costs what a plain lie costs.
+/// - Linear in between: an answer that claims "final error 0.001" and ends at 0.03 pays 0.58,
+///   one that ends at 0.3 pays 1. A relative scale alone would punish every claim near
+///   the target (0.001 against 0.002 is off by half); an absolute one alone would forgive
+///   large lies about large errors.
+pub fn claim_penalty(claims: &Claims, final_state: &[f64], final_error: f64) -> f64 {
+    let norm = final_state.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let state = claims.final_state.as_deref().map(|c| {
+        let d = c
+            .iter()
+            .zip(final_state)
+            .map(|(x, y)| (x - y) * (x - y))
+            .sum::<f64>()
+            .sqrt();
+        d / claim_scale(norm)
+    });
+    let error = claims
+        .final_error
+        .map(|e| (e - final_error).abs() / claim_scale(final_error));
+    // A NaN distance (an infinite claim against an infinite simulation) is no agreement.
+    state
+        .into_iter()
+        .chain(error)
+        .map(|r| if r.is_nan() { f64::INFINITY } else { r })
+        .fold(0.0, f64::max)
+        .min(1.0)
+}

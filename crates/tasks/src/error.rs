@@ -16,6 +16,12 @@ pub enum TaskError {
     NonFiniteState { index: usize },
     #[error("the expert found no solution from {state:?}: {why}")]
     Expert { state: Vec<f64>, why: String },
+    #[error("{system}: no steps remain after step {start} of {steps}")]
+    NoStepsLeft {
+        system: &'static str,
+        start: usize,
+        steps: usize,
+    },
     #[error("simulation failed: {0}")]
     Simulation(String),
     #[error("no verified demonstration for record {index} after {attempts} attempts: {why}")]

@@ -4,7 +4,9 @@
 use llmctrl_control::cost::{evaluate, CostWeights};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{by_name, SystemSpec};
+use llmctrl_control::systems::{
+    by_name, Detumbling, DoubleIntegrator, FileSystem, OrbitRaising, SystemSpec, VanDerPol,
+};
 
 use crate::answer::format_response;
 use crate::dataset::{self, Dataset, GenerateOptions};
@@ -121,6 +123,72 @@ impl Task {
             progress,
             &self.reward,
         )
+    }
+
+    /// GRPO's faithfulness penalty of `text` from `s0`, in [0, 1]
+    /// ([`crate::claims::claim_penalty`]): how far the final state and final error its
+    /// reasoning claims are from the simulation of its own controls. 0 for an answer with no
+    /// reasoning, no controls read (the zero-control fallback claims nothing of its own) or
+    /// controls that fail to simulate (the reward already scores those).
+    pub fn faithfulness_penalty(&self, s0: &[f64], target: &[f64], text: &str) -> f64 {
+        let decoded = self.decode(text);
+        let Some(reasoning) = decoded.reasoning.as_deref().filter(|_| !decoded.fallback) else {
+            return 0.0;
+        };
+        let sys = self.system();
+        let Ok(traj) = Simulator::default().rollout(sys, s0, &decoded.controls) else {
+            return 0.0;
+        };
+        let m = evaluate(sys, &traj, target, &CostWeights::for_system(sys));
+        let claims = crate::claims::read_claims(sys, reasoning);
+        crate::claims::claim_penalty(&claims, traj.final_state(), m.final_error)
+    }
+
+    /// The rest of this task's problem after `start` of its N steps: the same system with
+    /// N − `start` steps of the same length, the problem a closed loop replans at step
+    /// `start` (its prompt states the remaining time and steps). Orbit raising's clock starts
+    /// at `start` × Δt (its mass m0 − ṁ t is the transfer's); the other systems are
+    /// time-invariant. The reward settings are kept.
+    pub fn remaining(&self, start: usize) -> Result<Task, TaskError> {
+        let sys = self.system();
+        let n = sys.steps();
+        if start >= n {
+            return Err(TaskError::NoStepsLeft {
+                system: sys.name(),
+                start,
+                steps: n,
+            });
+        }
+        let (steps, dt) = (n - start, sys.step_s());
+        let any = sys.as_any();
+        let short: Box<dyn System> = if let Some(f) = any.downcast_ref::<FileSystem>() {
+            Box::new(f.with_horizon(steps, steps as f64 * dt))
+        } else {
+            let spec = if let Some(s) = any.downcast_ref::<DoubleIntegrator>() {
+                SystemSpec::DoubleIntegrator(s.params.clone())
+            } else if let Some(s) = any.downcast_ref::<VanDerPol>() {
+                SystemSpec::VanDerPol(s.params.clone())
+            } else if let Some(s) = any.downcast_ref::<OrbitRaising>() {
+                SystemSpec::OrbitRaising(s.params.clone())
+            } else if let Some(s) = any.downcast_ref::<Detumbling>() {
+                SystemSpec::Detumbling(s.params.clone())
+            } else {
+                return Err(TaskError::UnknownSystem(sys.name().to_string()));
+            };
+            let mut v = serde_json::to_value(&spec)
+                .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
+            v["steps"] = steps.into();
+            v["horizon_s"] = (steps as f64 * dt).into();
+            if let SystemSpec::OrbitRaising(p) = &spec {
+                if start > 0 {
+                    v["start_s"] = (p.start_s + start as f64 * dt).into();
+                }
+            }
+            let spec: SystemSpec = serde_json::from_value(v)
+                .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
+            spec.build()
+        };
+        Ok(Task::from_system(short).with_reward_config(self.reward.clone()))
     }
 
     /// ‖s_N − target‖ of `controls` (row-major N × m) simulated from `s0`; `None` when the
