@@ -5,43 +5,11 @@ use std::io::BufRead;
 use std::path::Path;
 
 use serde::de::DeserializeOwned;
-use serde::Deserialize;
 
 use crate::error::EvalError;
 
-/// One line of `logs/sft.jsonl`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum SftEntry {
-    Train(SftTrain),
-    Eval(SftEval),
-    /// Any other kind of line (a header, a checkpoint note).
-    #[serde(other)]
-    Other,
-}
-
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct SftTrain {
-    pub step: usize,
-    pub loss: f64,
-    #[serde(default)]
-    pub lr: Option<f64>,
-    #[serde(default)]
-    pub grad_norm: Option<f64>,
-}
-
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct SftEval {
-    pub step: usize,
-    #[serde(default)]
-    pub eval_loss: Option<f64>,
-    #[serde(default)]
-    pub format_compliance: Option<f64>,
-    #[serde(default)]
-    pub parse_success: Option<f64>,
-    #[serde(default)]
-    pub final_error_mean: Option<f64>,
-}
+/// The lines of `logs/sft.jsonl`: the types the SFT stage writes.
+pub use llmctrl_train::logs::{SftEvalLine as SftEval, SftLine, TrainStep as SftTrain};
 
 /// The SFT log split by kind.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -74,11 +42,11 @@ pub(crate) fn read_lines<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, Eva
 /// Reads an SFT log.
 pub fn read_sft(path: &Path) -> Result<SftLog, EvalError> {
     let mut log = SftLog::default();
-    for e in read_lines::<SftEntry>(path)? {
+    for e in read_lines::<SftLine>(path)? {
         match e {
-            SftEntry::Train(t) => log.train.push(t),
-            SftEntry::Eval(e) => log.eval.push(e),
-            SftEntry::Other => {}
+            SftLine::Train(t) => log.train.push(t),
+            SftLine::Eval(e) => log.eval.push(e),
+            SftLine::Other => {}
         }
     }
     Ok(log)
@@ -152,6 +120,7 @@ mod tests {
             kl: Some(3.2e-5),
             lr: Some(1e-4),
             policy_loss: Some(-0.1 - 0.2),
+            replan_steps: Some(vec![0, 5]),
             reward_mean: 0.123456789,
             reward_std: Some(1.0 / 3.0),
             rewards: vec![0.0, 1.5, -2.25e-3, 1e21],

@@ -69,6 +69,100 @@ pub struct GrpoStep {
     pub zero_std_fraction: Option<f64>,
 }
 
+/// One line of `logs/sft.jsonl`, tagged by `kind`: what the SFT stage writes and what the
+/// report reads. Optional fields may be missing from older logs and read as `None`; unknown
+/// fields are ignored and unknown kinds read as `Other`, so the log can grow.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum SftLine {
+    Train(TrainStep),
+    Eval(SftEvalLine),
+    /// Any other kind of line (a header, a checkpoint note); never written.
+    #[serde(other)]
+    Other,
+}
+
+/// One line of `logs/pretrain.jsonl`, tagged by `kind` as [`SftLine`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum PretrainLine {
+    Train(TrainStep),
+    Eval(PretrainEvalLine),
+    #[serde(other)]
+    Other,
+}
+
+/// An optimizer step of SFT or pretraining. A non-finite value is written as `null` and reads
+/// back as `None`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainStep {
+    /// Steps done, counting this one.
+    pub step: usize,
+    /// Mean loss of the step's micro-batches (weighted completion NLL).
+    pub loss: f64,
+    /// Learning rate of the step.
+    #[serde(default)]
+    pub lr: Option<f64>,
+    /// Gradient norm before clipping.
+    #[serde(default)]
+    pub grad_norm: Option<f64>,
+    /// Scored tokens of the step.
+    #[serde(default)]
+    pub tokens: Option<usize>,
+    /// Wall seconds of the step.
+    #[serde(default)]
+    pub step_s: Option<f64>,
+}
+
+/// A periodic SFT evaluation: held-out loss and greedy answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SftEvalLine {
+    pub step: usize,
+    /// Mean completion-token NLL on held-out records.
+    #[serde(default)]
+    pub eval_loss: Option<f64>,
+    /// Fraction of greedy answers that follow the protocol.
+    #[serde(default)]
+    pub format_compliance: Option<f64>,
+    /// Fraction of greedy answers whose controls could be read.
+    #[serde(default)]
+    pub parse_success: Option<f64>,
+    /// Mean final error of the parsed answers.
+    #[serde(default)]
+    pub final_error_mean: Option<f64>,
+    /// Mean J_model / J_expert of the parsed answers.
+    #[serde(default)]
+    pub cost_ratio_mean: Option<f64>,
+    /// Greedy answers generated.
+    #[serde(default)]
+    pub answers: Option<usize>,
+}
+
+/// A periodic pretraining evaluation: control-token loss and greedy answers from the compact
+/// prompt.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainEvalLine {
+    pub step: usize,
+    /// Mean NLL of the control tokens on held-out examples.
+    #[serde(default)]
+    pub eval_loss: Option<f64>,
+    /// Fraction of greedy answers whose controls could be read.
+    #[serde(default)]
+    pub parse_success: Option<f64>,
+    /// Mean |a_model − a_expert| over every control value of the parsed answers.
+    #[serde(default)]
+    pub control_mae: Option<f64>,
+    /// Mean final error of the parsed answers, simulated.
+    #[serde(default)]
+    pub final_error_mean: Option<f64>,
+    /// Mean final error of zero control from the same starts.
+    #[serde(default)]
+    pub zero_final_error_mean: Option<f64>,
+    /// Greedy answers generated.
+    #[serde(default)]
+    pub answers: Option<usize>,
+}
+
 pub struct JsonlLog {
     path: PathBuf,
     file: File,
@@ -127,6 +221,60 @@ impl JsonlLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sft_lines_round_trip_and_old_lines_read() {
+        let lines = [
+            SftLine::Train(TrainStep {
+                step: 3,
+                loss: 1.25,
+                lr: Some(1e-3),
+                grad_norm: Some(0.5),
+                tokens: Some(4096),
+                step_s: Some(2.0),
+            }),
+            SftLine::Eval(SftEvalLine {
+                step: 3,
+                eval_loss: Some(0.75),
+                format_compliance: Some(1.0),
+                parse_success: Some(1.0),
+                final_error_mean: None,
+                cost_ratio_mean: Some(4.0),
+                answers: Some(10),
+            }),
+        ];
+        for l in &lines {
+            let text = serde_json::to_string(l).unwrap();
+            assert_eq!(&serde_json::from_str::<SftLine>(&text).unwrap(), l);
+        }
+        // a NaN is written as null and reads back as None
+        let nan = SftLine::Train(TrainStep {
+            step: 1,
+            loss: 2.0,
+            lr: None,
+            grad_norm: Some(f64::NAN),
+            tokens: None,
+            step_s: None,
+        });
+        let text = serde_json::to_string(&nan).unwrap();
+        assert!(text.contains("\"grad_norm\":null"), "{text}");
+        // the untyped lines of earlier versions (sorted keys, extra fields) still read
+        let old = "{\"grad_norm\":0.3,\"kind\":\"train\",\"loss\":2.5,\"lr\":1e-4,\"step\":1,\"step_s\":0.1,\"tokens\":99}";
+        match serde_json::from_str::<SftLine>(old).unwrap() {
+            SftLine::Train(t) => assert_eq!((t.step, t.loss, t.tokens), (1, 2.5, Some(99))),
+            other => panic!("{other:?}"),
+        }
+        let header = "{\"kind\":\"header\",\"model\":\"tiny\"}";
+        assert_eq!(
+            serde_json::from_str::<SftLine>(header).unwrap(),
+            SftLine::Other
+        );
+        let pre = "{\"kind\":\"eval\",\"step\":100,\"eval_loss\":0.5,\"control_mae\":0.01}";
+        match serde_json::from_str::<PretrainLine>(pre).unwrap() {
+            PretrainLine::Eval(e) => assert_eq!(e.control_mae, Some(0.01)),
+            other => panic!("{other:?}"),
+        }
+    }
 
     #[test]
     fn resume_cuts_the_log_back_to_the_checkpoint() {

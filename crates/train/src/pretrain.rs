@@ -9,10 +9,9 @@ use std::time::Instant;
 use llmctrl_lm::SamplingConfig;
 use llmctrl_tasks::{CompactExample, Task};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::config::PretrainConfig;
-use crate::logs::JsonlLog;
+use crate::logs::{JsonlLog, PretrainEvalLine, PretrainLine};
 use crate::policy::Policy;
 use crate::sft::{
     checkpoint_at, eval_loss, nll_loop, resume_at, segment_ids, Example, NllLoop, Role,
@@ -504,11 +503,15 @@ fn evaluate(
     })
 }
 
-fn eval_line(e: &PretrainEval) -> serde_json::Value {
-    json!({
-        "kind": "eval", "step": e.step, "eval_loss": e.loss, "parse_success": e.parse_success,
-        "control_mae": e.control_mae, "final_error_mean": e.final_error_mean,
-        "zero_final_error_mean": e.zero_final_error_mean, "answers": e.answers,
+fn eval_line(e: &PretrainEval) -> PretrainLine {
+    PretrainLine::Eval(PretrainEvalLine {
+        step: e.step,
+        eval_loss: Some(e.loss),
+        parse_success: Some(e.parse_success),
+        control_mae: Some(e.control_mae),
+        final_error_mean: Some(e.final_error_mean),
+        zero_final_error_mean: Some(e.zero_final_error_mean),
+        answers: Some(e.answers),
     })
 }
 

@@ -12,11 +12,10 @@ use llmctrl_tasks::{Record, Task};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::checkpoint::{self, Position};
 use crate::config::SftConfig;
-use crate::logs::JsonlLog;
+use crate::logs::{JsonlLog, SftEvalLine, SftLine, TrainStep};
 use crate::policy::Policy;
 use crate::step::{
     clip_and_step, mix_seed, optimizer, permutation, progress_bar, restore_state, save_state,
@@ -628,11 +627,15 @@ pub fn run_sft(
     Ok(report)
 }
 
-fn eval_line(e: &SftEval) -> serde_json::Value {
-    json!({
-        "kind": "eval", "step": e.step, "eval_loss": e.loss, "format_compliance": e.format_compliance,
-        "parse_success": e.parse_success, "final_error_mean": e.final_error_mean,
-        "cost_ratio_mean": e.cost_ratio_mean, "answers": e.answers,
+fn eval_line(e: &SftEval) -> SftLine {
+    SftLine::Eval(SftEvalLine {
+        step: e.step,
+        eval_loss: Some(e.loss),
+        format_compliance: Some(e.format_compliance),
+        parse_success: Some(e.parse_success),
+        final_error_mean: Some(e.final_error_mean),
+        cost_ratio_mean: Some(e.cost_ratio_mean),
+        answers: Some(e.answers),
     })
 }
 
@@ -794,9 +797,15 @@ where
             )));
         }
         let done = step + 1;
-        log.write(&json!({
-            "kind": "train", "step": done, "loss": last_loss, "lr": lr, "grad_norm": grad_norm,
-            "tokens": tokens, "step_s": t0.elapsed().as_secs_f64(),
+        // The same line type for SFT and pretraining (`SftLine::Train` and
+        // `PretrainLine::Train` serialise alike).
+        log.write(&SftLine::Train(TrainStep {
+            step: done,
+            loss: last_loss,
+            lr: Some(lr),
+            grad_norm: Some(grad_norm),
+            tokens: Some(tokens),
+            step_s: Some(t0.elapsed().as_secs_f64()),
         }))?;
         if s.eval_every > 0 && done % s.eval_every == 0 && done < s.steps {
             eval(policy, done, log)?;
