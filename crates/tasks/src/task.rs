@@ -79,6 +79,46 @@ impl Task {
         Reference::compute(self.system(), s0)
     }
 
+    /// The reference from `s0` measured against a given `target` (a closed-loop replan keeps
+    /// the target its start's problem had; orbit raising's expert from a mid-transfer state
+    /// would pick another): the expert solved from `s0`, its J and final error and zero
+    /// control's, all against `target`.
+    pub fn reference_with_target(
+        &self,
+        s0: &[f64],
+        target: &[f64],
+    ) -> Result<Reference, TaskError> {
+        self.check_state(s0)?;
+        let sys = self.system();
+        let sol = crate::strategy::expert(sys, s0)?;
+        let traj = Simulator::default()
+            .rollout(sys, s0, &sol.controls)
+            .map_err(|e| TaskError::Simulation(e.to_string()))?;
+        let m = evaluate(sys, &traj, target, &CostWeights::for_system(sys));
+        Reference::from_expert(sys, s0, target, &m)
+    }
+
+    /// The state after the first `steps` of `controls` (row-major N × m) from `s0`.
+    pub fn state_after(
+        &self,
+        s0: &[f64],
+        controls: &[f64],
+        steps: usize,
+    ) -> Result<Vec<f64>, TaskError> {
+        self.check_state(s0)?;
+        let traj = Simulator::default()
+            .rollout(self.system(), s0, controls)
+            .map_err(|e| TaskError::Simulation(e.to_string()))?;
+        if steps > traj.steps() {
+            return Err(TaskError::NoStepsLeft {
+                system: self.name(),
+                start: steps,
+                steps: traj.steps(),
+            });
+        }
+        Ok(traj.state(steps).to_vec())
+    }
+
     /// The prompt for `s0`; the target comes from the reference (orbit raising's depends on
     /// the start).
     pub fn prompt(&self, s0: &[f64], reference: &Reference) -> Result<Prompt, TaskError> {

@@ -366,7 +366,30 @@ pub struct GrpoConfig {
     pub eval_states: usize,
     /// Refuse an SFT model below the format gate unless forced.
     pub format_gate: f64,
+    /// Weight w of the faithfulness term (issue 16): each completion's reward loses
+    /// w × [`llmctrl_tasks::Task::faithfulness_penalty`], a penalty in [0, 1] for a
+    /// reasoning whose claimed final state or final error differs from the simulation of its
+    /// own controls (1 from where the evaluation flags it unfaithful). Default 0, the paper's
+    /// reward (DESIGN.md §6) bit for bit; logged as the `faithfulness` component when on.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub faithfulness_weight: f64,
+    /// Train in the closed loop of `eval --closed-loop K` with K this value (issue 16): each
+    /// step draws a replan j ∈ {0, K, 2K, …} < N of its state; for j > 0 the current policy
+    /// plans greedily from the start, its first j controls act on the nominal model, and the
+    /// group answers the prompt of what is left (N − j steps from the reached state), scored
+    /// against the expert re-solved there. Default 0: open loop, as the paper trains (every
+    /// prompt the full horizon from a dataset start); K ≥ N is the open loop too.
+    #[serde(skip_serializing_if = "is_zero_steps")]
+    pub closed_loop_every: usize,
     pub seed: u64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+fn is_zero_steps(x: &usize) -> bool {
+    *x == 0
 }
 
 impl Default for GrpoConfig {
@@ -393,6 +416,8 @@ impl Default for GrpoConfig {
             checkpoint_every: 50,
             eval_states: 16,
             format_gate: 0.95,
+            faithfulness_weight: 0.0,
+            closed_loop_every: 0,
             seed: 0,
         }
     }
@@ -592,6 +617,9 @@ pub fn validate_grpo(c: &GrpoConfig) -> Result<(), ConfigError> {
     }
     if c.max_new_tokens == 0 {
         return bad("max_new_tokens must be at least 1");
+    }
+    if !(number(c.faithfulness_weight) && c.faithfulness_weight >= 0.0) {
+        return bad("faithfulness_weight must be a number ≥ 0 (0 turns the term off)");
     }
     Ok(())
 }

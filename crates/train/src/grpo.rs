@@ -12,7 +12,7 @@ use std::time::Instant;
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use llmctrl_lm::{Completion, Model, PackedBatch, SamplingConfig, Tape};
-use llmctrl_tasks::{Record, RewardBreakdown, Task};
+use llmctrl_tasks::{Record, Reference, RewardBreakdown, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Position};
@@ -32,30 +32,62 @@ pub struct Group {
     pub rewards: Vec<RewardBreakdown>,
 }
 
-/// Samples and scores the G completions of one state.
+/// What a group answers: the prompt text, the state it starts from and what its answers
+/// are measured against.
+pub struct GroupProblem<'a> {
+    /// The task whose horizon the prompt states (the rest of it, for a closed-loop replan).
+    pub task: &'a Task,
+    /// System and user prompt joined by a blank line (a record's `prompt`).
+    pub prompt: String,
+    pub initial_state: Vec<f64>,
+    pub reference: Reference,
+}
+
+impl<'a> GroupProblem<'a> {
+    /// A dataset record's own problem: the full horizon from its start.
+    pub fn of_record(task: &'a Task, record: &Record) -> Self {
+        Self {
+            task,
+            prompt: record.prompt.clone(),
+            initial_state: record.initial_state.clone(),
+            reference: record.reference(),
+        }
+    }
+}
+
+/// Samples and scores the G completions of one problem. With `faithfulness_weight` w > 0,
+/// each total loses w × [`Task::faithfulness_penalty`] (the second value returned holds the
+/// penalties, empty when w = 0).
 pub fn sample_group(
     policy: &Policy,
-    task: &Task,
-    record: &Record,
+    problem: &GroupProblem,
     sampling: &SamplingConfig,
     g: usize,
     progress: f64,
-) -> Result<(Group, f64, f64), TrainError> {
-    let prompt = policy.prompt_ids(&record.prompt)?;
+    faithfulness_weight: f64,
+) -> Result<(Group, Vec<f64>, f64, f64), TrainError> {
+    let prompt = policy.prompt_ids(&problem.prompt)?;
     let t0 = Instant::now();
     let completions =
         llmctrl_lm::generate_group(&policy.model, &prompt, g, sampling, Some(&policy.tok))?;
     let gen_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let reference = record.reference();
+    let (task, s0, reference) = (problem.task, &problem.initial_state, &problem.reference);
     let mut texts = Vec::with_capacity(g);
     let mut rewards = Vec::with_capacity(g);
+    let mut penalties = Vec::new();
     for c in &completions {
         let text = policy
             .tok
             .decode(&c.tokens)
             .map_err(|e| TrainError::Policy(e.into()))?;
-        rewards.push(task.reward(&record.initial_state, &reference, &text, progress));
+        let mut r = task.reward(s0, reference, &text, progress);
+        if faithfulness_weight > 0.0 {
+            let p = task.faithfulness_penalty(s0, &reference.target, &text);
+            r.total -= faithfulness_weight * p;
+            penalties.push(p);
+        }
+        rewards.push(r);
         texts.push(text);
     }
     let sim_s = t1.elapsed().as_secs_f64();
@@ -66,8 +98,71 @@ pub fn sample_group(
             texts,
             rewards,
         },
+        penalties,
         gen_s,
         sim_s,
+    ))
+}
+
+/// The problem of training step `step`'s state `slot` in the closed loop of
+/// `cfg.closed_loop_every` = K, and the replan j it stands at: j is drawn uniformly from
+/// {0, K, 2K, …} < N. For j > 0 the current policy plans greedily from the record's start
+/// (a failed parse holds zero control, as in the evaluation's loop), its first j controls act
+/// on the nominal model, and the problem is the rest of the horizon from the reached state
+/// (`rests[j]`, [`Task::remaining`]) with the record's target, scored against the expert
+/// re-solved there. The states the loop visits are the policy's own: the prompts it meets
+/// when `eval --closed-loop K` replans.
+#[allow(clippy::too_many_arguments)]
+pub fn closed_loop_problem<'a>(
+    policy: &Policy,
+    task: &'a Task,
+    rests: &'a [Option<Task>],
+    record: &Record,
+    cfg: &GrpoConfig,
+    step: usize,
+    slot: usize,
+) -> Result<(GroupProblem<'a>, usize), TrainError> {
+    let n = task.system().steps();
+    let k = cfg.closed_loop_every;
+    let replans = n.div_ceil(k.max(1));
+    let j = k * (mix_seed(cfg.seed, step as u64, 30 + slot as u64) % replans as u64) as usize;
+    let Some(rest) = rests.get(j).and_then(Option::as_ref).filter(|_| j > 0) else {
+        return Ok((GroupProblem::of_record(task, record), 0));
+    };
+    let greedy = SamplingConfig {
+        greedy: true,
+        max_new_tokens: cfg.max_new_tokens,
+        ..SamplingConfig::default()
+    };
+    let prompt = policy.prompt_ids(&record.prompt)?;
+    let plan = llmctrl_lm::generate_group(&policy.model, &prompt, 1, &greedy, Some(&policy.tok))?;
+    let text = match plan.first() {
+        Some(c) => policy
+            .tok
+            .decode(&c.tokens)
+            .map_err(|e| TrainError::Policy(e.into()))?,
+        None => String::new(),
+    };
+    let controls = task.decode(&text).controls;
+    let s_j = task
+        .state_after(&record.initial_state, &controls, j)
+        .map_err(|e| TrainError::Invalid(format!("closed loop, record {}: {e}", record.id)))?;
+    // From a state the expert cannot solve (orbit raising's shooting can stall mid-transfer)
+    // the step keeps the record's own full-horizon problem.
+    let Ok(reference) = rest.reference_with_target(&s_j, &record.target) else {
+        return Ok((GroupProblem::of_record(task, record), 0));
+    };
+    let prompt = rest
+        .prompt_with_target(&s_j, &record.target)
+        .map_err(|e| TrainError::Invalid(format!("closed loop, record {}: {e}", record.id)))?;
+    Ok((
+        GroupProblem {
+            task: rest,
+            prompt: prompt.text(),
+            initial_state: s_j,
+            reference,
+        },
+        j,
     ))
 }
 
@@ -193,7 +288,15 @@ pub fn eval_reward(
     let (mut r, mut e, mut f, mut n, mut ne) = (0.0, 0.0, 0.0, 0usize, 0usize);
     for (i, rec) in states.iter().enumerate() {
         let sampling = sampling_config(cfg, mix_seed(cfg.seed, i as u64, 99));
-        let (group, _, _) = sample_group(policy, task, rec, &sampling, cfg.group_size, 1.0)?;
+        let problem = GroupProblem::of_record(task, rec);
+        let (group, _, _, _) = sample_group(
+            policy,
+            &problem,
+            &sampling,
+            cfg.group_size,
+            1.0,
+            cfg.faithfulness_weight,
+        )?;
         for b in &group.rewards {
             r += b.total;
             f += (b.format >= 1.0) as u8 as f64;
@@ -278,6 +381,14 @@ pub fn run_grpo(
         max_completion_len: cfg.max_new_tokens,
     };
     let eval_states = &eval[..cfg.eval_states.min(eval.len())];
+    // The rest of the problem at each replan j of the closed loop (index j; None elsewhere).
+    let rests: Vec<Option<Task>> = match cfg.closed_loop_every {
+        0 => Vec::new(),
+        k => (0..task.system().steps())
+            .map(|j| (j > 0 && j % k == 0).then(|| task.remaining(j)).transpose())
+            .collect::<Result<_, _>>()
+            .map_err(|e| TrainError::Invalid(format!("closed loop: {e}")))?,
+    };
     let mut start_step = 0;
     let mut keep_lines = None;
     let mut before = None;
@@ -312,18 +423,28 @@ pub fn run_grpo(
         let mut all_rewards: Vec<RewardBreakdown> = Vec::new();
         let mut zero_std_groups = 0usize;
         let mut batches = Vec::with_capacity(cfg.states_per_step);
+        let mut replan_steps = Vec::new();
+        let mut all_penalties = Vec::new();
         for s in 0..cfg.states_per_step {
             let pick =
                 (mix_seed(cfg.seed, step as u64, 10 + s as u64) % train.len() as u64) as usize;
             let sampling = sampling_config(cfg, mix_seed(cfg.seed, step as u64, 20 + s as u64));
-            let (group, gen_s, sim_s) = sample_group(
+            let problem = if cfg.closed_loop_every > 0 {
+                let (p, j) = closed_loop_problem(policy, task, &rests, &train[pick], cfg, step, s)?;
+                replan_steps.push(j);
+                p
+            } else {
+                GroupProblem::of_record(task, &train[pick])
+            };
+            let (group, penalties, gen_s, sim_s) = sample_group(
                 policy,
-                task,
-                &train[pick],
+                &problem,
                 &sampling,
                 cfg.group_size,
                 progress,
+                cfg.faithfulness_weight,
             )?;
+            all_penalties.extend(penalties);
             t_gen += gen_s;
             t_sim += sim_s;
             let totals: Vec<f64> = group.rewards.iter().map(|r| r.total).collect();
@@ -412,13 +533,17 @@ pub fn run_grpo(
                 .iter()
                 .flat_map(|(g, _)| g.completions.iter().map(|c| c.tokens.len() as f64)),
         );
-        let components = [
+        let mut components = vec![
             ("lqr", mean(all_rewards.iter().map(|r| r.lqr))),
             ("terminal", mean(all_rewards.iter().map(|r| r.terminal))),
             ("constraint", mean(all_rewards.iter().map(|r| r.constraint))),
             ("format", mean(all_rewards.iter().map(|r| r.format))),
             ("aux", mean(all_rewards.iter().map(|r| r.aux))),
         ];
+        if cfg.faithfulness_weight > 0.0 {
+            // The mean penalty in [0, 1], before its weight.
+            components.push(("faithfulness", mean(all_penalties.iter().copied())));
+        }
         log.write(&GrpoStep {
             step: done,
             reward_mean,
@@ -432,6 +557,7 @@ pub fn run_grpo(
             kl: Some(kl_sum / upd),
             clip_fraction: Some(clip_sum / upd),
             policy_loss: Some(pl_sum / upd),
+            replan_steps: (cfg.closed_loop_every > 0).then_some(replan_steps),
             grad_norm: Some(gn_sum / upd),
             updates: Some(n_upd),
             lr: Some(lr),

@@ -44,6 +44,10 @@ pub struct GrpoStep {
     /// Mean clipped policy loss over the step's updates.
     #[serde(default)]
     pub policy_loss: Option<f64>,
+    /// The step's closed-loop replans (`closed_loop_every`): for each of its states, the step
+    /// j its group planned from (0: the full horizon). Absent when training open loop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replan_steps: Option<Vec<usize>>,
     pub reward_mean: f64,
     #[serde(default)]
     pub reward_std: Option<f64>,
@@ -352,6 +356,8 @@ mod tests {
             kl: Some(v[8]),
             clip_fraction: Some(v[9]),
             policy_loss: Some(v[10]),
+            // Training open loop writes no replans: the line keeps the macro's bytes.
+            replan_steps: None,
             grad_norm: Some(v[11]),
             updates: Some(updates),
             lr: Some(v[12]),
