@@ -33,8 +33,8 @@ pub enum Preset {
     /// Minutes per system on 2 CPU cores with the `tiny` model (the CPU default).
     Quick,
     /// A pretraining of 76,800 short prompted examples on a narrower model, then the quick SFT
-    /// at twice its replay and the quick GRPO (docs/control-quality.md, rows 37-38): under an
-    /// hour per system on 2 CPU cores (issue 11's longer CPU preset).
+    /// at four times its replay (format gate 90 %) and the quick GRPO (docs/control-quality.md,
+    /// rows 37-39): about an hour per system on 2 CPU cores (issue 11's longer CPU preset).
     Long,
     /// The paper's step counts.
     Paper,
@@ -484,11 +484,18 @@ impl SftConfig {
             // Rows 37-38: on the long pretraining the quick SFT loses most of the map (its
             // controls 4.6x worse after the plan line, 1.09); twice the replayed compact
             // examples keep more of it (2.7x better after the plan line: 0.020 against
-            // 0.054) and give 0.80. A lower rate (3e-4) kept the map and missed the gate.
+            // 0.054) and give 0.80, four times 0.55 (row 39); eight times broke the format
+            // (62 %) and gave 0.70 (row 40). A lower rate (3e-4) kept the map and missed the
+            // gate. Measured on the double integrator only.
             Preset::Long => {
                 let quick = Self::preset(Preset::Quick, system, full_parameters);
                 Self {
-                    replay: 2 * quick.replay,
+                    replay: 4 * quick.replay,
+                    // Row 39's own 10-answer check read 90 % where 100 states read 95 %: read
+                    // 20 answers, and let GRPO start from 90 %, which it has the signal to
+                    // raise (row 40: 62 → 86 %).
+                    eval_generate_samples: 20,
+                    format_gate: 0.9,
                     ..quick
                 }
             }
