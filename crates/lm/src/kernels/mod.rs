@@ -33,9 +33,26 @@ impl Isa {
         static ISA: OnceLock<Isa> = OnceLock::new();
         *ISA.get_or_init(|| {
             let best = Isa::best_available();
-            match std::env::var("LLMCTRL_ISA").ok().as_deref().map(Isa::parse) {
-                Some(Some(wanted)) if Isa::available().contains(&wanted) => wanted,
-                _ => best,
+            let Ok(asked) = std::env::var("LLMCTRL_ISA") else {
+                return best;
+            };
+            match Isa::parse(&asked) {
+                Some(wanted) if Isa::available().contains(&wanted) => wanted,
+                Some(wanted) => {
+                    eprintln!(
+                        "LLMCTRL_ISA={asked}: this CPU has no {}; using {}",
+                        wanted.name(),
+                        best.name()
+                    );
+                    best
+                }
+                None => {
+                    eprintln!(
+                        "LLMCTRL_ISA={asked}: expected portable, avx2 or avx512; using {}",
+                        best.name()
+                    );
+                    best
+                }
             }
         })
     }
