@@ -4,53 +4,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::rollout::Trajectory;
 use crate::system::{Channel, System};
-use crate::systems::FileSystem;
 
-/// Diagonal weights of J = ‖e_N‖²_Qf + Σ_{t<N} (‖e_t‖²_Q + ‖a_t‖²_R), e_t = s_t − s*.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CostWeights {
-    /// diag(Q), one weight per state.
-    pub q: Vec<f64>,
-    /// diag(R), one weight per control.
-    pub r: Vec<f64>,
-    /// diag(Qf), one weight per state.
-    pub qf: Vec<f64>,
-}
+pub use crate::problem::CostWeights;
 
 impl CostWeights {
-    /// The paper's weights: Q = I, R = 0.1·I, Qf = 10·I.
-    pub fn paper(state_dim: usize, control_dim: usize) -> Self {
-        Self::uniform(state_dim, control_dim, 1.0, 0.1, 10.0)
-    }
-
-    pub fn uniform(state_dim: usize, control_dim: usize, q: f64, r: f64, qf: f64) -> Self {
-        Self {
-            q: vec![q; state_dim],
-            r: vec![r; control_dim],
-            qf: vec![qf; state_dim],
-        }
-    }
-
-    /// The weights of `sys`'s problem: a system file's own `[cost]`, the paper's otherwise.
+    /// The weights of `sys`'s problem ([`System::cost_weights`]): a system file's own
+    /// `[cost]`, the paper's otherwise.
     pub fn for_system(sys: &dyn System) -> Self {
-        if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
-            return f.cost_weights().clone();
-        }
-        Self::paper(sys.state_dim(), sys.control_dim())
-    }
-
-    /// These weights with R multiplied by `factor` (energy-efficient variants use factor > 1).
-    pub fn with_control_scale(mut self, factor: f64) -> Self {
-        self.r.iter_mut().for_each(|r| *r *= factor);
-        self
-    }
-
-    /// These weights with Q and Qf multiplied by `factor` (time-optimal variants use factor > 1).
-    pub fn with_state_scale(mut self, factor: f64) -> Self {
-        self.q.iter_mut().for_each(|q| *q *= factor);
-        self.qf.iter_mut().for_each(|q| *q *= factor);
-        self
+        sys.cost_weights()
     }
 }
 

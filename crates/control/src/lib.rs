@@ -11,6 +11,7 @@ pub mod cost;
 pub mod experts;
 pub mod expr;
 pub mod integrators;
+pub mod problem;
 pub mod rollout;
 pub mod system;
 pub mod systems;

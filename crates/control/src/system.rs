@@ -2,7 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::experts::sqp::{Objective, Terminal};
+use rand::RngExt;
+
+use crate::problem::{CostWeights, Method, Objective, Terminal};
 
 /// A closed interval [lo, hi] of allowed values.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -92,7 +94,9 @@ impl Channel {
 
 /// A controlled dynamical system ṡ = f(t, s, a) with a zero-order-hold horizon.
 pub trait System: Send + Sync + 'static {
-    /// The concrete system, for solvers that need its structure (the PMP costate equations).
+    /// The concrete system, for [`crate::systems::SystemKind::of`] only: code that needs the
+    /// structure of one system (the PMP costate equations, a system's reasoning text) matches
+    /// on that closed enum.
     fn as_any(&self) -> &dyn std::any::Any;
     /// Registry name, e.g. `double_integrator`.
     fn name(&self) -> &'static str;
@@ -115,9 +119,32 @@ pub trait System: Send + Sync + 'static {
     fn jacobians(&self, t: f64, s: &[f64], a: &[f64], dfds: &mut [f64], dfda: &mut [f64]) {
         jacobians_by_differences(self, t, s, a, dfds, dfda);
     }
-    /// The state the controller must reach from `s0` (the origin unless the system says otherwise).
-    fn target(&self, s0: &[f64]) -> Vec<f64> {
-        vec![0.0; s0.len()]
+    /// The state the controller must reach from `s0`, when the system fixes it before the
+    /// expert solves (the origin unless the system says otherwise). `None` where the target is
+    /// what the expert reaches (orbit raising's circular orbit of the largest radius): ask
+    /// [`crate::experts::target`], which has the expert's solution.
+    fn fixed_target(&self, s0: &[f64]) -> Option<Vec<f64>> {
+        Some(vec![0.0; s0.len()])
+    }
+
+    /// A start drawn from the system's initial-state distribution (Gymnasium's `reset`;
+    /// DESIGN.md §3), every number from `rng`.
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64>;
+
+    /// A start near the state bounds, for recovery demonstrations, moved back by
+    /// `reach` ∈ (0, 1] of the way from a start of the initial distribution (`reach = 1`:
+    /// the boundary start itself).
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64>;
+
+    /// The weights of J for this system's problem: the paper's (Q = I, R = 0.1·I,
+    /// Qf = 10·I) unless the system states its own (a system file's `[cost]`).
+    fn cost_weights(&self) -> CostWeights {
+        CostWeights::paper(self.state_dim(), self.control_dim())
+    }
+
+    /// The expert DESIGN.md §4 assigns to the system: the SQP unless it says otherwise.
+    fn expert_method(&self) -> Method {
+        Method::Sqp
     }
 
     /// The hard condition on the final state of the expert's problem, for the state `target`
@@ -186,6 +213,37 @@ pub fn default_check_state<S: System + ?Sized>(sys: &S, s: &[f64]) -> Result<(),
         }
     }
     Ok(())
+}
+
+/// A start uniform in the state box: each component from its bounds, in order.
+pub fn uniform_in_bounds<S: System + ?Sized>(sys: &S, rng: &mut dyn rand::Rng) -> Vec<f64> {
+    sys.states()
+        .iter()
+        .map(|c| rng.random_range(c.bounds.lo..c.bounds.hi))
+        .collect()
+}
+
+/// A start of the initial distribution with one channel, drawn at random, moved to 85–97 % of
+/// its half-range from the middle of its bounds (either side), or `reach` ∈ (0, 1] of the way
+/// there.
+pub fn near_a_bound<S: System + ?Sized>(sys: &S, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+    let mut s = sys.initial_state(rng);
+    let i = rng.random_range(0..s.len());
+    let b = sys.states()[i].bounds;
+    let frac = rng.random_range(0.85..0.97);
+    let mid = 0.5 * (b.lo + b.hi);
+    let half = 0.5 * (b.hi - b.lo);
+    let near = if rng.random_bool(0.5) {
+        mid + frac * half
+    } else {
+        mid - frac * half
+    };
+    s[i] = if reach >= 1.0 {
+        near
+    } else {
+        s[i] + reach * (near - s[i])
+    };
+    s
 }
 
 /// Central-difference Jacobians of `sys.dynamics` (step ∝ ∛ε, the optimum for central differences).

@@ -111,7 +111,7 @@ fn zoh_discretization_is_exact_for_the_double_integrator() {
 /// gradient pushes outward.
 fn projected_gradient(sys: &dyn System, s0: &[f64], u: &[f64], w: &CostWeights) -> f64 {
     let sim = precise();
-    let target = sys.target(s0);
+    let target = experts::target(sys, s0);
     let mut worst = 0.0f64;
     for i in 0..u.len() {
         let h = 1e-5;

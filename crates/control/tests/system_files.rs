@@ -541,7 +541,12 @@ fn the_generic_expert_controls_the_new_examples() {
             "{file}: {:?}",
             sol.metrics.violations
         );
-        for ((x, t), tol) in sol.final_state().iter().zip(sys.target(&s0)).zip(tol) {
+        for ((x, t), tol) in sol
+            .final_state()
+            .iter()
+            .zip(sys.fixed_target(&s0).unwrap())
+            .zip(tol)
+        {
             assert!((x - t).abs() < tol, "{file}: final {:?}", sol.final_state());
         }
     }
@@ -594,15 +599,15 @@ fn a_file_system_brings_its_own_weights_target_and_initial_box() {
     let w = CostWeights::for_system(&sys);
     assert_eq!(w.q, vec![1.0, 0.1, 10.0, 0.1]);
     assert_eq!(w.r, vec![0.01]);
-    assert_eq!(sys.target(&[0.3, 0.0, 0.1, 0.0]), vec![0.0; 4]);
+    assert_eq!(sys.fixed_target(&[0.3, 0.0, 0.1, 0.0]), Some(vec![0.0; 4]));
     assert_eq!(sys.initial_box()[2].hi, 0.2);
     assert_eq!(
-        sys.initial_state(&[0.5, 0.0, 1.0, 0.25]),
+        sys.initial_state_at(&[0.5, 0.0, 1.0, 0.25]),
         vec![0.0, -0.2, 0.2, -0.1]
     );
     let pend = example("pendulum.toml");
     assert!(pend.prompt_words().goal.contains("upright"));
-    assert_eq!(pend.target(&[0.1, 0.0]), vec![0.0, 0.0]);
+    assert_eq!(pend.fixed_target(&[0.1, 0.0]), Some(vec![0.0, 0.0]));
     assert_eq!(
         pend.prompt_words().state_units,
         vec!["radians", "radians per second"]

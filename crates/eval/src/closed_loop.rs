@@ -14,7 +14,7 @@ use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts;
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{FileSystem, SystemSpec};
+use llmctrl_control::systems::{SystemKind, SystemSpec};
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::Record;
 use rand::SeedableRng;
@@ -67,7 +67,7 @@ fn shortened_system(
     start: usize,
     remaining: usize,
 ) -> Result<Box<dyn System>, EvalError> {
-    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+    if let Some(f) = SystemKind::of(sys).file() {
         return Ok(Box::new(
             f.with_horizon(remaining, remaining as f64 * step_s),
         ));
@@ -250,7 +250,6 @@ fn measure(sys: &dyn System, s: &[f64], lp: &ClosedLoop, index: usize, k: usize)
 #[cfg(test)]
 mod tests {
     use super::*;
-    use llmctrl_control::systems::OrbitRaising;
 
     /// The rest of an orbit transfer after step 5 of 10 starts its clock at t0 = 2 TU: its
     /// mass there is m0 − ṁ t0 = 0.85, and its prompt says so; the time-invariant systems are
@@ -259,7 +258,9 @@ mod tests {
     fn a_shortened_orbit_transfer_starts_at_the_replan_time() {
         let spec = SystemSpec::default_for("orbit_raising").unwrap();
         let rest = shortened(&spec, 0.4, 5, 5).unwrap();
-        let o = rest.as_any().downcast_ref::<OrbitRaising>().unwrap();
+        let SystemKind::OrbitRaising(o) = SystemKind::of(rest.as_ref()) else {
+            panic!("not an orbit")
+        };
         assert_eq!((o.steps(), o.params.start_s), (5, 2.0));
         assert!((o.horizon_s() - 2.0).abs() < 1e-15);
         assert!((o.mass(0.0) - 0.85).abs() < 1e-15 && (o.mass(2.0) - 0.7).abs() < 1e-15);
@@ -273,7 +274,9 @@ mod tests {
         assert!(prompt(spec.build().as_ref()).contains("m = 1 - 0.075*t"));
         // From step 0 the transfer is the whole one, bit for bit.
         let whole = shortened(&spec, 0.4, 0, 10).unwrap();
-        let o = whole.as_any().downcast_ref::<OrbitRaising>().unwrap();
+        let SystemKind::OrbitRaising(o) = SystemKind::of(whole.as_ref()) else {
+            panic!("not an orbit")
+        };
         assert_eq!(o.params.start_s, 0.0);
         let vdp = shortened(&SystemSpec::default_for("van_der_pol").unwrap(), 0.5, 4, 6).unwrap();
         assert_eq!(vdp.steps(), 6);

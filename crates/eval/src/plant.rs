@@ -31,7 +31,9 @@ use std::path::Path;
 
 use llmctrl_control::rollout::{RolloutError, Simulator, Trajectory};
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{Detumbling, FileSystem, FullInertiaDetumbling, SystemSpec};
+use llmctrl_control::systems::{
+    Detumbling, FileSystem, FullInertiaDetumbling, SystemKind, SystemSpec,
+};
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -249,7 +251,7 @@ impl Plant {
     /// file whose `[parameters]` the `[plant]` keys set (`m = 2.0`) or scale
     /// (`m = { scale = 1.2 }`).
     pub fn from_toml_for(sys: &dyn System, text: &str) -> Result<Self, String> {
-        let Some(nominal) = sys.as_any().downcast_ref::<FileSystem>() else {
+        let Some(nominal) = SystemKind::of(sys).file() else {
             return Self::from_toml(sys.name(), text);
         };
         let file = PerturbFile::parse(text)?;

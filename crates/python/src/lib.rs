@@ -16,7 +16,7 @@ use llmctrl_control::cost::{evaluate as trajectory_metrics, CostWeights, Metrics
 use llmctrl_control::experts::{self, Solution};
 use llmctrl_control::rollout::{Simulator, Trajectory};
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{by_name, FileSystem, NAMES};
+use llmctrl_control::systems::{by_name, SystemKind, NAMES};
 use llmctrl_eval::{openrlhf, rewards, CompletionSet, Controller, EvalOptions};
 use llmctrl_tasks::input::{self, InputError};
 use llmctrl_tasks::{GenerateOptions, Record, Task};
@@ -145,7 +145,7 @@ fn describe(s: &dyn System) -> Value {
         "horizon_s": s.horizon_s(),
         "steps": s.steps(),
     });
-    if let (Some(f), Some(obj)) = (s.as_any().downcast_ref::<FileSystem>(), row.as_object_mut()) {
+    if let (Some(f), Some(obj)) = (SystemKind::of(s).file(), row.as_object_mut()) {
         let dynamics: serde_json::Map<String, Value> = f
             .dynamics_text()
             .iter()
@@ -153,7 +153,13 @@ fn describe(s: &dyn System) -> Value {
             .collect();
         obj.insert("file".into(), json!(f.path()));
         obj.insert("dynamics".into(), Value::Object(dynamics));
-        obj.insert("target".into(), json!(s.target(&vec![0.0; s.state_dim()])));
+        obj.insert(
+            "target".into(),
+            json!(llmctrl_control::experts::target(
+                s,
+                &vec![0.0; s.state_dim()]
+            )),
+        );
         obj.insert(
             "initial".into(),
             json!(f
@@ -221,7 +227,7 @@ fn simulate(
         }
         .map_err(fault)?;
         let traj = Simulator::default().rollout(sys, &s0, &u).map_err(fault)?;
-        let target = sys.target(&s0);
+        let target = llmctrl_control::experts::target(sys, &s0);
         let metrics = trajectory_metrics(sys, &traj, &target, &CostWeights::for_system(sys));
         Ok(outcome(sys, &traj, &target, &metrics, None))
     })?;
@@ -273,7 +279,7 @@ fn prompt(
         let task = Task::from_system(load(&system)?.sys);
         let s0 = state_of(task.system(), &state).map_err(fault)?;
         // Orbit raising's target is the circular orbit the expert reaches: one solve.
-        let target = task.system().target(&s0);
+        let target = llmctrl_control::experts::target(task.system(), &s0);
         let p = task.prompt_with_target(&s0, &target).map_err(fault)?;
         Ok(json!({
             "system": p.system,

@@ -4,7 +4,9 @@
 //! for every system file, worded from its `[prompt]` section.
 
 use llmctrl_control::system::{Channel, System};
-use llmctrl_control::systems::{Detumbling, DoubleIntegrator, FileSystem, OrbitRaising, VanDerPol};
+use llmctrl_control::systems::{
+    Detumbling, DoubleIntegrator, FileSystem, OrbitRaising, SystemKind, VanDerPol,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::answer::{fmt3, fmt_bound, fmt_fixed};
@@ -304,18 +306,15 @@ pub fn encode(sys: &dyn System, s0: &[f64], target: &[f64]) -> Result<Prompt, Ta
             got: s0.len(),
         });
     }
-    let any = sys.as_any();
-    if let Some(s) = any.downcast_ref::<DoubleIntegrator>() {
-        Ok(double_integrator(s, s0))
-    } else if let Some(s) = any.downcast_ref::<VanDerPol>() {
-        Ok(van_der_pol(s, s0))
-    } else if let Some(s) = any.downcast_ref::<OrbitRaising>() {
-        Ok(orbit_raising(s, s0, target))
-    } else if let Some(s) = any.downcast_ref::<Detumbling>() {
-        Ok(detumbling(s, s0))
-    } else if let Some(s) = any.downcast_ref::<FileSystem>() {
-        Ok(file_system(s, s0, target))
-    } else {
-        Err(TaskError::UnknownSystem(sys.name().to_string()))
-    }
+    Ok(match SystemKind::of(sys) {
+        SystemKind::DoubleIntegrator(s) => double_integrator(s, s0),
+        SystemKind::VanDerPol(s) => van_der_pol(s, s0),
+        SystemKind::OrbitRaising(s) => orbit_raising(s, s0, target),
+        SystemKind::Detumbling(s) => detumbling(s, s0),
+        SystemKind::File(s) => file_system(s, s0, target),
+        // No prompt is written for an off-nominal plant: it is simulated, never shown.
+        SystemKind::FullInertiaDetumbling(_) => {
+            return Err(TaskError::UnknownSystem(sys.name().to_string()))
+        }
+    })
 }

@@ -6,7 +6,7 @@ use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts::{self, Method, Solution};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{FileSystem, OrbitRaising};
+use llmctrl_control::systems::SystemKind;
 use rand::seq::SliceRandom;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -115,66 +115,24 @@ pub fn plan<R: rand::Rng + ?Sized>(samples: usize, rng: &mut R) -> Vec<Strategy>
     plan
 }
 
-/// A start drawn from the system's initial-state distribution (DESIGN.md §3).
-pub fn sample_initial_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
-    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
-        let r = rng.random_range(0.95..1.05);
-        let u = rng.random_range(-0.03..0.03);
-        let v = o.circular(r)[2] * (1.0 + rng.random_range(-0.03..0.03));
-        return vec![r, u, v];
-    }
-    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
-        // The file's `[initial]` box; a unit draw per state keeps a box of zero width (a
-        // fixed start) legal.
-        let unit: Vec<f64> = (0..f.state_dim())
-            .map(|_| rng.random_range(0.0..1.0))
-            .collect();
-        return f.initial_state(&unit);
-    }
-    sys.states()
-        .iter()
-        .map(|c| rng.random_range(c.bounds.lo..c.bounds.hi))
-        .collect()
+/// A start drawn from the system's initial-state distribution ([`System::initial_state`]).
+pub fn sample_initial_state<R: rand::Rng>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
+    sys.initial_state(rng)
 }
 
-/// A start near the state bounds for recovery demonstrations: one channel at 85–97 % of its
-/// bound (orbit raising: a strongly eccentric start near radius 1).
-pub fn sample_boundary_state<R: rand::Rng + ?Sized>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
-    sample_boundary_state_within(sys, rng, 1.0)
+/// A start near the state bounds for recovery demonstrations ([`System::boundary_state`]).
+pub fn sample_boundary_state<R: rand::Rng>(sys: &dyn System, rng: &mut R) -> Vec<f64> {
+    sys.boundary_state(rng, 1.0)
 }
 
-/// [`sample_boundary_state`] with the chosen channel moved back by `reach` ∈ (0, 1] of the way
-/// from a start drawn like the others (from the initial distribution) to its 85–97 % point:
-/// `reach = 1` is the boundary start itself.
-pub fn sample_boundary_state_within<R: rand::Rng + ?Sized>(
+/// [`sample_boundary_state`] moved back by `reach` ∈ (0, 1] of the way from a start of the
+/// initial distribution to the boundary start (`reach = 1` is the boundary start itself).
+pub fn sample_boundary_state_within<R: rand::Rng>(
     sys: &dyn System,
     rng: &mut R,
     reach: f64,
 ) -> Vec<f64> {
-    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
-        let r = rng.random_range(0.9..1.1);
-        let sign = |rng: &mut R| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-        let u = sign(rng) * rng.random_range(0.05..0.1);
-        let dv = sign(rng) * rng.random_range(0.03..0.06);
-        return vec![r, u, o.circular(r)[2] * (1.0 + dv)];
-    }
-    let mut s = sample_initial_state(sys, rng);
-    let i = rng.random_range(0..s.len());
-    let b = sys.states()[i].bounds;
-    let frac = rng.random_range(0.85..0.97);
-    let mid = 0.5 * (b.lo + b.hi);
-    let half = 0.5 * (b.hi - b.lo);
-    let near = if rng.random_bool(0.5) {
-        mid + frac * half
-    } else {
-        mid - frac * half
-    };
-    s[i] = if reach >= 1.0 {
-        near
-    } else {
-        s[i] + reach * (near - s[i])
-    };
-    s
+    sys.boundary_state(rng, reach)
 }
 
 /// One demonstration's controls and how they were made.
@@ -204,7 +162,8 @@ fn reweighted(
     optimal: &Solution,
     weights: &CostWeights,
 ) -> Result<Vec<f64>, TaskError> {
-    let sol = if sys.as_any().is::<OrbitRaising>() || sys.expert_objective().is_some() {
+    let orbit = matches!(SystemKind::of(sys), SystemKind::OrbitRaising(_));
+    let sol = if orbit || sys.expert_objective().is_some() {
         // The orbit expert maximises the radius and reads no weights, as does a file's
         // `[expert] objective`: the variant tracks the expert's target on the re-weighted
         // quadratic cost instead (with the problem's terminal condition).
@@ -256,127 +215,133 @@ fn practical<R: rand::Rng + ?Sized>(
 ) -> Result<Controller, TaskError> {
     let bang = rng.random_bool(0.5);
     let round2 = |x: f64| (x * 100.0).round() / 100.0;
-    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
-        if bang {
-            // Raise, then circularise: pitch outward from θ0 to θ1 over the first half, then
-            // hold the thrust θ2 below the horizontal to null the radial velocity.
-            let theta0 = round2(rng.random_range(0.4..0.5));
-            let theta1 = round2(rng.random_range(1.2..1.4));
-            let theta2 = round2(rng.random_range(1.1..1.3));
-            let n = sys.steps();
-            let half = (n / 2).max(1);
-            let controls = (0..n)
-                .map(|k| {
-                    let phi = if k < half {
-                        let frac = if half > 1 {
-                            k as f64 / (half - 1) as f64
+    match SystemKind::of(sys) {
+        SystemKind::OrbitRaising(o) => {
+            if bang {
+                // Raise, then circularise: pitch outward from θ0 to θ1 over the first half, then
+                // hold the thrust θ2 below the horizontal to null the radial velocity.
+                let theta0 = round2(rng.random_range(0.4..0.5));
+                let theta1 = round2(rng.random_range(1.2..1.4));
+                let theta2 = round2(rng.random_range(1.1..1.3));
+                let n = sys.steps();
+                let half = (n / 2).max(1);
+                let controls = (0..n)
+                    .map(|k| {
+                        let phi = if k < half {
+                            let frac = if half > 1 {
+                                k as f64 / (half - 1) as f64
+                            } else {
+                                0.0
+                            };
+                            theta0 + (theta1 - theta0) * frac
                         } else {
-                            0.0
+                            -theta2
                         };
-                        theta0 + (theta1 - theta0) * frac
-                    } else {
-                        -theta2
-                    };
-                    o.controls()[0].bounds.wrap(phi)
-                })
-                .collect();
-            return Ok((
-                Variant::PitchProgram,
-                controls,
-                vec![
-                    ("pitch_start_rad".into(), theta0),
-                    ("pitch_end_rad".into(), theta1),
-                    ("pitch_down_rad".into(), theta2),
-                ],
-            ));
-        }
-        // Tangential thrust tilted against the radial velocity: φ = atan(−k·u).
-        let k = round2(rng.random_range(5.0..7.0));
-        let controls = closed_loop(sys, s0, |_, s| vec![(-k * s[1]).atan()])?;
-        return Ok((
-            Variant::RadialDamping,
-            controls,
-            vec![("k_radial".into(), k)],
-        ));
-    }
-    if sys.as_any().is::<FileSystem>() {
-        let target = sys.target(s0);
-        return Ok(match lqr_gain(sys, &target) {
-            Some(k) => practical_feedback(sys, s0, &target, k, bang, rng)?,
-            None => move_blocking(sys, &optimal.controls),
-        });
-    }
-    let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
-    if sys.name() == "detumbling" {
-        let inertia: Vec<f64> = sys.parameters().iter().map(|p| p.1).collect();
-        let dt = sys.step_s();
-        if bang {
-            // Full torque while an axis spins fast, half below `fast`, none inside the dead band.
-            let level = round2(rng.random_range(0.4..0.8));
-            let band = round2(rng.random_range(0.02..0.06));
-            let controls = closed_loop(sys, s0, |_, w| {
-                (0..3)
-                    .map(|i| {
-                        let torque = level * u_max[i];
-                        let fast = torque * dt / inertia[i];
-                        let mag = if w[i].abs() > fast {
-                            torque
-                        } else if w[i].abs() > band {
-                            0.5 * torque
-                        } else {
-                            0.0
-                        };
-                        -sign(w[i]) * mag
+                        o.controls()[0].bounds.wrap(phi)
                     })
-                    .collect()
-            })?;
+                    .collect();
+                return Ok((
+                    Variant::PitchProgram,
+                    controls,
+                    vec![
+                        ("pitch_start_rad".into(), theta0),
+                        ("pitch_end_rad".into(), theta1),
+                        ("pitch_down_rad".into(), theta2),
+                    ],
+                ));
+            }
+            // Tangential thrust tilted against the radial velocity: φ = atan(−k·u).
+            let k = round2(rng.random_range(5.0..7.0));
+            let controls = closed_loop(sys, s0, |_, s| vec![(-k * s[1]).atan()])?;
             return Ok((
-                Variant::BangOffBang,
+                Variant::RadialDamping,
                 controls,
-                vec![
-                    ("torque_fraction".into(), level),
-                    ("dead_band".into(), band),
-                ],
+                vec![("k_radial".into(), k)],
             ));
         }
-        let k = round2(rng.random_range(0.6..1.2));
-        let controls = closed_loop(sys, s0, |_, w| {
-            (0..3).map(|i| -k * inertia[i] * w[i]).collect()
-        })?;
-        return Ok((Variant::SaturatedPd, controls, vec![("kd".into(), k)]));
+        SystemKind::File(_) => {
+            let target = experts::target(sys, s0);
+            return Ok(match lqr_gain(sys, &target) {
+                Some(k) => practical_feedback(sys, s0, &target, k, bang, rng)?,
+                None => move_blocking(sys, &optimal.controls),
+            });
+        }
+        // The full-inertia body keeps the diagonal one's law (its moments are its parameters).
+        SystemKind::Detumbling(_) | SystemKind::FullInertiaDetumbling(_) => {
+            let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
+            let inertia: Vec<f64> = sys.parameters().iter().map(|p| p.1).collect();
+            let dt = sys.step_s();
+            if bang {
+                // Full torque while an axis spins fast, half below `fast`, none inside the dead band.
+                let level = round2(rng.random_range(0.4..0.8));
+                let band = round2(rng.random_range(0.02..0.06));
+                let controls = closed_loop(sys, s0, |_, w| {
+                    (0..3)
+                        .map(|i| {
+                            let torque = level * u_max[i];
+                            let fast = torque * dt / inertia[i];
+                            let mag = if w[i].abs() > fast {
+                                torque
+                            } else if w[i].abs() > band {
+                                0.5 * torque
+                            } else {
+                                0.0
+                            };
+                            -sign(w[i]) * mag
+                        })
+                        .collect()
+                })?;
+                return Ok((
+                    Variant::BangOffBang,
+                    controls,
+                    vec![
+                        ("torque_fraction".into(), level),
+                        ("dead_band".into(), band),
+                    ],
+                ));
+            }
+            let k = round2(rng.random_range(0.6..1.2));
+            let controls = closed_loop(sys, s0, |_, w| {
+                (0..3).map(|i| -k * inertia[i] * w[i]).collect()
+            })?;
+            return Ok((Variant::SaturatedPd, controls, vec![("kd".into(), k)]));
+        }
+        SystemKind::DoubleIntegrator(_) | SystemKind::VanDerPol(_) => {
+            let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();
+            // Double integrator and Van der Pol: x'' = u (+ the oscillator's own terms).
+            if bang {
+                let level = round2(rng.random_range(0.3..0.6));
+                let tau = round2(rng.random_range(1.2..2.0));
+                let band = round2(rng.random_range(0.05..0.15));
+                let controls = closed_loop(sys, s0, |_, s| {
+                    let switching = s[0] + tau * s[1];
+                    let mag = if switching.abs() > band {
+                        level * u_max[0]
+                    } else {
+                        0.0
+                    };
+                    vec![-sign(switching) * mag]
+                })?;
+                return Ok((
+                    Variant::BangOffBang,
+                    controls,
+                    vec![
+                        ("level".into(), level * u_max[0]),
+                        ("tau".into(), tau),
+                        ("dead_band".into(), band),
+                    ],
+                ));
+            }
+            let kp = round2(rng.random_range(0.6..1.2));
+            let kd = round2(rng.random_range(1.0..1.8));
+            let controls = closed_loop(sys, s0, |_, s| vec![-kp * s[0] - kd * s[1]])?;
+            Ok((
+                Variant::SaturatedPd,
+                controls,
+                vec![("kp".into(), kp), ("kd".into(), kd)],
+            ))
+        }
     }
-    // Double integrator and Van der Pol: x'' = u (+ the oscillator's own terms).
-    if bang {
-        let level = round2(rng.random_range(0.3..0.6));
-        let tau = round2(rng.random_range(1.2..2.0));
-        let band = round2(rng.random_range(0.05..0.15));
-        let controls = closed_loop(sys, s0, |_, s| {
-            let switching = s[0] + tau * s[1];
-            let mag = if switching.abs() > band {
-                level * u_max[0]
-            } else {
-                0.0
-            };
-            vec![-sign(switching) * mag]
-        })?;
-        return Ok((
-            Variant::BangOffBang,
-            controls,
-            vec![
-                ("level".into(), level * u_max[0]),
-                ("tau".into(), tau),
-                ("dead_band".into(), band),
-            ],
-        ));
-    }
-    let kp = round2(rng.random_range(0.6..1.2));
-    let kd = round2(rng.random_range(1.0..1.8));
-    let controls = closed_loop(sys, s0, |_, s| vec![-kp * s[0] - kd * s[1]])?;
-    Ok((
-        Variant::SaturatedPd,
-        controls,
-        vec![("kp".into(), kp), ("kd".into(), kd)],
-    ))
 }
 
 /// The first-step gain K (m × n, row-major) of the finite-horizon LQR on the linearisation at
@@ -509,7 +474,7 @@ pub fn demonstrate<R: rand::Rng + ?Sized>(
             for energy in [energy_first, !energy_first] {
                 let base = CostWeights::for_system(sys);
                 // A file's weights need not be multiples of I: its record names the scale only.
-                let file = sys.as_any().is::<FileSystem>();
+                let file = matches!(SystemKind::of(sys), SystemKind::File(_));
                 let (variant, w, params) = if energy {
                     let w = base.with_control_scale(ENERGY_R_SCALE);
                     let mut p = vec![("r_scale".into(), ENERGY_R_SCALE)];
@@ -553,6 +518,7 @@ pub fn demonstrate<R: rand::Rng + ?Sized>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use llmctrl_control::systems::FileSystem;
 
     fn example(name: &str) -> FileSystem {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/systems");
@@ -565,7 +531,7 @@ mod tests {
     #[test]
     fn the_lqr_gain_of_a_file_stabilises_its_linearisation() {
         let sys = example("pendulum.toml");
-        let target = sys.target(&[0.0, 0.0]);
+        let target = experts::target(&sys, &[0.0, 0.0]);
         let k = lqr_gain(&sys, &target).unwrap();
         let (a, b) = experts::lqr::zoh_discretization(&sys, &target, &[0.0], 0.0);
         let jury = |m: [[f64; 2]; 2]| {
@@ -578,7 +544,7 @@ mod tests {
         assert!(jury(closed), "A - BK = {closed:?} with K = {k:?}");
         // A target that is no equilibrium has no such gain.
         let orbit = example("orbit_raising.toml");
-        assert!(lqr_gain(&orbit, &orbit.target(&[1.0, 0.0, 1.0])).is_none());
+        assert!(lqr_gain(&orbit, &experts::target(&orbit, &[1.0, 0.0, 1.0])).is_none());
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::collections::{HashMap, HashSet};
 
 use llmctrl_control::cost::{evaluate, CostWeights, Metrics};
 use llmctrl_control::rollout::{Simulator, Trajectory};
-use llmctrl_control::systems::{Detumbling, FileSystem, OrbitRaising, VanDerPol};
+use llmctrl_control::systems::{FileSystem, SystemKind};
 use llmctrl_tasks::answer::{fmt_bound, fmt_fixed};
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::{read_jsonl, GenerateOptions, Record, Strategy, Task};
@@ -75,8 +75,8 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
         .sum::<f64>()
         .sqrt();
     q.push(err0);
-    let any = sys.as_any();
-    if let Some(o) = any.downcast_ref::<OrbitRaising>() {
+    let kind = SystemKind::of(sys);
+    if let SystemKind::OrbitRaising(o) = kind {
         let e0 = o.specific_energy(s);
         let et = -o.params.mu / (2.0 * r.target[0]);
         q.extend([
@@ -91,12 +91,12 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
             traj.final_state()[0] - s[0],
             o.mass(sys.horizon_s()),
         ]);
-    } else if let Some(d) = any.downcast_ref::<Detumbling>() {
+    } else if let SystemKind::Detumbling(d) = kind {
         let j = d.params.inertia_kg_m2;
         q.extend(d.coupling());
         q.push((0..3).map(|i| (j[i] * s[i]).powi(2)).sum::<f64>().sqrt());
         q.push((0..3).map(|i| 0.5 * j[i] * s[i] * s[i]).sum());
-    } else if let Some(f) = any.downcast_ref::<FileSystem>() {
+    } else if let SystemKind::File(f) = kind {
         // The file analysis: deviations, the drift and the input's reach at the target, the
         // file's weights and their scaled variants.
         let (n, m) = (sys.state_dim(), sys.control_dim());
@@ -120,7 +120,7 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
         ] {
             q.extend(scaled.q.iter().chain(&scaled.r).chain(&scaled.qf));
         }
-    } else if let Some(v) = any.downcast_ref::<VanDerPol>() {
+    } else if let SystemKind::VanDerPol(v) = kind {
         q.push(v.params.mu * (1.0 - s[0] * s[0]));
         q.push(0.5 * (s[0] * s[0] + s[1] * s[1]));
     } else {
@@ -143,7 +143,7 @@ fn allowed_numbers(task: &Task, r: &Record) -> (HashSet<String>, HashSet<String>
     for v in r.strategy_params.values() {
         ints.insert(fmt_bound(*v));
     }
-    if let Some(f) = sys.as_any().downcast_ref::<FileSystem>() {
+    if let SystemKind::File(f) = SystemKind::of(sys) {
         // Weights as written (`diag(10, 1)`), and each deviation as a percentage of its
         // state's half-range.
         let w = f.cost_weights();

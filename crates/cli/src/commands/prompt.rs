@@ -22,7 +22,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let task = Task::from_system(parse_system(&args.system)?);
     let s0 = parse_state(task.system(), &args.state)?;
     // Orbit raising's target is the circular orbit the expert reaches: it needs one solve.
-    let target = task.system().target(&s0);
+    let target = llmctrl_control::experts::target(task.system(), &s0);
     let prompt = task.prompt_with_target(&s0, &target)?;
     if args.json {
         let out = serde_json::json!({

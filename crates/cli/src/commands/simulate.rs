@@ -79,7 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let traj = Simulator::default()
         .rollout(sys.as_ref(), &s0, &controls)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let target = sys.target(&s0);
+    let target = llmctrl_control::experts::target(sys.as_ref(), &s0);
     let metrics = evaluate(
         sys.as_ref(),
         &traj,

@@ -2,7 +2,7 @@
 //! names (built-in names or system files, checked as they load).
 
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{by_name, FileSystem, NAMES};
+use llmctrl_control::systems::{by_name, SystemKind, NAMES};
 use serde_json::json;
 
 use crate::input::load_system;
@@ -20,7 +20,7 @@ pub struct Args {
 
 /// A system file's own fields: where it came from, its dynamics and its start box.
 fn file_fields(s: &dyn System) -> Option<serde_json::Value> {
-    let f = s.as_any().downcast_ref::<FileSystem>()?;
+    let f = SystemKind::of(s).file()?;
     let dynamics: serde_json::Map<String, serde_json::Value> = f
         .dynamics_text()
         .iter()
@@ -29,7 +29,7 @@ fn file_fields(s: &dyn System) -> Option<serde_json::Value> {
     Some(json!({
         "file": f.path(),
         "dynamics": dynamics,
-        "target": s.target(&vec![0.0; s.state_dim()]),
+        "target": llmctrl_control::experts::target(s, &vec![0.0; s.state_dim()]),
         "initial": f.initial_box().iter().map(|b| [b.lo, b.hi]).collect::<Vec<_>>(),
     }))
 }
@@ -110,7 +110,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if !params.is_empty() {
             println!("{:<18} parameters: {}", "", params.join(", "));
         }
-        if let Some(f) = s.as_any().downcast_ref::<FileSystem>() {
+        if let Some(f) = SystemKind::of(s.as_ref()).file() {
             println!("{:<18} file: {}", "", f.path());
             for (lhs, rhs) in f.dynamics_text() {
                 println!("{:<18} {lhs} = {rhs}", "");

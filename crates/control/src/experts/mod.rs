@@ -5,71 +5,42 @@
 //! - `pmp`: Pontryagin shooting for detumbling and orbit raising, sampled to N steps and
 //!   polished by the SQP on the true discrete problem.
 
+mod error;
 pub mod lqr;
 pub mod pmp;
 pub mod qp;
 pub mod sensitivity;
 pub mod sqp;
 
-use serde::{Deserialize, Serialize};
-use thiserror::Error;
-
 use crate::cost::{evaluate, CostWeights, Metrics};
 use crate::rollout::{Simulator, Trajectory};
 use crate::system::System;
-use crate::systems::{Detumbling, OrbitRaising};
+use crate::systems::{OrbitRaising, SystemKind};
 use sqp::{solve_sqp, Hessian, Objective, Penalty, SqpOptions, Terminal};
 
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum ExpertError {
-    #[error("the {method} expert does not apply to {system}: {why}")]
-    Unsupported {
-        method: &'static str,
-        system: &'static str,
-        why: &'static str,
-    },
-    #[error("simulation failed: {0}")]
-    Simulation(String),
-    #[error("solver did not converge: {0}")]
-    NotConverged(String),
-    #[error("expected a state of {expected} values, got {got}")]
-    StateDimension { expected: usize, got: usize },
-}
-
-/// Which expert solver to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    Lqr,
-    Sqp,
-    Pmp,
-}
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Lqr => "lqr",
-            Method::Sqp => "sqp",
-            Method::Pmp => "pmp",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "lqr" => Some(Method::Lqr),
-            "sqp" => Some(Method::Sqp),
-            "pmp" => Some(Method::Pmp),
-            _ => None,
-        }
-    }
-}
+pub use crate::problem::Method;
+pub use error::ExpertError;
 
 /// The method DESIGN.md §4 assigns to a system.
 pub fn default_method(sys: &dyn System) -> Method {
-    match sys.name() {
-        "double_integrator" => Method::Lqr,
-        "orbit_raising" | "detumbling" => Method::Pmp,
-        _ => Method::Sqp,
+    sys.expert_method()
+}
+
+/// The state the controller must reach from `s0`: the system's fixed target
+/// ([`System::fixed_target`]), or the one its expert reaches: for orbit raising the circular
+/// orbit at the final radius of the maximum-radius transfer, the start's own circular orbit
+/// when no transfer is found.
+pub fn target(sys: &dyn System, s0: &[f64]) -> Vec<f64> {
+    if let Some(target) = sys.fixed_target(s0) {
+        return target;
+    }
+    match SystemKind::of(sys) {
+        SystemKind::OrbitRaising(o) => match orbit_max_radius(o, s0) {
+            Ok(sol) => sol.target,
+            Err(_) => o.circular(s0[0]).to_vec(),
+        },
+        // Every other system fixes its target; this is the trait's default.
+        _ => vec![0.0; s0.len()],
     }
 }
 
@@ -110,7 +81,7 @@ pub fn solve(
             got: s0.len(),
         });
     }
-    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+    if let SystemKind::OrbitRaising(o) = SystemKind::of(sys) {
         return match method.unwrap_or(Method::Pmp) {
             Method::Pmp => orbit_max_radius(o, s0),
             Method::Sqp => orbit_sqp(o, s0, &tangential_guess(o), &bfgs_from_a_guess()),
@@ -121,7 +92,7 @@ pub fn solve(
             }),
         };
     }
-    let target = sys.target(s0);
+    let target = target(sys, s0);
     match method.unwrap_or_else(|| default_method(sys)) {
         Method::Lqr => {
             let sol = lqr_saturated(sys, s0, &target, w)?;
@@ -165,14 +136,13 @@ pub fn solve(
             optimise(sys, s0, &target, w, &init, Method::Sqp, penalty)
         }
         Method::Pmp => {
-            let d = sys
-                .as_any()
-                .downcast_ref::<Detumbling>()
-                .ok_or(ExpertError::Unsupported {
+            let SystemKind::Detumbling(d) = SystemKind::of(sys) else {
+                return Err(ExpertError::Unsupported {
                     method: "pmp",
                     system: sys.name(),
                     why: "llmctrl has Pontryagin solvers for detumbling and orbit raising only",
-                })?;
+                });
+            };
             let pmp = pmp::detumbling_pmp(d, s0, w)?;
             polish(
                 sys,
@@ -206,7 +176,7 @@ pub fn solve_from(
             got: s0.len(),
         });
     }
-    if let Some(o) = sys.as_any().downcast_ref::<OrbitRaising>() {
+    if let SystemKind::OrbitRaising(o) = SystemKind::of(sys) {
         // The settings `orbit_max_radius` polishes Pontryagin's near-optimal angles with.
         let opts = SqpOptions {
             hessian: Hessian::Bfgs,
@@ -215,7 +185,7 @@ pub fn solve_from(
         };
         return orbit_sqp(o, s0, init, &opts);
     }
-    let target = sys.target(s0);
+    let target = target(sys, s0);
     optimise(sys, s0, &target, w, init, Method::Sqp, Penalty::Monotone)
 }
 

@@ -2,7 +2,7 @@
 //! integrating state and costate together (Bryson & Ho, Applied Optimal Control, §2.5 and
 //! ch. 7; Kirk, Optimal Control Theory, §5.3).
 
-use super::ExpertError;
+use super::error::ExpertError;
 use crate::cost::CostWeights;
 use crate::integrators::{dopri5, Tolerances, Workspace};
 use crate::system::System;

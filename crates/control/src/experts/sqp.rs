@@ -13,75 +13,14 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use super::error::ExpertError;
 use super::qp::solve_qp;
 use super::sensitivity::{step_sensitivity, StepSensitivity};
-use super::ExpertError;
-use crate::cost::{signed_angle, CostWeights};
-use crate::expr::Program;
+use crate::cost::signed_angle;
 use crate::rollout::Simulator;
 use crate::system::System;
 
-/// What the SQP minimises.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Objective {
-    /// J of DESIGN.md §3 with these weights around `target`.
-    Quadratic {
-        weights: CostWeights,
-        target: Vec<f64>,
-    },
-    /// −s_N[index]: maximise one final state component (the radius in orbit raising).
-    MaximizeFinal { index: usize },
-    /// φ(T, s_N), one compiled expression in the time and the final state (no controls),
-    /// minimised, or maximised when `maximize` (a system file's `objective`). Its gradient
-    /// comes from the program's forward-mode differentiation; it has no curvature model of its
-    /// own, so it wants the BFGS Hessian.
-    FinalExpression { program: Program, maximize: bool },
-}
-
-/// A hard condition on the final state.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Terminal {
-    Free,
-    /// s_N = target, every component.
-    State(Vec<f64>),
-    /// A circular orbit of any radius: u_r = 0 and v = √(μ/r) (state (r, u_r, v)).
-    CircularOrbit {
-        mu: f64,
-    },
-    /// c(T, s_N) = 0 for every output of a compiled program in the time and the final state
-    /// (no controls): a system file's `terminal` expressions. C comes from the program's
-    /// forward-mode differentiation.
-    Expressions(Program),
-}
-
-impl Terminal {
-    /// c(t, s) and its Jacobian C (rows × n, row-major), at the final time `t`.
-    pub fn eval(&self, t: f64, s: &[f64]) -> (Vec<f64>, Vec<f64>) {
-        let n = s.len();
-        match self {
-            Terminal::Free => (Vec::new(), Vec::new()),
-            Terminal::Expressions(p) => {
-                let rows = p.outputs();
-                let (mut c, mut jac) = (vec![0.0; rows], vec![0.0; rows * n]);
-                p.eval_jacobian(t, s, &[], &mut c, &mut jac, &mut []);
-                (c, jac)
-            }
-            Terminal::State(t) => {
-                let mut jac = vec![0.0; n * n];
-                for i in 0..n {
-                    jac[i * n + i] = 1.0;
-                }
-                (s.iter().zip(t).map(|(a, b)| a - b).collect(), jac)
-            }
-            Terminal::CircularOrbit { mu } => {
-                let (r, u, v) = (s[0], s[1], s[2]);
-                let c = vec![u, v - (mu / r).sqrt()];
-                let jac = vec![0.0, 1.0, 0.0, 0.5 * mu.sqrt() * r.powf(-1.5), 0.0, 1.0];
-                (c, jac)
-            }
-        }
-    }
-}
+pub use crate::problem::{Objective, Terminal};
 
 /// Which Hessian approximation the QP subproblems use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -2,8 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::experts::sqp::Terminal;
-use crate::system::{Channel, Interval, System};
+use crate::problem::{Method, Terminal};
+use crate::system::{near_a_bound, uniform_in_bounds, Channel, Interval, System};
 
 /// Parameters of the rigid-body detumbling problem; `Default` holds the paper's values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -128,6 +128,18 @@ impl System for Detumbling {
     /// "Bring the spacecraft to rest in exactly T" (DESIGN.md §4): s_N = target, hard.
     fn terminal_condition(&self, target: &[f64]) -> Terminal {
         Terminal::State(target.to_vec())
+    }
+    /// Uniform in the state box (DESIGN.md §3).
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        uniform_in_bounds(self, rng)
+    }
+    /// One axis at 85–97 % of its rate bound.
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+        near_a_bound(self, rng, reach)
+    }
+    /// Pontryagin shooting, polished by the SQP (DESIGN.md §4).
+    fn expert_method(&self) -> Method {
+        Method::Pmp
     }
 }
 
@@ -297,5 +309,17 @@ impl System for FullInertiaDetumbling {
     }
     fn terminal_condition(&self, target: &[f64]) -> Terminal {
         self.base.terminal_condition(target)
+    }
+    /// Uniform in the state box, as the diagonal body's.
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        uniform_in_bounds(self, rng)
+    }
+    /// One axis at 85–97 % of its rate bound.
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+        near_a_bound(self, rng, reach)
+    }
+    /// Pontryagin shooting, polished by the SQP (DESIGN.md §4); llmctrl has it for the diagonal inertia only.
+    fn expert_method(&self) -> Method {
+        Method::Pmp
     }
 }

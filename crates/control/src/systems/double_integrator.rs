@@ -2,7 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::system::{Channel, Interval, System};
+use crate::problem::Method;
+use crate::system::{near_a_bound, uniform_in_bounds, Channel, Interval, System};
 
 /// Parameters of the double integrator; `Default` holds the paper's values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -89,5 +90,17 @@ impl System for DoubleIntegrator {
     fn jacobians(&self, _t: f64, _s: &[f64], _a: &[f64], dfds: &mut [f64], dfda: &mut [f64]) {
         dfds.copy_from_slice(&[0.0, 1.0, 0.0, 0.0]);
         dfda.copy_from_slice(&[0.0, 1.0]);
+    }
+    /// Uniform in the state box (DESIGN.md §3).
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        uniform_in_bounds(self, rng)
+    }
+    /// One channel at 85–97 % of its bound.
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+        near_a_bound(self, rng, reach)
+    }
+    /// Finite-horizon LQR (DESIGN.md §4).
+    fn expert_method(&self) -> Method {
+        Method::Lqr
     }
 }

@@ -12,14 +12,15 @@ use std::ops::Range;
 use std::path::Path;
 use std::sync::Mutex;
 
+use rand::RngExt;
 use serde::de::{self, Deserializer, SeqAccess, Visitor};
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::cost::CostWeights;
-use crate::experts::sqp::{Objective, Terminal};
+use super::names::NAMES;
 use crate::expr::{Binding, ExprError, ExprErrorKind, Func, Program, Scope, RESERVED};
-use crate::system::{Channel, Interval, System};
+use crate::problem::{CostWeights, Objective, Terminal};
+use crate::system::{near_a_bound, Channel, Interval, System};
 
 /// Everything wrong with a system file that llmctrl can name.
 #[derive(Debug, Clone, PartialEq)]
@@ -424,7 +425,7 @@ impl FileSystem {
 
     /// Maps `unit` (one draw in [0, 1) per state, from the caller's seeded RNG) to an initial
     /// state uniform in the initial box.
-    pub fn initial_state(&self, unit: &[f64]) -> Vec<f64> {
+    pub fn initial_state_at(&self, unit: &[f64]) -> Vec<f64> {
         self.initial
             .iter()
             .zip(unit)
@@ -602,8 +603,8 @@ impl Expert {
 }
 
 fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
-    // 1. The name: an identifier of its own. The built-ins' names are taken: code elsewhere
-    //    dispatches on `name()` and downcasts to the built-in type.
+    // 1. The name: an identifier of its own. The built-ins' names are taken: tables, presets
+    //    and run directories are keyed by a system's name.
     let name = raw.name.get_ref();
     let name_at = raw.name.span().start;
     if !is_identifier(name) {
@@ -612,7 +613,7 @@ fn build(src: &Source, raw: RawFile) -> Result<FileSystem, SystemFileError> {
             format!("name `{name}`: expected letters, digits and `_`, starting with a letter"),
         ));
     }
-    if super::NAMES.contains(&name.as_str()) {
+    if NAMES.contains(&name.as_str()) {
         return Err(src.invalid(
             name_at,
             format!(
@@ -1353,8 +1354,24 @@ impl System for FileSystem {
         self.program.eval_jacobian(t, s, a, &mut f, dfds, dfda);
     }
     /// The file's fixed target, whatever the start.
-    fn target(&self, _s0: &[f64]) -> Vec<f64> {
-        self.target.clone()
+    fn fixed_target(&self, _s0: &[f64]) -> Option<Vec<f64>> {
+        Some(self.target.clone())
+    }
+    /// The file's `[initial]` box; a unit draw per state keeps a box of zero width (a fixed
+    /// start) legal.
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        let unit: Vec<f64> = (0..self.state_dim())
+            .map(|_| rng.random_range(0.0..1.0))
+            .collect();
+        self.initial_state_at(&unit)
+    }
+    /// One state at 85–97 % of its bound.
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+        near_a_bound(self, rng, reach)
+    }
+    /// The file's `[cost]`.
+    fn cost_weights(&self) -> CostWeights {
+        FileSystem::cost_weights(self).clone()
     }
     /// `[expert] terminal`: `"target"` is s_N = target; a list is c(T, s_N) = 0.
     fn terminal_condition(&self, target: &[f64]) -> Terminal {

@@ -3,26 +3,20 @@
 mod detumbling;
 mod double_integrator;
 mod file;
+mod names;
 mod orbit_raising;
 mod van_der_pol;
 
 pub use detumbling::{Detumbling, DetumblingParams, FullInertiaDetumbling};
 pub use double_integrator::{DoubleIntegrator, DoubleIntegratorParams};
 pub use file::{FileErrorKind, FileSystem, PromptWords, SystemFileError};
+pub use names::NAMES;
 pub use orbit_raising::{OrbitRaising, OrbitRaisingParams};
 pub use van_der_pol::{VanDerPol, VanDerPolParams};
 
 use serde::{Deserialize, Serialize};
 
 use crate::system::System;
-
-/// Names accepted by [`by_name`], in the paper's order of difficulty.
-pub const NAMES: [&str; 4] = [
-    "double_integrator",
-    "van_der_pol",
-    "orbit_raising",
-    "detumbling",
-];
 
 /// A system and its parameters, as written in a config file (`[system] name = "..."`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -52,6 +46,53 @@ impl SystemSpec {
             Self::VanDerPol(p) => Box::new(VanDerPol::new(p)),
             Self::OrbitRaising(p) => Box::new(OrbitRaising::new(p)),
             Self::Detumbling(p) => Box::new(Detumbling::new(p)),
+        }
+    }
+}
+
+/// Which system a `dyn System` is, with its concrete type: the one dispatch for code that
+/// keeps knowledge of one system outside its file (the Pontryagin solvers in `experts`, the
+/// prompt and reasoning texts in `tasks`). The set is closed, so a match on it names every
+/// system and a new system makes each such match say what it does for it.
+#[derive(Debug, Clone, Copy)]
+pub enum SystemKind<'a> {
+    DoubleIntegrator(&'a DoubleIntegrator),
+    VanDerPol(&'a VanDerPol),
+    OrbitRaising(&'a OrbitRaising),
+    Detumbling(&'a Detumbling),
+    /// Detumbling on a body with a full inertia tensor (an off-nominal plant).
+    FullInertiaDetumbling(&'a FullInertiaDetumbling),
+    /// A system file.
+    File(&'a FileSystem),
+}
+
+impl<'a> SystemKind<'a> {
+    /// The kind of `sys`. Every `System` of llmctrl is one of these types (the trait's
+    /// implementations are these six), so the fallback is never reached.
+    pub fn of(sys: &'a dyn System) -> Self {
+        let any = sys.as_any();
+        if let Some(s) = any.downcast_ref() {
+            Self::DoubleIntegrator(s)
+        } else if let Some(s) = any.downcast_ref() {
+            Self::VanDerPol(s)
+        } else if let Some(s) = any.downcast_ref() {
+            Self::OrbitRaising(s)
+        } else if let Some(s) = any.downcast_ref() {
+            Self::Detumbling(s)
+        } else if let Some(s) = any.downcast_ref() {
+            Self::FullInertiaDetumbling(s)
+        } else if let Some(s) = any.downcast_ref() {
+            Self::File(s)
+        } else {
+            unreachable!("{} is a System outside llmctrl-control", sys.name())
+        }
+    }
+
+    /// The system file, when `sys` is one (its path, dynamics text, start box).
+    pub fn file(self) -> Option<&'a FileSystem> {
+        match self {
+            Self::File(f) => Some(f),
+            _ => None,
         }
     }
 }

@@ -6,9 +6,10 @@
 //! m(t) = m0 − ṁ (t0 + t), with t0 = 0 unless the problem is the rest of a transfer that
 //! started t0 earlier.
 
+use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
-use crate::experts::sqp::Terminal;
+use crate::problem::{Method, Terminal};
 use crate::system::{default_check_state, Channel, Interval, System};
 
 /// Parameters of the orbit-raising problem; `Default` holds the classic values (DESIGN.md §3).
@@ -201,12 +202,31 @@ impl System for OrbitRaising {
     fn terminal_condition(&self, _target: &[f64]) -> Terminal {
         Terminal::CircularOrbit { mu: self.params.mu }
     }
-    /// The circular orbit the maximum-radius expert reaches from `s0` (DESIGN.md §3).
-    fn target(&self, s0: &[f64]) -> Vec<f64> {
-        match crate::experts::orbit_max_radius(self, s0) {
-            Ok(sol) => self.circular(sol.final_state()[0]).to_vec(),
-            // No transfer found: the start's own circular orbit is the honest fallback target.
-            Err(_) => self.circular(s0[0]).to_vec(),
-        }
+    /// The circular orbit the maximum-radius expert reaches from `s0` (DESIGN.md §3): known
+    /// only once the expert has solved (`experts::target`).
+    fn fixed_target(&self, _s0: &[f64]) -> Option<Vec<f64>> {
+        None
+    }
+    /// Near a circular orbit of radius ≈ 1 (DESIGN.md §3): r ∈ [0.95, 1.05), u_r within
+    /// ±0.03, v within ±3 % of the circular speed at r.
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        let r = rng.random_range(0.95..1.05);
+        let u = rng.random_range(-0.03..0.03);
+        let v = self.circular(r)[2] * (1.0 + rng.random_range(-0.03..0.03));
+        vec![r, u, v]
+    }
+    /// A strongly eccentric start near radius 1: r ∈ [0.9, 1.1), |u_r| ∈ [0.05, 0.1) and v
+    /// 3–6 % off the circular speed, either side (`reach` is not used: every such start is
+    /// one the expert recovers from).
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, _reach: f64) -> Vec<f64> {
+        let r = rng.random_range(0.9..1.1);
+        let sign = |rng: &mut dyn rand::Rng| if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        let u = sign(rng) * rng.random_range(0.05..0.1);
+        let dv = sign(rng) * rng.random_range(0.03..0.06);
+        vec![r, u, self.circular(r)[2] * (1.0 + dv)]
+    }
+    /// Pontryagin shooting, polished by the SQP (DESIGN.md §4).
+    fn expert_method(&self) -> Method {
+        Method::Pmp
     }
 }

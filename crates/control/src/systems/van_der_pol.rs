@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::system::{Channel, Interval, System};
+use crate::system::{near_a_bound, uniform_in_bounds, Channel, Interval, System};
 
 /// Parameters of the forced Van der Pol oscillator; `Default` holds the paper's values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,5 +92,13 @@ impl System for VanDerPol {
         let (x, v, mu) = (s[0], s[1], self.params.mu);
         dfds.copy_from_slice(&[0.0, 1.0, -2.0 * mu * x * v - 1.0, mu * (1.0 - x * x)]);
         dfda.copy_from_slice(&[0.0, 1.0]);
+    }
+    /// Uniform in the state box (DESIGN.md §3).
+    fn initial_state(&self, rng: &mut dyn rand::Rng) -> Vec<f64> {
+        uniform_in_bounds(self, rng)
+    }
+    /// One channel at 85–97 % of its bound.
+    fn boundary_state(&self, rng: &mut dyn rand::Rng, reach: f64) -> Vec<f64> {
+        near_a_bound(self, rng, reach)
     }
 }
