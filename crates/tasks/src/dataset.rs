@@ -279,6 +279,13 @@ pub fn generate_record(
     })
 }
 
+impl Task {
+    /// Generates the demonstration dataset (all cores).
+    pub fn generate(&self, opts: &GenerateOptions) -> Result<Dataset, TaskError> {
+        generate(self, opts)
+    }
+}
+
 /// Generates `opts.samples` records on all cores and splits them.
 pub fn generate(task: &Task, opts: &GenerateOptions) -> Result<Dataset, TaskError> {
     let mut plan_rng = record_rng(opts.seed, u64::MAX);

@@ -1,5 +1,6 @@
 //! `Task`: one system seen as a text problem — the calls the training and evaluation stages
-//! make (prompt, decode, reference, reward, datasets).
+//! make (prompt, decode, reference, reward; `Task::generate`, the datasets, is in
+//! `dataset.rs`, which builds on this file).
 
 use llmctrl_control::cost::{evaluate, CostWeights};
 use llmctrl_control::rollout::Simulator;
@@ -9,7 +10,6 @@ use llmctrl_control::systems::{
 };
 
 use crate::answer::format_response;
-use crate::dataset::{self, Dataset, GenerateOptions};
 use crate::decoder::{self, Decoded};
 use crate::error::TaskError;
 use crate::prompt::{self, Prompt};
@@ -268,10 +268,5 @@ impl Task {
     /// An answer in the protocol: reasoning and controls (row-major N × m) in their tags.
     pub fn format_answer(&self, reasoning: &str, controls: &[f64]) -> String {
         format_response(self.system(), reasoning, controls)
-    }
-
-    /// Generates the demonstration dataset (all cores).
-    pub fn generate(&self, opts: &GenerateOptions) -> Result<Dataset, TaskError> {
-        dataset::generate(self, opts)
     }
 }
