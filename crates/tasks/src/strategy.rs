@@ -253,18 +253,18 @@ fn practical<R: rand::Rng + ?Sized>(
             // Tangential thrust tilted against the radial velocity: φ = atan(−k·u).
             let k = round2(rng.random_range(5.0..7.0));
             let controls = closed_loop(sys, s0, |_, s| vec![(-k * s[1]).atan()])?;
-            return Ok((
+            Ok((
                 Variant::RadialDamping,
                 controls,
                 vec![("k_radial".into(), k)],
-            ));
+            ))
         }
         SystemKind::File(_) => {
             let target = experts::target(sys, s0);
-            return Ok(match lqr_gain(sys, &target) {
+            Ok(match lqr_gain(sys, &target) {
                 Some(k) => practical_feedback(sys, s0, &target, k, bang, rng)?,
                 None => move_blocking(sys, &optimal.controls),
-            });
+            })
         }
         // The full-inertia body keeps the diagonal one's law (its moments are its parameters).
         SystemKind::Detumbling(_) | SystemKind::FullInertiaDetumbling(_) => {
@@ -304,7 +304,7 @@ fn practical<R: rand::Rng + ?Sized>(
             let controls = closed_loop(sys, s0, |_, w| {
                 (0..3).map(|i| -k * inertia[i] * w[i]).collect()
             })?;
-            return Ok((Variant::SaturatedPd, controls, vec![("kd".into(), k)]));
+            Ok((Variant::SaturatedPd, controls, vec![("kd".into(), k)]))
         }
         SystemKind::DoubleIntegrator(_) | SystemKind::VanDerPol(_) => {
             let u_max: Vec<f64> = sys.controls().iter().map(|c| c.bounds.hi).collect();

@@ -5,9 +5,7 @@
 use llmctrl_control::cost::{evaluate, CostWeights};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{
-    by_name, Detumbling, DoubleIntegrator, FileSystem, OrbitRaising, SystemSpec, VanDerPol,
-};
+use llmctrl_control::systems::{by_name, SystemKind, SystemSpec};
 
 use crate::answer::format_response;
 use crate::decoder::{self, Decoded};
@@ -200,20 +198,19 @@ impl Task {
             });
         }
         let (steps, dt) = (n - start, sys.step_s());
-        let any = sys.as_any();
-        let short: Box<dyn System> = if let Some(f) = any.downcast_ref::<FileSystem>() {
+        let kind = SystemKind::of(sys);
+        let short: Box<dyn System> = if let SystemKind::File(f) = kind {
             Box::new(f.with_horizon(steps, steps as f64 * dt))
         } else {
-            let spec = if let Some(s) = any.downcast_ref::<DoubleIntegrator>() {
-                SystemSpec::DoubleIntegrator(s.params.clone())
-            } else if let Some(s) = any.downcast_ref::<VanDerPol>() {
-                SystemSpec::VanDerPol(s.params.clone())
-            } else if let Some(s) = any.downcast_ref::<OrbitRaising>() {
-                SystemSpec::OrbitRaising(s.params.clone())
-            } else if let Some(s) = any.downcast_ref::<Detumbling>() {
-                SystemSpec::Detumbling(s.params.clone())
-            } else {
-                return Err(TaskError::UnknownSystem(sys.name().to_string()));
+            let spec = match kind {
+                SystemKind::DoubleIntegrator(s) => SystemSpec::DoubleIntegrator(s.params.clone()),
+                SystemKind::VanDerPol(s) => SystemSpec::VanDerPol(s.params.clone()),
+                SystemKind::OrbitRaising(s) => SystemSpec::OrbitRaising(s.params.clone()),
+                SystemKind::Detumbling(s) => SystemSpec::Detumbling(s.params.clone()),
+                // An off-nominal plant has no spec to shorten (the file is handled above).
+                SystemKind::FullInertiaDetumbling(_) | SystemKind::File(_) => {
+                    return Err(TaskError::UnknownSystem(sys.name().to_string()));
+                }
             };
             let mut v = serde_json::to_value(&spec)
                 .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
