@@ -75,12 +75,7 @@ pub fn solve(
     method: Option<Method>,
     w: &CostWeights,
 ) -> Result<Solution, ExpertError> {
-    if s0.len() != sys.state_dim() {
-        return Err(ExpertError::StateDimension {
-            expected: sys.state_dim(),
-            got: s0.len(),
-        });
-    }
+    check_state_dim(sys, s0)?;
     if let SystemKind::OrbitRaising(o) = SystemKind::of(sys) {
         return match method.unwrap_or(Method::Pmp) {
             Method::Pmp => orbit_max_radius(o, s0),
@@ -170,20 +165,10 @@ pub fn solve_from(
     init: &[f64],
     w: &CostWeights,
 ) -> Result<Solution, ExpertError> {
-    if s0.len() != sys.state_dim() {
-        return Err(ExpertError::StateDimension {
-            expected: sys.state_dim(),
-            got: s0.len(),
-        });
-    }
+    check_state_dim(sys, s0)?;
     if let SystemKind::OrbitRaising(o) = SystemKind::of(sys) {
         // The settings `orbit_max_radius` polishes Pontryagin's near-optimal angles with.
-        let opts = SqpOptions {
-            hessian: Hessian::Bfgs,
-            max_iterations: 200,
-            ..SqpOptions::default()
-        };
-        return orbit_sqp(o, s0, init, &opts);
+        return orbit_sqp(o, s0, init, &bfgs_from_near_optimum());
     }
     let target = target(sys, s0);
     optimise(sys, s0, &target, w, init, Method::Sqp, Penalty::Monotone)
@@ -213,6 +198,28 @@ pub fn warm_start(sys: &dyn System, s0: &[f64]) -> Result<Option<Vec<f64>>, Expe
 /// and Powell's penalty rule, without which the orbit transfer from the tangential guess
 /// takes 322 iterations from (1, 0, 1) and fails from 2 of 3 starts in the initial box. With
 /// it, 60 of 60 converge, in 47 to 255 iterations.
+/// SQP settings from near-optimal angles (Pontryagin's, or the rest of a previous plan): the
+/// monotone penalty converges in about 50 iterations; these are the settings the built-in's
+/// demonstrations were made with.
+fn bfgs_from_near_optimum() -> SqpOptions {
+    SqpOptions {
+        hessian: Hessian::Bfgs,
+        max_iterations: 200,
+        ..SqpOptions::default()
+    }
+}
+
+/// `s0` has the system's state dimension.
+fn check_state_dim(sys: &dyn System, s0: &[f64]) -> Result<(), ExpertError> {
+    if s0.len() != sys.state_dim() {
+        return Err(ExpertError::StateDimension {
+            expected: sys.state_dim(),
+            got: s0.len(),
+        });
+    }
+    Ok(())
+}
+
 fn bfgs_from_a_guess() -> SqpOptions {
     SqpOptions {
         hessian: Hessian::Bfgs,
@@ -405,14 +412,7 @@ fn orbit_sqp(
 /// orbit it reaches.
 pub fn orbit_max_radius(sys: &OrbitRaising, s0: &[f64]) -> Result<Solution, ExpertError> {
     let pmp = pmp::orbit_pmp(sys, s0)?;
-    // From Pontryagin's near-optimal angles the monotone penalty converges in about 50
-    // iterations; these are the settings the built-in's demonstrations were made with.
-    let opts = SqpOptions {
-        hessian: Hessian::Bfgs,
-        max_iterations: 200,
-        ..SqpOptions::default()
-    };
-    let mut sol = orbit_sqp(sys, s0, &pmp.zoh_controls, &opts)?;
+    let mut sol = orbit_sqp(sys, s0, &pmp.zoh_controls, &bfgs_from_near_optimum())?;
     sol.method = Method::Pmp;
     sol.pmp_residual = Some(pmp.residual);
     Ok(sol)
