@@ -8,10 +8,8 @@
 //! per second, and the weight bytes a step streams per second.
 
 use candle_core::Device;
-use llmctrl_lm::tiny::{tiny_config, TinySpec};
-use llmctrl_lm::weights::load_path;
-use llmctrl_lm::{DecodeFormat, DecodeWeights, KvCache, Model};
-use std::path::Path;
+use llmctrl_lm::throughput::benchmark_model;
+use llmctrl_lm::{DecodeFormat, DecodeWeights, KvCache};
 use std::time::Instant;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -33,13 +31,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         kernel_only(&rows)?;
     }
     let dev = Device::Cpu;
-    let model = match name.as_deref() {
-        None | Some("tiny") => {
-            let s = TinySpec::default();
-            Model::random(tiny_config(&s, s.vocab_size, 0, Some(1)), 0, &dev)?
-        }
-        Some(p) => load_path(Path::new(p), &dev)?.0,
-    };
+    let model = benchmark_model(name.as_deref(), &dev)?;
     let v = model.cfg.vocab_size as u32;
     let prompt: Vec<u32> = (0..32u32).map(|t| (t * 131 + 7) % v).collect();
     let (row, _) = model.prefill(&prompt)?;

@@ -6,11 +6,8 @@
 //! randomly initialised, with the 1024-token vocabulary of its default spec).
 
 use candle_core::Device;
-use llmctrl_lm::throughput::{measure, ThroughputSpec};
-use llmctrl_lm::tiny::{tiny_config, TinySpec};
-use llmctrl_lm::weights::load_path;
-use llmctrl_lm::{LoraConfig, Model};
-use std::path::Path;
+use llmctrl_lm::throughput::{benchmark_model, measure, ThroughputSpec};
+use llmctrl_lm::LoraConfig;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -31,13 +28,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     llmctrl_lm::alloc::keep_freed_memory();
     let dev = Device::Cpu;
-    let model = match name.as_deref() {
-        None | Some("tiny") => {
-            let s = TinySpec::default();
-            Model::random(tiny_config(&s, s.vocab_size, 0, Some(1)), 0, &dev)?
-        }
-        Some(p) => load_path(Path::new(p), &dev)?.0,
-    };
+    let model = benchmark_model(name.as_deref(), &dev)?;
     let r = measure(&model, &spec)?;
     println!("{}", serde_json::to_string_pretty(&r)?);
     Ok(())

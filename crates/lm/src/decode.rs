@@ -231,12 +231,7 @@ impl DecodeWeights {
         let inv_freq = (0..half)
             .map(|i| 1.0 / (theta.powf((2 * i) as f64 / d as f64)) as f32)
             .collect();
-        let weight_bytes = head.bytes()
-            + layers
-                .iter()
-                .map(|l| l.qkv.bytes() + l.o.bytes() + l.gate_up.bytes() + l.down.bytes())
-                .sum::<usize>();
-        Ok(DecodeWeights {
+        let mut weights = DecodeWeights {
             hidden: c,
             vocab: v,
             intermediate: cfg.intermediate_size,
@@ -251,8 +246,10 @@ impl DecodeWeights {
             head,
             avx2_fma: crate::ops::has_avx2_fma(),
             isa: Isa::detect(),
-            split_outputs: weight_bytes > SPLIT_OUTPUTS_BYTES,
-        })
+            split_outputs: false,
+        };
+        weights.split_outputs = weights.weight_bytes() > SPLIT_OUTPUTS_BYTES;
+        Ok(weights)
     }
 
     /// Whether each product splits its outputs across threads (on for weights past 32 MiB;

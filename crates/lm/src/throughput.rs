@@ -127,3 +127,19 @@ pub fn measure(model: &Model, spec: &ThroughputSpec) -> Result<ThroughputReport>
         total_params: m.num_params(),
     })
 }
+
+/// The model a benchmark names: `tiny` or nothing gives the built-in architecture with random
+/// weights and its default vocabulary; anything else is a HF directory or a `.gguf` file.
+pub fn benchmark_model(name: Option<&str>, device: &candle_core::Device) -> Result<Model> {
+    match name {
+        None | Some("tiny") => {
+            let s = crate::tiny::TinySpec::default();
+            Model::random(
+                crate::tiny::tiny_config(&s, s.vocab_size, 0, Some(1)),
+                0,
+                device,
+            )
+        }
+        Some(p) => Ok(crate::weights::load_path(std::path::Path::new(p), device)?.0),
+    }
+}
