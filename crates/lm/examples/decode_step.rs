@@ -77,27 +77,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 /// The 8-bit product alone on a SmolLM2 gate|up shape (3072 × 576), per ISA: multiply-adds
 /// per second and weight bytes per second.
 fn kernel_only(rows: &[usize]) -> Result<(), Box<dyn std::error::Error>> {
-    use llmctrl_lm::kernels::{q8::Q8Matrix, Isa};
+    use llmctrl_lm::kernels::{q8::Q8Matrix, Kernels};
     let (n, k) = (3072, 576);
     let w: Vec<f32> = (0..n * k)
         .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
         .collect();
     let q = Q8Matrix::quantize(&w, n, k);
     println!("isa      rows  us/product  GMAC/s  weight GB/s");
-    for isa in Isa::available() {
+    for kernels in Kernels::available() {
         for &b in rows {
             let x: Vec<f32> = (0..b * k).map(|i| (i % 13) as f32 / 13.0).collect();
             let mut yt = vec![0f32; n * b];
-            q.product(isa, 0..n, &x, b, &mut yt);
+            q.product(kernels, 0..n, &x, b, &mut yt);
             let reps = 50;
             let t0 = Instant::now();
             for _ in 0..reps {
-                q.product(isa, 0..n, &x, b, &mut yt);
+                q.product(kernels, 0..n, &x, b, &mut yt);
             }
             let s = t0.elapsed().as_secs_f64() / reps as f64;
             println!(
                 "{:<8} {:>4} {:>11.1} {:>7.2} {:>12.2}",
-                isa.name(),
+                kernels.isa().name(),
                 b,
                 1e6 * s,
                 (n * k * b) as f64 / s / 1e9,

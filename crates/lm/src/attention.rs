@@ -9,7 +9,7 @@
 //! for the backward pass, which produces dq, dk and dv with four more chunked products.
 //! Blocks run in parallel on rayon; each product is a single-threaded `gemm` call.
 
-use crate::matmul::{mm_with, Kernel, View};
+use crate::kernels::matmul::{mm_with, Gemm, View};
 
 /// The small per-chunk products of attention (k or n = head_dim) go to the gemm crate: the
 /// AVX-512 kernel packs a transposed operand per call, which costs as much as these products.
@@ -28,7 +28,7 @@ fn mm(
     par: bool,
 ) {
     mm_with(
-        Kernel::GemmCrate,
+        Gemm::Crate,
         dst,
         off,
         rs,
@@ -42,7 +42,8 @@ fn mm(
         par,
     )
 }
-use crate::ops::{exp_f32, exp_sub_sum, f32_data, max_f32};
+use crate::autograd::f32_data;
+use crate::kernels::{exp_f32, Kernels};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
@@ -105,6 +106,7 @@ fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
         d,
         ..
     } = bl;
+    let kernels = Kernels::detected();
     let mut o = vec![0f32; rep * tq * d];
     // Without a backward pass one chunk of probabilities at a time is enough.
     let mut p = vec![
@@ -140,8 +142,8 @@ fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
                 let visible = &mut row[..=pos];
                 if pos < first_pad {
                     // Every key up to the query is a real token (right padding).
-                    let max = max_f32(visible);
-                    let inv = 1.0 / exp_sub_sum(visible, max);
+                    let max = kernels.max_f32(visible);
+                    let inv = 1.0 / kernels.exp_sub_sum(visible, max);
                     visible.iter_mut().for_each(|s| *s *= inv);
                     continue;
                 }

@@ -10,19 +10,13 @@
 //! matmul.
 
 use crate::error::{LmError, Result};
+use crate::kernels::panels::{pack_panels, PANEL};
 use crate::kernels::q8::Q8Matrix;
-use crate::kernels::Isa;
+use crate::kernels::{add_assign, rope, Kernels};
 use crate::kv_cache::{KvCache, RowCache};
 use crate::linear::Linear;
 use crate::model::Model;
-use crate::ops::{add_assign, dot_f32, exp_sub_sum, max_f32, rms_factor, rms_norm_rows};
 use rayon::prelude::*;
-
-/// Output features per weight panel: two AVX2 registers.
-const PANEL: usize = 16;
-/// Rows of x per register tile: 4 rows × 2 registers = 8 independent FMA chains, enough to hide
-/// the FMA latency with room left in the 16 AVX2 registers for the panel row and broadcasts.
-const TILE_ROWS: usize = 4;
 
 /// How `DecodeWeights` holds the weights of its linear layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -55,9 +49,7 @@ struct DecodeLinear {
 }
 
 enum DecodeMatrix {
-    /// W (out, in) repacked as ⌈out/16⌉ panels, each (in, 16) row-major and zero-padded past
-    /// `out`: the product streams one panel contiguously while a tile of rows of x accumulates
-    /// its 16 outputs in registers.
+    /// W (out, in) as `kernels::panels`.
     Panels(Vec<f32>),
     Q8(Q8Matrix),
 }
@@ -124,18 +116,6 @@ impl DecodeLinear {
     }
 }
 
-/// W (out, in) row-major as ⌈out/16⌉ panels (in, 16), zero-padded past `out`.
-fn pack_panels(w: &[f32], out_f: usize, in_f: usize) -> Vec<f32> {
-    let mut panels = vec![0f32; out_f.div_ceil(PANEL) * in_f * PANEL];
-    for (o, row) in w.chunks_exact(in_f).enumerate() {
-        let base = (o / PANEL) * in_f * PANEL + o % PANEL;
-        for (i, &v) in row.iter().enumerate() {
-            panels[base + i * PANEL] = v;
-        }
-    }
-    panels
-}
-
 /// W + (α/r)·B·A when an adapter is attached and not merged, else W; row-major (out, in).
 fn effective_weight(lin: &Linear) -> Result<Vec<f32>> {
     let w = lin.weight.var.as_tensor().detach();
@@ -180,10 +160,8 @@ pub struct DecodeWeights {
     layers: Vec<DecodeLayer>,
     norm: Vec<f32>,
     head: DecodeLinear,
-    /// Whether this CPU runs the AVX2 + FMA kernels.
-    avx2_fma: bool,
-    /// The ISA of the 8-bit kernels.
-    isa: Isa,
+    /// The ISA the step runs on (`Isa::detect`).
+    kernels: Kernels,
     /// Split each product's outputs across the threads instead of the batch's rows: set when
     /// the weights are too large for the caches, where rows split across threads would each
     /// stream every weight (twice the traffic on 2 cores) and a batch of 1 would use one core.
@@ -226,11 +204,7 @@ impl DecodeWeights {
             Some(lin) => DecodeLinear::stacked(&[lin], format)?,
             None => DecodeLinear::from_rows(&embed, v, c, None, format),
         };
-        let half = d / 2;
-        let theta = cfg.rope_theta();
-        let inv_freq = (0..half)
-            .map(|i| 1.0 / (theta.powf((2 * i) as f64 / d as f64)) as f32)
-            .collect();
+        let inv_freq = rope::inv_freq(d, cfg.rope_theta());
         let mut weights = DecodeWeights {
             hidden: c,
             vocab: v,
@@ -244,8 +218,7 @@ impl DecodeWeights {
             layers,
             norm: param_vec(&model.norm)?,
             head,
-            avx2_fma: crate::ops::has_avx2_fma(),
-            isa: Isa::detect(),
+            kernels: Kernels::detected(),
             split_outputs: false,
         };
         weights.split_outputs = weights.weight_bytes() > SPLIT_OUTPUTS_BYTES;
@@ -362,7 +335,8 @@ impl DecodeWeights {
 
         for (li, layer) in self.layers.iter().enumerate() {
             // 2. Pre-norm attention block.
-            rms_norm_rows(&x, &layer.input_norm, eps, &mut hn);
+            self.kernels
+                .rms_norm_rows(&x, &layer.input_norm, eps, &mut hn);
             self.matmul(&layer.qkv, &hn, b, &mut qkv); // (B, (H + 2·Hkv)·D)
             let pos = Positions {
                 cos: &cos,
@@ -391,11 +365,12 @@ impl DecodeWeights {
             self.matmul(&layer.o, &att, b, &mut delta);
             add_assign(&mut x, &delta);
             // 3. Pre-norm SwiGLU MLP: down(silu(gate(h)) ∘ up(h)).
-            rms_norm_rows(&x, &layer.post_norm, eps, &mut hn);
+            self.kernels
+                .rms_norm_rows(&x, &layer.post_norm, eps, &mut hn);
             self.matmul(&layer.gate_up, &hn, b, &mut gate_up);
             for (ar, gu) in act.chunks_exact_mut(i_f).zip(gate_up.chunks_exact(2 * i_f)) {
                 let (g, u) = gu.split_at(i_f);
-                self.swiglu(g, u, ar);
+                self.kernels.swiglu_row(g, u, ar);
             }
             self.matmul(&layer.down, &act, b, &mut delta);
             add_assign(&mut x, &delta);
@@ -404,7 +379,7 @@ impl DecodeWeights {
             row.len += 1;
         }
         // 4. Final norm and head: (B, V)
-        rms_norm_rows(&x, &self.norm, eps, &mut hn);
+        self.kernels.rms_norm_rows(&x, &self.norm, eps, &mut hn);
         self.matmul(&self.head, &hn, b, logits);
     }
 }
@@ -445,7 +420,10 @@ impl DecodeWeights {
         for (heads, norm) in [(&mut *q, q_norm), (&mut *k, k_norm)] {
             for hd in heads.chunks_exact_mut(d) {
                 if let Some(w) = norm {
-                    rms_norm_in_place(hd, w, self.eps);
+                    let inv = self.kernels.rms_factor(hd, self.eps);
+                    for (x, &w) in hd.iter_mut().zip(w) {
+                        *x = *x * inv * w;
+                    }
                 }
                 rope_in_place(hd, cs, sn);
             }
@@ -454,57 +432,17 @@ impl DecodeWeights {
         kc.extend_from_slice(k);
         vc.extend_from_slice(v);
         let (ks, vs) = row.segments(li);
-        self.attend_row(q, ks, vs, nkv, d, scores, att);
+        self.kernels.attend_row(q, ks, vs, nkv, d, scores, att);
     }
 }
 
-fn rms_norm_in_place(x: &mut [f32], w: &[f32], eps: f32) {
-    let inv = rms_factor(x, eps);
-    for (x, &w) in x.iter_mut().zip(w) {
-        *x = *x * inv * w;
-    }
-}
-
-/// Half-split RoPE of one head, the convention of `ops::RopeTable`.
+/// Half-split RoPE of one head, the convention of `kernels::RopeTable`.
 fn rope_in_place(x: &mut [f32], cos: &[f32], sin: &[f32]) {
     let (lo, hi) = x.split_at_mut(cos.len());
     for (((a, b), &c), &s) in lo.iter_mut().zip(hi.iter_mut()).zip(cos).zip(sin) {
         let (x0, x1) = (*a, *b);
         *a = x0 * c - x1 * s;
         *b = x1 * c + x0 * s;
-    }
-}
-
-fn softmax_in_place(s: &mut [f32]) {
-    let max = max_f32(s);
-    let inv = 1.0 / exp_sub_sum(s, max);
-    for x in s.iter_mut() {
-        *x *= inv;
-    }
-}
-
-/// x (rows, in) transposed in tiles of 4 rows, (tile, in, 4), rows past `rows` zero: a kernel
-/// then reads the 4 values it broadcasts from one place, without bounds checks.
-fn transpose_tiles(x: &[f32], rows: usize, k: usize) -> Vec<[f32; TILE_ROWS]> {
-    let mut xt = vec![[0f32; TILE_ROWS]; rows.div_ceil(TILE_ROWS) * k];
-    for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
-        let tile = &mut xt[(r / TILE_ROWS) * k..(r / TILE_ROWS + 1) * k];
-        for (t, &v) in tile.iter_mut().zip(xr) {
-            t[r % TILE_ROWS] = v;
-        }
-    }
-    xt
-}
-
-/// Write the 16 outputs n0.. of a tile's rows (those below `rows`) into y (rows, n).
-fn store_tile(acc: &[[f32; PANEL]; TILE_ROWS], tile: usize, rows: usize, n0: usize, y: &mut [f32]) {
-    let n = y.len() / rows;
-    let width = PANEL.min(n - n0);
-    for (r, a) in acc.iter().enumerate() {
-        let row = tile * TILE_ROWS + r;
-        if row < rows {
-            y[row * n + n0..row * n + n0 + width].copy_from_slice(&a[..width]);
-        }
     }
 }
 
@@ -558,7 +496,7 @@ impl DecodeWeights {
             DecodeMatrix::Panels(panels) => {
                 let (p0, p1) = (outputs.start / PANEL, outputs.end.div_ceil(PANEL));
                 let panels = &panels[p0 * k * PANEL..p1 * k * PANEL];
-                self.product(panels, k, x, rows, y);
+                self.kernels.panel_product(panels, k, x, rows, y);
             }
             DecodeMatrix::Q8(q) => {
                 // The kernels read x at the padded width and write output-major.
@@ -575,291 +513,10 @@ impl DecodeWeights {
                 };
                 let n = outputs.len();
                 let mut yt = vec![0f32; n * rows];
-                q.product(self.isa, outputs, x, rows, &mut yt);
+                q.product(self.kernels, outputs, x, rows, &mut yt);
                 for (j, col) in yt.chunks_exact(rows).enumerate() {
                     for (r, &v) in col.iter().enumerate() {
                         y[r * n + j] = v;
-                    }
-                }
-            }
-        }
-    }
-
-    /// y (rows, n) = x (rows, k) times the panels of n outputs.
-    fn product(&self, panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.avx2_fma {
-            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
-            unsafe { avx2::product(panels, k, x, rows, y) };
-            return;
-        }
-        product_portable(panels, k, x, rows, y);
-    }
-
-    /// Attention of one row's new query heads q (H·D) against its cache (len, Hkv, D), the new
-    /// position already appended; writes (H·D) into `out`.
-    #[allow(clippy::too_many_arguments)]
-    fn attend_row(
-        &self,
-        q: &[f32],
-        ks: [&[f32]; 2],
-        vs: [&[f32]; 2],
-        nkv: usize,
-        d: usize,
-        scores: &mut Vec<f32>,
-        out: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if self.avx2_fma && d.is_multiple_of(8) {
-            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
-            unsafe { avx2::attend_row(q, ks, vs, nkv, d, scores, out) };
-            return;
-        }
-        attend_row_portable(q, ks, vs, nkv, d, scores, out);
-    }
-
-    /// silu(g)·u, the kernels of `ops` (AVX2 or portable as the step was built).
-    fn swiglu(&self, g: &[f32], u: &[f32], out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.avx2_fma {
-            // SAFETY: `avx2_fma` is set only where the CPU reported AVX2 and FMA.
-            unsafe { crate::ops::simd::swiglu_row(g, u, out) };
-            return;
-        }
-        crate::ops::swiglu_row_portable(g, u, out);
-    }
-}
-
-fn product_portable(panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
-    let xt = transpose_tiles(x, rows, k);
-    for (p, panel) in panels.chunks_exact(k * PANEL).enumerate() {
-        let panel = panel.as_chunks::<PANEL>().0;
-        for (t, xt) in xt.chunks_exact(k).enumerate() {
-            let mut acc = [[0f32; PANEL]; TILE_ROWS];
-            for (w, xv) in panel.iter().zip(xt) {
-                for r in 0..TILE_ROWS {
-                    for j in 0..PANEL {
-                        acc[r][j] += xv[r] * w[j];
-                    }
-                }
-            }
-            store_tile(&acc, t, rows, p * PANEL, y);
-        }
-    }
-}
-
-/// The `rep` query heads of a kv head are handled together, so each cached key and value is
-/// read once.
-fn attend_row_portable(
-    q: &[f32],
-    ks: [&[f32]; 2],
-    vs: [&[f32]; 2],
-    nkv: usize,
-    d: usize,
-    scores: &mut Vec<f32>,
-    out: &mut [f32],
-) {
-    let rep = q.len() / (nkv * d);
-    let len = (ks[0].len() + ks[1].len()) / (nkv * d);
-    let scale = 1.0 / (d as f32).sqrt();
-    scores.resize(rep * len, 0.0);
-    for g in 0..nkv {
-        let qg = &q[g * rep * d..(g + 1) * rep * d];
-        let keys = ks
-            .iter()
-            .flat_map(|k| k.chunks_exact(d).skip(g).step_by(nkv));
-        for (t, kt) in keys.enumerate() {
-            for (j, qh) in qg.chunks_exact(d).enumerate() {
-                scores[j * len + t] = dot_f32(qh, kt) * scale;
-            }
-        }
-        for s in scores.chunks_exact_mut(len) {
-            softmax_in_place(s);
-        }
-        let og = &mut out[g * rep * d..(g + 1) * rep * d];
-        og.fill(0.0);
-        let values = vs
-            .iter()
-            .flat_map(|v| v.chunks_exact(d).skip(g).step_by(nkv));
-        for (t, vt) in values.enumerate() {
-            for (j, oh) in og.chunks_exact_mut(d).enumerate() {
-                let p = scores[j * len + t];
-                for (o, &v) in oh.iter_mut().zip(vt) {
-                    *o += p * v;
-                }
-            }
-        }
-    }
-}
-
-/// The same kernels with AVX2 and FMA intrinsics: LLVM does not keep the 4×16 accumulator tile
-/// in registers when left to autovectorise (it spills lanes to the stack every iteration), and
-/// the crate is built for baseline x86-64, where `f32::mul_add` is a libm call.
-#[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::{softmax_in_place, store_tile, transpose_tiles, PANEL, TILE_ROWS};
-    use crate::ops::simd::{hsum, load, store};
-    use std::arch::x86_64::*;
-
-    /// As `super::product_portable`.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) fn product(panels: &[f32], k: usize, x: &[f32], rows: usize, y: &mut [f32]) {
-        let xt = transpose_tiles(x, rows, k);
-        for (p, panel) in panels.chunks_exact(k * PANEL).enumerate() {
-            // (in, 2, 8): one panel row is two registers.
-            let panel = panel.as_chunks::<8>().0.as_chunks::<2>().0;
-            for (t, xt) in xt.chunks_exact(k).enumerate() {
-                let mut acc = [[_mm256_setzero_ps(); 2]; TILE_ROWS];
-                for (w, xv) in panel.iter().zip(xt) {
-                    let (w0, w1) = (load(&w[0]), load(&w[1]));
-                    for r in 0..TILE_ROWS {
-                        let b = _mm256_set1_ps(xv[r]);
-                        acc[r][0] = _mm256_fmadd_ps(b, w0, acc[r][0]);
-                        acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
-                    }
-                }
-                let mut out = [[0f32; PANEL]; TILE_ROWS];
-                for (o, a) in out.iter_mut().zip(&acc) {
-                    let (lo, hi) = o.as_chunks_mut::<8>().0.split_at_mut(1);
-                    store(&mut lo[0], a[0]);
-                    store(&mut hi[0], a[1]);
-                }
-                store_tile(&out, t, rows, p * PANEL, y);
-            }
-        }
-    }
-
-    /// out (C registers) = Σ_t s[t] · v[t] for the values of kv head `g`, over the segments
-    /// (scores, values) in turn.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn weighted_sum<const C: usize>(
-        segs: [(&[f32], &[[f32; 8]]); 2],
-        nkv: usize,
-        g: usize,
-        out: &mut [[f32; 8]],
-    ) {
-        // Two sets of accumulators for alternate keys: with one, each FMA waits for the
-        // previous key's (latency 4, C chains), which leaves the FMA units half idle.
-        let mut acc = [[_mm256_setzero_ps(); C]; 2];
-        for (s, vv) in segs {
-            let row = |t: usize| &vv[(t * nkv + g) * C..(t * nkv + g + 1) * C];
-            for t in 0..s.len() / 2 {
-                let (p0, p1) = (_mm256_set1_ps(s[2 * t]), _mm256_set1_ps(s[2 * t + 1]));
-                let (v0, v1) = (row(2 * t), row(2 * t + 1));
-                for i in 0..C {
-                    acc[0][i] = _mm256_fmadd_ps(p0, load(&v0[i]), acc[0][i]);
-                    acc[1][i] = _mm256_fmadd_ps(p1, load(&v1[i]), acc[1][i]);
-                }
-            }
-            if s.len() % 2 == 1 {
-                let t = s.len() - 1;
-                let p = _mm256_set1_ps(s[t]);
-                for (a, v) in acc[0].iter_mut().zip(row(t)) {
-                    *a = _mm256_fmadd_ps(p, load(v), *a);
-                }
-            }
-        }
-        for (i, o) in out.iter_mut().enumerate().take(C) {
-            store(o, _mm256_add_ps(acc[0][i], acc[1][i]));
-        }
-    }
-
-    /// Eight horizontal sums at once: lane j of the result is the sum of the lanes of a[j].
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn hsum8(a: &[__m256; 8]) -> __m256 {
-        let t0 = _mm256_hadd_ps(a[0], a[1]);
-        let t1 = _mm256_hadd_ps(a[2], a[3]);
-        let t2 = _mm256_hadd_ps(a[4], a[5]);
-        let t3 = _mm256_hadd_ps(a[6], a[7]);
-        // Per 128-bit half: [s0, s1, s2, s3] of a[0..4] and of a[4..8].
-        let u0 = _mm256_hadd_ps(t0, t1);
-        let u1 = _mm256_hadd_ps(t2, t3);
-        let lo = _mm256_permute2f128_ps::<0x20>(u0, u1);
-        let hi = _mm256_permute2f128_ps::<0x31>(u0, u1);
-        _mm256_add_ps(lo, hi)
-    }
-
-    /// As `super::attend_row_portable`, for D a multiple of 8. Scores are computed eight keys
-    /// at a time (one combined horizontal sum instead of one per key), and each head's output
-    /// stays in registers across the keys.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) fn attend_row(
-        q: &[f32],
-        ks: [&[f32]; 2],
-        vs: [&[f32]; 2],
-        nkv: usize,
-        d: usize,
-        scores: &mut Vec<f32>,
-        out: &mut [f32],
-    ) {
-        let c = d / 8;
-        let nh = q.len() / d;
-        let rep = nh / nkv;
-        let lens = [ks[0].len() / (nkv * d), ks[1].len() / (nkv * d)];
-        let len = lens[0] + lens[1];
-        let scale = 1.0 / (d as f32).sqrt();
-        let sv = _mm256_set1_ps(scale);
-        scores.resize(nh * len, 0.0);
-        let qv = q.as_chunks::<8>().0;
-        for h in 0..nh {
-            let g = h / rep;
-            let qh = &qv[h * c..(h + 1) * c];
-            let (s0, s1) = scores[h * len..(h + 1) * len].split_at_mut(lens[0]);
-            // Scores against the shared prefix's keys, then the row's own.
-            for (seg, s) in [(ks[0], s0), (ks[1], s1)] {
-                let kv = seg.as_chunks::<8>().0;
-                let (blocks, tail) = s.as_chunks_mut::<8>();
-                for (bi, sb) in blocks.iter_mut().enumerate() {
-                    let mut acc = [_mm256_setzero_ps(); 8];
-                    for (j, a) in acc.iter_mut().enumerate() {
-                        let base = ((bi * 8 + j) * nkv + g) * c;
-                        for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
-                            *a = _mm256_fmadd_ps(load(qc), load(kc), *a);
-                        }
-                    }
-                    store(sb, _mm256_mul_ps(hsum8(&acc), sv));
-                }
-                let t0 = blocks.len() * 8;
-                for (j, x) in tail.iter_mut().enumerate() {
-                    let base = ((t0 + j) * nkv + g) * c;
-                    let mut a = _mm256_setzero_ps();
-                    for (qc, kc) in qh.iter().zip(&kv[base..base + c]) {
-                        a = _mm256_fmadd_ps(load(qc), load(kc), a);
-                    }
-                    *x = hsum(a) * scale;
-                }
-            }
-        }
-        for s in scores.chunks_exact_mut(len) {
-            softmax_in_place(s);
-        }
-        let ov = out.as_chunks_mut::<8>().0;
-        let vv = [vs[0].as_chunks::<8>().0, vs[1].as_chunks::<8>().0];
-        for h in 0..nh {
-            let g = h / rep;
-            let oh = &mut ov[h * c..(h + 1) * c];
-            let (s0, s1) = scores[h * len..(h + 1) * len].split_at(lens[0]);
-            let segs = [(s0, vv[0]), (s1, vv[1])];
-            // The accumulators stay in registers only with a constant count.
-            match c {
-                1 => weighted_sum::<1>(segs, nkv, g, oh),
-                2 => weighted_sum::<2>(segs, nkv, g, oh),
-                4 => weighted_sum::<4>(segs, nkv, g, oh),
-                8 => weighted_sum::<8>(segs, nkv, g, oh),
-                16 => weighted_sum::<16>(segs, nkv, g, oh),
-                _ => {
-                    oh.fill([0.0; 8]);
-                    for (s, vv) in segs {
-                        for (t, &p) in s.iter().enumerate() {
-                            let pv = _mm256_set1_ps(p);
-                            let base = (t * nkv + g) * c;
-                            for (o, v) in oh.iter_mut().zip(&vv[base..base + c]) {
-                                let cur = load(o);
-                                store(o, _mm256_fmadd_ps(pv, load(v), cur));
-                            }
-                        }
                     }
                 }
             }
@@ -873,13 +530,14 @@ mod tests {
     use crate::tiny::{tiny_config, TinySpec};
     use candle_core::Device;
 
-    /// The portable kernels (the path of CPUs without AVX2/FMA) agree with the AVX2 ones; the
-    /// integration tests check whichever path this CPU takes against candle.
+    /// The step on every ISA this CPU runs agrees with the step on the portable kernels (the
+    /// path of CPUs without AVX2/FMA); the integration tests check the detected ISA against
+    /// candle.
     #[test]
-    fn portable_kernels_match_simd() {
-        // Head dims of one and two AVX2 registers; caches shorter and longer than the
+    fn every_isa_steps_as_portable() {
+        // Head dims of one and two AVX2 registers and one between; caches shorter and longer than the
         // eight-key blocks of the score kernel, with a tail.
-        for head_dim in [8usize, 16] {
+        for head_dim in [8usize, 16, 12] {
             let spec = TinySpec {
                 vocab_size: 77,
                 hidden_size: 32,
@@ -891,7 +549,6 @@ mod tests {
                 max_position_embeddings: 64,
             };
             let model = Model::random(tiny_config(&spec, 77, 0, None), 7, &Device::Cpu).unwrap();
-            let simd = DecodeWeights::new(&model).unwrap();
             let mut cache = KvCache::default();
             let long: Vec<u32> = (0..19).map(|i| (i * 5 % 77) as u32).collect();
             for p in [&[1u32, 2, 3][..], &[9], &[4, 4, 4, 4, 4, 4, 4], &long] {
@@ -900,19 +557,27 @@ mod tests {
             // Two rows sharing the long prompt as a prefix, as a GRPO group does.
             let group = KvCache::fork(&model.prefill(&long).unwrap().0, 2);
             cache.rows.extend(group.rows);
-            let mut portable_cache = cache.clone();
             let mut portable = DecodeWeights::new(&model).unwrap();
-            portable.avx2_fma = false;
-            for step in 0..4u32 {
-                let tokens = [step, 10 + step, 20 + step, 30 + step, 40 + step, 50 + step];
-                let a = simd.step(&tokens, &mut cache).unwrap();
-                let b = portable.step(&tokens, &mut portable_cache).unwrap();
-                let err = a
-                    .iter()
-                    .zip(&b)
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0f32, f32::max);
-                assert!(err < 1e-4, "d {head_dim} step {step}: max |Δlogit| = {err}");
+            portable.kernels = Kernels::portable();
+            for kernels in Kernels::available() {
+                let mut fast = DecodeWeights::new(&model).unwrap();
+                fast.kernels = kernels;
+                let (mut a_cache, mut b_cache) = (cache.clone(), cache.clone());
+                for step in 0..4u32 {
+                    let tokens = [step, 10 + step, 20 + step, 30 + step, 40 + step, 50 + step];
+                    let a = fast.step(&tokens, &mut a_cache).unwrap();
+                    let b = portable.step(&tokens, &mut b_cache).unwrap();
+                    let err = a
+                        .iter()
+                        .zip(&b)
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0f32, f32::max);
+                    let isa = kernels.isa().name();
+                    assert!(
+                        err < 1e-4,
+                        "{isa}: d {head_dim} step {step}: max |Δlogit| = {err}"
+                    );
+                }
             }
         }
     }

@@ -100,7 +100,8 @@ fn sample_finite(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (u32
     } else {
         cfg.temperature.max(1e-6) as f32
     };
-    let lse = crate::ops::log_sum_exp(&logits.iter().map(|z| z / t).collect::<Vec<_>>());
+    let lse = crate::kernels::Kernels::detected()
+        .log_sum_exp(&logits.iter().map(|z| z / t).collect::<Vec<_>>());
     let logp = |i: usize| logits[i] / t - lse;
     if cfg.greedy {
         let mut best = 0usize;
@@ -122,7 +123,7 @@ fn sample_finite(logits: &[f32], cfg: &SamplingConfig, rng: &mut StdRng) -> (u32
         };
         let probs: Vec<(usize, f32)> = (0..logits.len())
             .filter(|&i| logits[i] / t >= floor || logits[i] / t == top)
-            .map(|i| (i, crate::ops::exp_f32(logp(i))))
+            .map(|i| (i, crate::kernels::exp_f32(logp(i))))
             .collect();
         let total: f32 = probs.iter().map(|p| p.1).sum();
         let mut u = rng.random::<f32>() * total;

@@ -5,6 +5,7 @@
 
 pub mod alloc;
 pub mod attention;
+pub mod autograd;
 pub mod config;
 pub mod decode;
 pub mod error;
@@ -12,9 +13,7 @@ pub mod kernels;
 pub mod kv_cache;
 pub mod linear;
 pub mod lora;
-mod matmul;
 pub mod model;
-pub mod ops;
 pub mod train_pass;
 
 pub use config::{Config, Family};

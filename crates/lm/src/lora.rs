@@ -94,8 +94,8 @@ impl LoraLayer {
             }
             _ => x.clone(),
         };
-        let h = crate::ops::plain_matmul(&x, self.a.as_tensor())?;
-        let d = crate::ops::plain_matmul(&h, self.b.as_tensor())?;
+        let h = crate::autograd::plain_matmul(&x, self.a.as_tensor())?;
+        let d = crate::autograd::plain_matmul(&h, self.b.as_tensor())?;
         d * self.scale
     }
 

@@ -4,12 +4,12 @@
 //! scoring) and `forward_decode` (one new token per row against a KV cache, used by sampling).
 
 use crate::attention::causal_attention;
+use crate::autograd::{self, RopeTable};
 use crate::config::{Config, Family};
 use crate::error::{LmError, Result};
 use crate::kv_cache::{attend_cached, KvCache, RowCache};
 use crate::linear::{Linear, Param};
 use crate::lora::LoraConfig;
-use crate::ops::{self, RopeTable};
 use candle_core::{DType, Device, Tensor, D};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -443,9 +443,9 @@ impl Model {
         Ok(match &self.lm_head {
             Some(lin) => lin.forward(h, None)?,
             None if self.embed_tokens.trainable => {
-                ops::plain_matmul(h, self.embed_tokens.var.as_tensor())?
+                autograd::plain_matmul(h, self.embed_tokens.var.as_tensor())?
             }
-            None => ops::frozen_matmul(h, self.embed_tokens.var.as_tensor())?,
+            None => autograd::frozen_matmul(h, self.embed_tokens.var.as_tensor())?,
         })
     }
 
@@ -504,7 +504,7 @@ impl Model {
         for layer in &self.layers {
             let a = &layer.self_attn;
             // 2. Pre-norm attention block.
-            let hn = ops::rms_norm(&x, &layer.input_layernorm.t(), eps)?;
+            let hn = autograd::rms_norm(&x, &layer.input_layernorm.t(), eps)?;
             let q = a
                 .q_proj
                 .forward(&hn, rng.as_deref_mut())?
@@ -519,8 +519,8 @@ impl Model {
                 .reshape((b, t, nkv, d))?;
             let (q, k) = match (&a.q_norm, &a.k_norm) {
                 (Some(qn), Some(kn)) => (
-                    ops::rms_norm(&q, &qn.t(), eps)?,
-                    ops::rms_norm(&k, &kn.t(), eps)?,
+                    autograd::rms_norm(&q, &qn.t(), eps)?,
+                    autograd::rms_norm(&k, &kn.t(), eps)?,
                 ),
                 _ => (q, k),
             };
@@ -535,17 +535,17 @@ impl Model {
             let o = a.o_proj.forward(&o, rng.as_deref_mut())?;
             x = (x + o)?;
             // 3. Pre-norm SwiGLU MLP: down(silu(gate(h)) ∘ up(h)).
-            let hn = ops::rms_norm(&x, &layer.post_attention_layernorm.t(), eps)?;
+            let hn = autograd::rms_norm(&x, &layer.post_attention_layernorm.t(), eps)?;
             let g = layer.mlp.gate_proj.forward(&hn, rng.as_deref_mut())?;
             let u = layer.mlp.up_proj.forward(&hn, rng.as_deref_mut())?;
             let m = layer
                 .mlp
                 .down_proj
-                .forward(&ops::swiglu(&g, &u)?, rng.as_deref_mut())?;
+                .forward(&autograd::swiglu(&g, &u)?, rng.as_deref_mut())?;
             x = (x + m)?;
         }
         // 4. Final norm: (B, T, C)
-        let x = ops::rms_norm(&x, &self.norm.t(), eps)?;
+        let x = autograd::rms_norm(&x, &self.norm.t(), eps)?;
         Ok((x, kvs))
     }
 
@@ -585,14 +585,14 @@ impl Model {
         let mut x = self.embed(&ids)?;
         for (li, layer) in self.layers.iter().enumerate() {
             let a = &layer.self_attn;
-            let hn = ops::rms_norm(&x, &layer.input_layernorm.t(), eps)?;
+            let hn = autograd::rms_norm(&x, &layer.input_layernorm.t(), eps)?;
             let q = a.q_proj.forward(&hn, None)?.reshape((b, 1, nh, d))?;
             let k = a.k_proj.forward(&hn, None)?.reshape((b, 1, nkv, d))?;
             let v = a.v_proj.forward(&hn, None)?.reshape((b, 1, nkv, d))?;
             let (q, k) = match (&a.q_norm, &a.k_norm) {
                 (Some(qn), Some(kn)) => (
-                    ops::rms_norm(&q, &qn.t(), eps)?,
-                    ops::rms_norm(&k, &kn.t(), eps)?,
+                    autograd::rms_norm(&q, &qn.t(), eps)?,
+                    autograd::rms_norm(&k, &kn.t(), eps)?,
                 ),
                 _ => (q, k),
             };
@@ -602,7 +602,7 @@ impl Model {
             let o = attend_cached(&q, &k, &v, li, cache, nh, nkv, d);
             let o = Tensor::from_vec(o, (b, 1, nh * d), &self.device)?;
             x = (x + a.o_proj.forward(&o, None)?)?;
-            let hn = ops::rms_norm(&x, &layer.post_attention_layernorm.t(), eps)?;
+            let hn = autograd::rms_norm(&x, &layer.post_attention_layernorm.t(), eps)?;
             let g = layer.mlp.gate_proj.forward(&hn, None)?;
             let u = layer.mlp.up_proj.forward(&hn, None)?;
             x = (x + layer.mlp.down_proj.forward(&(g.silu()? * u)?, None)?)?;
@@ -610,7 +610,7 @@ impl Model {
         for r in cache.rows.iter_mut() {
             r.len += 1;
         }
-        let x = ops::rms_norm(&x, &self.norm.t(), eps)?;
+        let x = autograd::rms_norm(&x, &self.norm.t(), eps)?;
         Ok(self.head(&x)?.squeeze(1)?)
     }
 }
@@ -629,7 +629,7 @@ pub fn next_token_logprobs(logits: &Tensor, ids: &Tensor) -> Result<Tensor> {
     let z = logits.narrow(1, 0, t - 1)?.reshape((b * (t - 1), v))?;
     let tgt: Vec<u32> = ids.narrow(1, 1, t - 1)?.flatten_all()?.to_vec1()?;
     let w = vec![1f32; tgt.len()];
-    let nll = ops::cross_entropy_rows(&z, &tgt, &w)?;
+    let nll = autograd::cross_entropy_rows(&z, &tgt, &w)?;
     Ok(nll.neg()?.reshape((b, t - 1))?)
 }
 
@@ -649,7 +649,7 @@ pub fn causal_lm_loss(
         .flatten_all()?
         .to_vec1()?;
     let n = w.iter().filter(|&&x| x != 0.0).count();
-    let nll = ops::cross_entropy_rows(&z, &tgt, &w)?;
+    let nll = autograd::cross_entropy_rows(&z, &tgt, &w)?;
     let loss = (nll.sum_all()? / (n.max(1) as f64))?;
     Ok((loss, n))
 }

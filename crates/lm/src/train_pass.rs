@@ -5,7 +5,7 @@
 //! Through candle's backprop every node of the graph costs a zero-filled accumulator, an add
 //! and a fresh allocation for its gradient, on top of the op's own backward; on the small
 //! models llmctrl trains that bookkeeping was a third of a training step. Every op here is one
-//! of the kernels the autograd ops use (`ops`, `attention`, `matmul::mm`), so the two paths
+//! of the kernels the autograd ops use (`kernels`, `attention`), so the two paths
 //! compute the same function; `tests/train_pass.rs` checks values and gradients against the
 //! autograd path, which is itself checked against finite differences.
 //!
@@ -19,13 +19,10 @@
 
 use crate::attention::{packed_backward, packed_forward, PackedSeq};
 use crate::error::{LmError, Result};
+use crate::kernels::matmul::{linear_dw, linear_dx, linear_fwd, mm, View};
+use crate::kernels::{add_assign, exp_f32, for_rows, Kernels, RopeTable};
 use crate::linear::{Linear, Param};
-use crate::matmul::{mm, View};
 use crate::model::Model;
-use crate::ops::{
-    add_assign, exp_f32, for_rows, linear_dw, linear_dx, linear_fwd, log_sum_exp, rms_norm_dw_rows,
-    rms_norm_dx_rows, rms_norm_rows, RopeTable,
-};
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, Layout, Storage, Tensor};
 use rand::rngs::StdRng;
@@ -486,6 +483,7 @@ impl Model {
         mut dropout: Option<&mut StdRng>,
         keep: bool,
     ) -> Result<(Vec<f32>, Option<Tape>)> {
+        let kernels = Kernels::detected();
         let n = batch.len();
         let cfg = &self.cfg;
         let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
@@ -534,14 +532,14 @@ impl Model {
         let mut layers = Vec::with_capacity(if keep { plan.layers.len() } else { 0 });
         for l in &plan.layers {
             let mut hn1 = vec![0f32; n * c];
-            rms_norm_rows(&x, w[l.ln1.idx], eps, &mut hn1);
+            kernels.rms_norm_rows(&x, w[l.ln1.idx], eps, &mut hn1);
             let (q_pre, lq) = lin_fwd(&w, &l.q, &hn1, n, &mut dropout);
             let (k_pre, lk) = lin_fwd(&w, &l.k, &hn1, n, &mut dropout);
             let (v, lv) = lin_fwd(&w, &l.v, &hn1, n, &mut dropout);
             let normed = |pre: &[f32], s: Option<Slot>| match s {
                 Some(s) => {
                     let mut o = vec![0f32; pre.len()];
-                    rms_norm_rows(pre, w[s.idx], eps, &mut o);
+                    kernels.rms_norm_rows(pre, w[s.idx], eps, &mut o);
                     o
                 }
                 None => pre.to_vec(),
@@ -556,11 +554,11 @@ impl Model {
             let mut x_mid = ao;
             add_assign(&mut x_mid, &x);
             let mut hn2 = vec![0f32; n * c];
-            rms_norm_rows(&x_mid, w[l.ln2.idx], eps, &mut hn2);
+            kernels.rms_norm_rows(&x_mid, w[l.ln2.idx], eps, &mut hn2);
             let (g, lg) = lin_fwd(&w, &l.gate, &hn2, n, &mut dropout);
             let (u, lu) = lin_fwd(&w, &l.up, &hn2, n, &mut dropout);
             let mut act = vec![0f32; g.len()];
-            crate::ops::swiglu_rows(&g, &u, l.gate.out, &mut act);
+            kernels.swiglu_rows(&g, &u, l.gate.out, &mut act);
             let (dn, ld) = lin_fwd(&w, &l.down, &act, n, &mut dropout);
             let mut x_out = dn;
             add_assign(&mut x_out, &x_mid);
@@ -595,7 +593,7 @@ impl Model {
         }
         drop(x);
         let mut h_sel = vec![0f32; s * c];
-        rms_norm_rows(&x_sel, w[plan.norm.idx], eps, &mut h_sel);
+        kernels.rms_norm_rows(&x_sel, w[plan.norm.idx], eps, &mut h_sel);
         let (mut z, head_lora) = lin_fwd(&w, &plan.head, &h_sel, s, &mut None);
         let inv_t = 1.0 / temperature as f32;
         let mut logp = vec![0f32; s];
@@ -608,7 +606,7 @@ impl Model {
                     if inv_t != 1.0 {
                         zr.iter_mut().for_each(|v| *v *= inv_t);
                     }
-                    let lse = log_sum_exp(zr);
+                    let lse = kernels.log_sum_exp(zr);
                     *lp = zr[tg as usize] - lse;
                     if keep {
                         // The backward needs softmax(z/τ): keep it in place of the logits.
@@ -647,6 +645,7 @@ impl Tape {
     /// Gradients of a loss L with respect to every trainable weight, given dL/dlogp for the
     /// positions of the forward pass, as a candle `GradStore` keyed by the model's variables.
     pub fn backward(self, dlogp: &[f32]) -> Result<GradStore> {
+        let kernels = Kernels::detected();
         let Tape {
             plan,
             seqs,
@@ -715,9 +714,9 @@ impl Tape {
         drop(dz);
         // Final norm at the scored rows, scattered back into the residual gradient (N, C).
         let mut dxs = vec![0f32; s * c];
-        rms_norm_dx_rows(&x_sel, w[plan.norm.idx], &dh_sel, eps, &mut dxs, false);
+        kernels.rms_norm_dx_rows(&x_sel, w[plan.norm.idx], &dh_sel, eps, &mut dxs, false);
         if plan.norm.train {
-            let dw = rms_norm_dw_rows(&x_sel, &dh_sel, eps, c);
+            let dw = kernels.rms_norm_dw_rows(&x_sel, &dh_sel, eps, c);
             add_assign(grads.buf(plan.norm.idx), &dw);
         }
         let mut dx = vec![0f32; n * c];
@@ -746,7 +745,7 @@ impl Tape {
             );
             let mut dg = vec![0f32; n * inter];
             let mut du = vec![0f32; n * inter];
-            crate::ops::swiglu_bwd_rows(&a.g, &a.u, &d_act, inter, &mut dg, &mut du);
+            kernels.swiglu_bwd_rows(&a.g, &a.u, &d_act, inter, &mut dg, &mut du);
             drop(d_act);
             let mut dhn2 = vec![0f32; n * c];
             lin_bwd(
@@ -773,9 +772,9 @@ impl Tape {
             );
             drop((dg, du));
             // dx (now dL/dx_mid) += RMSNorm backward of hn2.
-            rms_norm_dx_rows(&a.x_mid, w[l.ln2.idx], &dhn2, eps, &mut dx, true);
+            kernels.rms_norm_dx_rows(&a.x_mid, w[l.ln2.idx], &dhn2, eps, &mut dx, true);
             if l.ln2.train {
-                let dw = rms_norm_dw_rows(&a.x_mid, &dhn2, eps, c);
+                let dw = kernels.rms_norm_dw_rows(&a.x_mid, &dhn2, eps, c);
                 add_assign(grads.buf(l.ln2.idx), &dw);
             }
             drop(dhn2);
@@ -804,9 +803,9 @@ impl Tape {
             let unnorm = |pre: &[f32], gn: Vec<f32>, s: Option<Slot>, grads: &mut Grads| match s {
                 Some(s) => {
                     let mut o = vec![0f32; gn.len()];
-                    rms_norm_dx_rows(pre, w[s.idx], &gn, eps, &mut o, false);
+                    kernels.rms_norm_dx_rows(pre, w[s.idx], &gn, eps, &mut o, false);
                     if s.train {
-                        let dw = rms_norm_dw_rows(pre, &gn, eps, d);
+                        let dw = kernels.rms_norm_dw_rows(pre, &gn, eps, d);
                         add_assign(grads.buf(s.idx), &dw);
                     }
                     o
@@ -849,9 +848,9 @@ impl Tape {
                 true,
                 &mut grads,
             );
-            rms_norm_dx_rows(&a.x_in, w[l.ln1.idx], &dhn1, eps, &mut dx, true);
+            kernels.rms_norm_dx_rows(&a.x_in, w[l.ln1.idx], &dhn1, eps, &mut dx, true);
             if l.ln1.train {
-                let dw = rms_norm_dw_rows(&a.x_in, &dhn1, eps, c);
+                let dw = kernels.rms_norm_dw_rows(&a.x_in, &dhn1, eps, c);
                 add_assign(grads.buf(l.ln1.idx), &dw);
             }
             // This layer's activations are no longer needed.

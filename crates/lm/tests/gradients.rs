@@ -3,7 +3,7 @@
 //! non-zero gradient and that frozen weights receive none.
 
 use candle_core::{DType, Device, Tensor, Var};
-use llmctrl_lm::ops::{self, AttnMask, RopeTable};
+use llmctrl_lm::autograd::{self, AttnMask, RopeTable};
 use llmctrl_lm::weights::load_hf_model;
 use llmctrl_lm::{causal_lm_loss, LoraConfig, Model};
 use std::path::PathBuf;
@@ -81,7 +81,7 @@ fn rms_norm_gradients() {
     let w = Var::from_tensor(&(randn(&[16], 2) + 1.0).unwrap()).unwrap();
     let r = randn(&[3, 5, 16], 3);
     let loss = || {
-        (ops::rms_norm(&x, &w, 1e-6).unwrap() * &r)
+        (autograd::rms_norm(&x, &w, 1e-6).unwrap() * &r)
             .unwrap()
             .sum_all()
             .unwrap()
@@ -110,7 +110,7 @@ fn masked_softmax_gradients_and_mask() {
         rows_per_batch: 8,
         key_mask: Some(Arc::new(vec![1, 1, 1, 1, 1, 1, 1, 0])),
     };
-    let y = ops::masked_softmax(&x, 0.7, mask.clone()).unwrap();
+    let y = autograd::masked_softmax(&x, 0.7, mask.clone()).unwrap();
     let yv: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
     for row in 0..16 {
         let (b, q) = (row / 8, row % 4);
@@ -125,7 +125,7 @@ fn masked_softmax_gradients_and_mask() {
     }
     let r = randn(&[2, 1, 8, 4], 7);
     let loss = || {
-        (ops::masked_softmax(&x, 0.7, mask.clone()).unwrap() * &r)
+        (autograd::masked_softmax(&x, 0.7, mask.clone()).unwrap() * &r)
             .unwrap()
             .sum_all()
             .unwrap()
@@ -139,7 +139,7 @@ fn cross_entropy_gradients() {
     let targets = [3u32, 0, 10, 4, 4];
     let weights = [1.0f32, 0.0, 2.0, 0.5, 1.0];
     let loss = || {
-        ops::cross_entropy_rows(&z, &targets, &weights)
+        autograd::cross_entropy_rows(&z, &targets, &weights)
             .unwrap()
             .sum_all()
             .unwrap()
@@ -159,7 +159,7 @@ fn cross_entropy_gradients() {
         .squeeze(1)
         .unwrap();
     let want = ((lse - zt).unwrap() * Tensor::new(&weights, &Device::Cpu).unwrap()).unwrap();
-    let got = ops::cross_entropy_rows(&z, &targets, &weights).unwrap();
+    let got = autograd::cross_entropy_rows(&z, &targets, &weights).unwrap();
     let d = (got - want).unwrap().abs().unwrap().max(0).unwrap();
     assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
 }
@@ -386,7 +386,7 @@ fn fused_attention_matches_definition_and_finite_differences() {
 fn swiglu_matches_definition_and_finite_differences() {
     let g = Var::from_tensor(&(randn(&[3, 5, 16], 21) * 4.0).unwrap()).unwrap();
     let u = Var::from_tensor(&randn(&[3, 5, 16], 22)).unwrap();
-    let y: Vec<f32> = ops::swiglu(&g, &u)
+    let y: Vec<f32> = autograd::swiglu(&g, &u)
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -405,7 +405,7 @@ fn swiglu_matches_definition_and_finite_differences() {
     }
     let r = randn(&[3, 5, 16], 23);
     let loss = || {
-        (ops::swiglu(&g, &u).unwrap() * &r)
+        (autograd::swiglu(&g, &u).unwrap() * &r)
             .unwrap()
             .sum_all()
             .unwrap()

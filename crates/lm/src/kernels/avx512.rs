@@ -1,4 +1,6 @@
-//! AVX-512F twins of `portable`.
+//! AVX-512F twins of `portable`, same signatures. Only the 8-bit product has one: the f32 row
+//! kernels of an AVX-512 CPU are the AVX2 ones (the packed AVX-512 matrix product is
+//! `matmul::avx512`).
 
 use super::q8::BLOCK;
 use std::arch::x86_64::*;

@@ -5,7 +5,7 @@
 //! four times the tokens per second. The activations stay f32; a product dequantises each block
 //! in registers and multiplies it into every row of x.
 
-use super::Isa;
+use super::Kernels;
 
 /// Inputs per block.
 pub const BLOCK: usize = 32;
@@ -81,7 +81,7 @@ impl Q8Matrix {
     /// yt[(o − o0)·rows + r] = Σ_i W[o, i]·x[r, i].
     pub fn product(
         &self,
-        isa: Isa,
+        kernels: Kernels,
         outputs: std::ops::Range<usize>,
         x: &[f32],
         rows: usize,
@@ -100,21 +100,7 @@ impl Q8Matrix {
         let scales = &self.scales[outputs.start * blocks..outputs.end * blocks];
         let x = &x[..rows * kp];
         let yt = &mut yt[..outputs.len() * rows];
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 if is_x86_feature_detected!("avx512f") => {
-                // SAFETY: AVX-512F was detected on this CPU just above (a cached check).
-                unsafe { super::avx512::q8_product(qs, scales, kp, x, rows, yt) }
-            }
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 | Isa::Avx512
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") =>
-            {
-                // SAFETY: AVX2 and FMA were detected on this CPU just above.
-                unsafe { super::avx2::q8_product(qs, scales, kp, x, rows, yt) }
-            }
-            _ => super::portable::q8_product(qs, scales, kp, x, rows, yt),
-        }
+        kernels.q8_product(qs, scales, kp, x, rows, yt);
     }
 }
 
@@ -173,10 +159,10 @@ mod tests {
         let w = q.dequantize();
         for rows in [1, 2, 3, 5, 8, 9, 17] {
             let x = random(rows * k, 3 + rows as u64);
-            for isa in Isa::available() {
+            for kernels in Kernels::available() {
                 for outputs in [0..n, 5..23] {
                     let mut yt = vec![f32::NAN; outputs.len() * rows];
-                    q.product(isa, outputs.clone(), &x, rows, &mut yt);
+                    q.product(kernels, outputs.clone(), &x, rows, &mut yt);
                     for (j, o) in outputs.clone().enumerate() {
                         for r in 0..rows {
                             let exact: f64 = (0..k)
@@ -189,7 +175,7 @@ mod tests {
                             assert!(
                                 (got - exact).abs() <= 1e-5 * mag + 1e-6,
                                 "{}: rows {rows}, output {o}, row {r}: {got} vs {exact}",
-                                isa.name()
+                                kernels.isa().name()
                             );
                         }
                     }

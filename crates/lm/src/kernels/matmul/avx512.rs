@@ -22,14 +22,9 @@ const KC: usize = 256;
 /// task sweeps it.
 const NC: usize = 1024;
 
-/// Whether this CPU runs the kernel (checked once; `LLMCTRL_NO_AVX512` set turns it off, for
-/// comparisons).
+/// Whether this CPU runs the kernel (a cached check).
 pub(crate) fn available() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        std::env::var_os("LLMCTRL_NO_AVX512").is_none() && is_x86_feature_detected!("avx512f")
-    })
+    is_x86_feature_detected!("avx512f")
 }
 
 /// Pack rows `i0..i0+rows` × depth `p0..p0+kc` of A into MR-row micro-panels [p][MR].

@@ -1,6 +1,14 @@
 //! One safe entry to the matrix product for the hand-written ops (attention, linear): strided
-//! views whose extents are checked before the raw-pointer call. CPUs with AVX-512 run the
-//! packed kernel of `avx512`; others the `gemm` crate.
+//! views whose extents are checked before the raw-pointer call. Where [`Isa::detect`] is
+//! AVX-512 the packed kernel of `avx512` runs; elsewhere the `gemm` crate (which picks AVX2/FMA
+//! or plain code by itself). `LLMCTRL_ISA=avx2` or `portable` therefore turns the AVX-512
+//! product off along with the other AVX-512 kernels; `LLMCTRL_NO_AVX512=1` turns off only
+//! this one (kept for the comparisons of docs/benchmarks.md).
+//!
+//! These are two implementations rather than ISA twins: the `gemm` crate is one whole product
+//! with its own dispatch, so `Gemm` names which library runs a product.
+
+use super::Isa;
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
@@ -31,20 +39,24 @@ impl<'a> View<'a> {
 
 /// Which implementation computes a product.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) enum Kernel {
+pub(crate) enum Gemm {
     /// The packed AVX-512 kernel of `avx512` (only where the CPU has AVX-512F).
     Avx512,
     /// The `gemm` crate (AVX2/FMA or portable).
-    GemmCrate,
+    Crate,
 }
 
-/// The fastest kernel this CPU runs.
-fn best_kernel() -> Kernel {
-    #[cfg(target_arch = "x86_64")]
-    if avx512::available() {
-        return Kernel::Avx512;
-    }
-    Kernel::GemmCrate
+/// The product for [`Isa::detect`] (checked once).
+fn detected_gemm() -> Gemm {
+    use std::sync::OnceLock;
+    static GEMM: OnceLock<Gemm> = OnceLock::new();
+    *GEMM.get_or_init(|| {
+        if Isa::detect() == Isa::Avx512 && std::env::var_os("LLMCTRL_NO_AVX512").is_none() {
+            Gemm::Avx512
+        } else {
+            Gemm::Crate
+        }
+    })
 }
 
 /// dst[m × n] (row stride `dst_rs`, from `dst_off`) = acc·dst + alpha · lhs[m × k] · rhs[k × n].
@@ -65,7 +77,7 @@ pub(crate) fn mm(
     parallel: bool,
 ) {
     mm_with(
-        best_kernel(),
+        detected_gemm(),
         dst,
         dst_off,
         dst_rs,
@@ -80,10 +92,10 @@ pub(crate) fn mm(
     )
 }
 
-/// `mm` on a chosen kernel (an unavailable AVX-512 falls back to the `gemm` crate).
+/// `mm` on a chosen implementation (an unavailable AVX-512 falls back to the `gemm` crate).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn mm_with(
-    kernel: Kernel,
+    kernel: Gemm,
     dst: &mut [f32],
     dst_off: usize,
     dst_rs: usize,
@@ -117,7 +129,7 @@ pub(crate) fn mm_with(
     // Below ~a million multiply-adds the thread hand-off costs more than it saves.
     let use_pool = parallel && m * n * k >= 1 << 20 && threads > 1;
     #[cfg(target_arch = "x86_64")]
-    if kernel == Kernel::Avx512 && avx512::available() {
+    if kernel == Gemm::Avx512 && avx512::available() {
         let t = if use_pool { threads } else { 1 };
         avx512::gemm(
             dst, dst_off, dst_rs, accumulate, lhs, rhs, m, n, k, alpha, t,
@@ -155,6 +167,42 @@ pub(crate) fn mm_with(
             par,
         );
     }
+}
+
+/// y (rows, out) = x (rows, inp) · Wᵀ for W (out, inp); element (i, o) of Wᵀ is W[o, i].
+pub(crate) fn linear_fwd(x: &[f32], w: &[f32], rows: usize, inp: usize, out: usize, y: &mut [f32]) {
+    let (xv, wt) = (View::new(x, 0, inp, 1), View::new(w, 0, 1, inp));
+    mm(y, 0, out, false, xv, wt, rows, out, inp, 1.0, true);
+}
+
+/// dx (rows, inp) (+)= g (rows, out) · W (out, inp).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_dx(
+    g: &[f32],
+    w: &[f32],
+    rows: usize,
+    out: usize,
+    inp: usize,
+    dx: &mut [f32],
+    accumulate: bool,
+) {
+    let (gv, wv) = (View::new(g, 0, out, 1), View::new(w, 0, inp, 1));
+    mm(dx, 0, inp, accumulate, gv, wv, rows, inp, out, 1.0, true);
+}
+
+/// dW (out, inp) (+)= gᵀ (out, rows) · x (rows, inp).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_dw(
+    g: &[f32],
+    x: &[f32],
+    rows: usize,
+    out: usize,
+    inp: usize,
+    dw: &mut [f32],
+    accumulate: bool,
+) {
+    let (gt, xv) = (View::new(g, 0, 1, out), View::new(x, 0, inp, 1));
+    mm(dw, 0, inp, accumulate, gt, xv, out, inp, rows, 1.0, true);
 }
 
 #[cfg(test)]
@@ -214,7 +262,7 @@ mod tests {
                     let bt = |p: usize, j: usize| if tb { b[j * k + p] } else { b[p * n + j] };
                     let rs = n + 3;
                     let init = data(m * rs + 5, 3);
-                    for kernel in [Kernel::Avx512, Kernel::GemmCrate] {
+                    for kernel in [Gemm::Avx512, Gemm::Crate] {
                         for parallel in [false, true] {
                             let mut dst = init.clone();
                             mm_with(
@@ -276,7 +324,7 @@ mod tests {
             let reps = (1e9 / flops).ceil() as usize;
             let mut best = [[0f64; 3]; 2];
             for _ in 0..5 {
-                for (ki, kernel) in [Kernel::Avx512, Kernel::GemmCrate].into_iter().enumerate() {
+                for (ki, kernel) in [Gemm::Avx512, Gemm::Crate].into_iter().enumerate() {
                     let time = |f: &mut dyn FnMut()| {
                         let t = std::time::Instant::now();
                         for _ in 0..reps {
@@ -309,7 +357,7 @@ mod tests {
                     }
                 }
             }
-            for (ki, kernel) in [Kernel::Avx512, Kernel::GemmCrate].into_iter().enumerate() {
+            for (ki, kernel) in [Gemm::Avx512, Gemm::Crate].into_iter().enumerate() {
                 let [f, x, w] = best[ki];
                 println!("{name:10} {kernel:?}: fwd {f:.0}, dx {x:.0}, dW {w:.0} GFLOP/s");
             }
