@@ -1,4 +1,5 @@
-//! A plain-Rust decoding step: the mathematics of `Model::forward_decode` without candle. At one
+//! A plain-Rust decoding step: the mathematics of `Model::forward` for one new token per row
+//! against a KV cache, without candle. At one
 //! new token per row every tensor is a few KB, so the ~20 candle ops of a layer cost more in
 //! dispatch, allocation and copies than in arithmetic. Here the weights are copied once per
 //! `generate` call into panels laid out for the (B, in)·Wᵀ product, with any unmerged LoRA
@@ -21,7 +22,7 @@ use rayon::prelude::*;
 /// How `DecodeWeights` holds the weights of its linear layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DecodeFormat {
-    /// f32, as trained: a step computes what `Model::forward_decode` computes.
+    /// f32, as trained: a step computes what `Model::forward` computes.
     #[default]
     F32,
     /// 8-bit blocks of 32 (`kernels::q8`): a quarter of the bytes a step streams, each weight
@@ -242,7 +243,7 @@ impl DecodeWeights {
                 .sum::<usize>()
     }
 
-    /// One decoding step, as `Model::forward_decode`: append `tokens[r]` to row r of `cache`
+    /// One decoding step: append `tokens[r]` to row r of `cache`
     /// and return the logits (B, V) row-major.
     pub fn step(&self, tokens: &[u32], cache: &mut KvCache) -> Result<Vec<f32>> {
         let b = tokens.len();

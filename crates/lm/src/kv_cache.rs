@@ -5,7 +5,6 @@
 //! appends only its own positions, so the prompt's keys and values are stored and read from
 //! memory once per group rather than once per row.
 
-use rayon::prelude::*;
 use std::sync::Arc;
 
 /// One sequence's cache.
@@ -95,75 +94,4 @@ impl KvCache {
             k
         });
     }
-}
-
-/// Attention of one new query per row against that row's cache after appending the new key
-/// and value: q (B, H, D), k and v (B, Hkv, D) flattened; returns (B, H·D).
-#[allow(clippy::too_many_arguments)]
-pub fn attend_cached(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    layer: usize,
-    cache: &mut KvCache,
-    nh: usize,
-    nkv: usize,
-    d: usize,
-) -> Vec<f32> {
-    let rep = nh / nkv;
-    let scale = 1.0 / (d as f32).sqrt();
-    for (r, row) in cache.rows.iter_mut().enumerate() {
-        let (kc, vc) = &mut row.layers[layer];
-        kc.extend_from_slice(&k[r * nkv * d..(r + 1) * nkv * d]);
-        vc.extend_from_slice(&v[r * nkv * d..(r + 1) * nkv * d]);
-    }
-    let rows = &cache.rows;
-    let mut out = vec![0f32; rows.len() * nh * d];
-    let work = |idx: usize, o: &mut [f32]| {
-        let (r, h) = (idx / nh, idx % nh);
-        let g = h / rep;
-        let (ks, vs) = rows[r].segments(layer);
-        // Key t of the row: the prefix's first, then its own.
-        fn at(seg: [&[f32]; 2], t: usize, nkv: usize, g: usize, d: usize) -> &[f32] {
-            let n0 = seg[0].len() / (nkv * d);
-            let (x, t) = if t < n0 {
-                (seg[0], t)
-            } else {
-                (seg[1], t - n0)
-            };
-            &x[(t * nkv + g) * d..(t * nkv + g + 1) * d]
-        }
-        let len = (ks[0].len() + ks[1].len()) / (nkv * d);
-        let qh = &q[(r * nh + h) * d..(r * nh + h + 1) * d];
-        let mut s = Vec::with_capacity(len);
-        let mut max = f32::NEG_INFINITY;
-        for t in 0..len {
-            let kt = at(ks, t, nkv, g, d);
-            let dot: f32 = qh.iter().zip(kt).map(|(a, b)| a * b).sum::<f32>() * scale;
-            max = max.max(dot);
-            s.push(dot);
-        }
-        let mut sum = 0f32;
-        for x in s.iter_mut() {
-            *x = (*x - max).exp();
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        for (t, &p) in s.iter().enumerate() {
-            let vt = at(vs, t, nkv, g, d);
-            let w = p * inv;
-            for (oi, vi) in o.iter_mut().zip(vt) {
-                *oi += w * vi;
-            }
-        }
-    };
-    let total: usize = rows.iter().map(|r| r.len).sum::<usize>() * nkv * d * rep;
-    if total > 1 << 15 {
-        out.par_chunks_mut(d)
-            .enumerate()
-            .for_each(|(i, o)| work(i, o));
-    } else {
-        out.chunks_mut(d).enumerate().for_each(|(i, o)| work(i, o));
-    }
-    out
 }

@@ -1,13 +1,14 @@
 //! The decoder: one struct for the Qwen3, Qwen2 and Llama families, tensor names as in the HF
-//! checkpoints (`model.layers.{i}.self_attn.q_proj.weight`, ...). Two forward passes share the
-//! weights: `forward` (batch × sequence, autograd through every op, used by training and
-//! scoring) and `forward_decode` (one new token per row against a KV cache, used by sampling).
+//! checkpoints (`model.layers.{i}.self_attn.q_proj.weight`, ...). `forward` is the reference
+//! forward pass (batch × sequence, autograd through every op, used by prefill and scoring); the
+//! training pass (`train_pass`) and the decode step (`decode`) compute the same function
+//! without candle and are tested against it.
 
 use crate::attention::causal_attention;
 use crate::autograd::{self, RopeTable};
 use crate::config::{Config, Family};
 use crate::error::{LmError, Result};
-use crate::kv_cache::{attend_cached, KvCache, RowCache};
+use crate::kv_cache::RowCache;
 use crate::linear::{Linear, Param};
 use crate::lora::LoraConfig;
 use candle_core::{DType, Device, Tensor, D};
@@ -563,55 +564,6 @@ impl Model {
             layers.push((k.flatten_all()?.to_vec1()?, v.flatten_all()?.to_vec1()?));
         }
         Ok((RowCache::new(layers, prompt.len()), logits))
-    }
-
-    /// One decoding step: append `tokens[r]` to row r of `cache` and return logits (B, V).
-    pub fn forward_decode(&self, tokens: &[u32], cache: &mut KvCache) -> Result<Tensor> {
-        let b = tokens.len();
-        if b != cache.rows.len() {
-            return Err(LmError::Generation(format!(
-                "{} tokens for {} cache rows",
-                b,
-                cache.rows.len()
-            )));
-        }
-        let cfg = &self.cfg;
-        let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
-        let eps = cfg.rms_norm_eps;
-        let positions: Vec<usize> = cache.rows.iter().map(|r| r.len).collect();
-        let rope = RopeTable::new(&positions, d, cfg.rope_theta());
-        let ids = Tensor::from_slice(tokens, (b, 1), &self.device)?;
-        // (B, 1, C)
-        let mut x = self.embed(&ids)?;
-        for (li, layer) in self.layers.iter().enumerate() {
-            let a = &layer.self_attn;
-            let hn = autograd::rms_norm(&x, &layer.input_layernorm.t(), eps)?;
-            let q = a.q_proj.forward(&hn, None)?.reshape((b, 1, nh, d))?;
-            let k = a.k_proj.forward(&hn, None)?.reshape((b, 1, nkv, d))?;
-            let v = a.v_proj.forward(&hn, None)?.reshape((b, 1, nkv, d))?;
-            let (q, k) = match (&a.q_norm, &a.k_norm) {
-                (Some(qn), Some(kn)) => (
-                    autograd::rms_norm(&q, &qn.t(), eps)?,
-                    autograd::rms_norm(&k, &kn.t(), eps)?,
-                ),
-                _ => (q, k),
-            };
-            let q: Vec<f32> = rope.apply(&q)?.flatten_all()?.to_vec1()?;
-            let k: Vec<f32> = rope.apply(&k)?.flatten_all()?.to_vec1()?;
-            let v: Vec<f32> = v.flatten_all()?.to_vec1()?;
-            let o = attend_cached(&q, &k, &v, li, cache, nh, nkv, d);
-            let o = Tensor::from_vec(o, (b, 1, nh * d), &self.device)?;
-            x = (x + a.o_proj.forward(&o, None)?)?;
-            let hn = autograd::rms_norm(&x, &layer.post_attention_layernorm.t(), eps)?;
-            let g = layer.mlp.gate_proj.forward(&hn, None)?;
-            let u = layer.mlp.up_proj.forward(&hn, None)?;
-            x = (x + layer.mlp.down_proj.forward(&(g.silu()? * u)?, None)?)?;
-        }
-        for r in cache.rows.iter_mut() {
-            r.len += 1;
-        }
-        let x = autograd::rms_norm(&x, &self.norm.t(), eps)?;
-        Ok(self.head(&x)?.squeeze(1)?)
     }
 }
 

@@ -1,11 +1,124 @@
-//! The plain-Rust decoding step against the candle reference `Model::forward_decode`: same
-//! logits and same cache contents over several steps, for every family, biases and LoRA.
+//! The plain-Rust decoding step against a candle reference (`forward_decode` below, built from
+//! the autograd ops of `Model::forward`): same logits and same cache contents over several
+//! steps, for every family, biases and LoRA.
 
 use candle_core::{Device, Tensor};
+use llmctrl_lm::autograd::{frozen_matmul, rms_norm, RopeTable};
 use llmctrl_lm::config::RopeParameters;
 use llmctrl_lm::weights::load_path;
 use llmctrl_lm::{Config, DecodeFormat, DecodeWeights, KvCache, LoraConfig, Model};
 use std::path::Path;
+
+/// One decoding step through candle: append `tokens[r]` to row r of `cache` and return the
+/// logits (B, V).
+fn forward_decode(model: &Model, tokens: &[u32], cache: &mut KvCache) -> Tensor {
+    let b = tokens.len();
+    assert_eq!(b, cache.rows.len(), "a token per cache row");
+    let cfg = &model.cfg;
+    let (nh, nkv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
+    let eps = cfg.rms_norm_eps;
+    let dev = &Device::Cpu;
+    let positions: Vec<usize> = cache.rows.iter().map(|r| r.len).collect();
+    let rope = RopeTable::new(&positions, d, cfg.rope_theta());
+    let ids = Tensor::from_slice(tokens, b, dev).unwrap();
+    // (B, 1, C)
+    let embed = model.embed_tokens.t();
+    let mut x = embed
+        .index_select(&ids, 0)
+        .unwrap()
+        .reshape((b, 1, cfg.hidden_size))
+        .unwrap();
+    for (li, layer) in model.layers.iter().enumerate() {
+        let a = &layer.self_attn;
+        let hn = rms_norm(&x, &layer.input_layernorm.t(), eps).unwrap();
+        let proj = |lin: &llmctrl_lm::linear::Linear, heads: usize| {
+            lin.forward(&hn, None)
+                .unwrap()
+                .reshape((b, 1, heads, d))
+                .unwrap()
+        };
+        let (q, k, v) = (
+            proj(&a.q_proj, nh),
+            proj(&a.k_proj, nkv),
+            proj(&a.v_proj, nkv),
+        );
+        let (q, k) = match (&a.q_norm, &a.k_norm) {
+            (Some(qn), Some(kn)) => (
+                rms_norm(&q, &qn.t(), eps).unwrap(),
+                rms_norm(&k, &kn.t(), eps).unwrap(),
+            ),
+            _ => (q, k),
+        };
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let q = flat(rope.apply(&q).unwrap());
+        let k = flat(rope.apply(&k).unwrap());
+        let o = attend_cached(&q, &k, &flat(v), li, cache, nh, nkv, d);
+        let o = Tensor::from_vec(o, (b, 1, nh * d), dev).unwrap();
+        x = (x + a.o_proj.forward(&o, None).unwrap()).unwrap();
+        let hn = rms_norm(&x, &layer.post_attention_layernorm.t(), eps).unwrap();
+        let g = layer.mlp.gate_proj.forward(&hn, None).unwrap();
+        let u = layer.mlp.up_proj.forward(&hn, None).unwrap();
+        let act = (g.silu().unwrap() * u).unwrap();
+        x = (x + layer.mlp.down_proj.forward(&act, None).unwrap()).unwrap();
+    }
+    for r in cache.rows.iter_mut() {
+        r.len += 1;
+    }
+    let x = rms_norm(&x, &model.norm.t(), eps).unwrap();
+    let logits = match &model.lm_head {
+        Some(lin) => lin.forward(&x, None).unwrap(),
+        None => frozen_matmul(&x, &embed).unwrap(),
+    };
+    logits.squeeze(1).unwrap()
+}
+
+/// Attention of one new query per row against that row's cache after appending the new key
+/// and value, in f32 with libm's exp: q (B, H, D), k and v (B, Hkv, D) flattened; returns
+/// (B, H·D).
+#[allow(clippy::too_many_arguments)]
+fn attend_cached(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    layer: usize,
+    cache: &mut KvCache,
+    nh: usize,
+    nkv: usize,
+    d: usize,
+) -> Vec<f32> {
+    let rep = nh / nkv;
+    let scale = 1.0 / (d as f32).sqrt();
+    for (r, row) in cache.rows.iter_mut().enumerate() {
+        let (kc, vc) = &mut row.layers[layer];
+        kc.extend_from_slice(&k[r * nkv * d..(r + 1) * nkv * d]);
+        vc.extend_from_slice(&v[r * nkv * d..(r + 1) * nkv * d]);
+    }
+    let mut out = vec![0f32; cache.rows.len() * nh * d];
+    for (idx, o) in out.chunks_mut(d).enumerate() {
+        let (r, h) = (idx / nh, idx % nh);
+        let g = h / rep;
+        let (ks, vs) = cache.rows[r].segments(layer);
+        // Position t of the row: the prefix's first, then its own.
+        let at = |seg: [&[f32]; 2], t: usize| -> Vec<f32> {
+            let joined: Vec<&[f32]> = seg.iter().flat_map(|s| s.chunks_exact(d)).collect();
+            joined[t * nkv + g].to_vec()
+        };
+        let len = (ks[0].len() + ks[1].len()) / (nkv * d);
+        let qh = &q[(r * nh + h) * d..(r * nh + h + 1) * d];
+        let s: Vec<f32> = (0..len)
+            .map(|t| qh.iter().zip(at(ks, t)).map(|(a, b)| a * b).sum::<f32>() * scale)
+            .collect();
+        let max = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let e: Vec<f32> = s.iter().map(|x| (x - max).exp()).collect();
+        let sum: f32 = e.iter().sum();
+        for (t, &p) in e.iter().enumerate() {
+            for (oi, vi) in o.iter_mut().zip(at(vs, t)) {
+                *oi += p / sum * vi;
+            }
+        }
+    }
+    out
+}
 
 fn config(model_type: &str, attention_bias: bool, tie: bool) -> Config {
     Config {
@@ -88,9 +201,7 @@ fn assert_step_matches(model: &Model, what: &str, steps: usize) {
         .map(|r| (r * 31 + 5) % v)
         .collect();
     for step in 0..steps {
-        let want: Vec<f32> = model
-            .forward_decode(&tokens, &mut reference)
-            .unwrap()
+        let want: Vec<f32> = forward_decode(model, &tokens, &mut reference)
             .flatten_all()
             .unwrap()
             .to_vec1()
