@@ -4,6 +4,11 @@
 //! training pass (`train_pass`) and the decode step (`decode`) compute the same function
 //! without candle and are tested against it.
 
+mod blocks;
+mod source;
+
+pub use blocks::{Attention, Layer, Mlp, Part, PartMut};
+
 use crate::attention::causal_attention;
 use crate::autograd::{self, RopeTable};
 use crate::config::{Config, Family};
@@ -14,34 +19,9 @@ use crate::lora::LoraConfig;
 use candle_core::{DType, Device, Tensor, D};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
+use source::{linear, param, Checkpoint, RandomInit, ShapeList, TensorSource};
 use std::collections::HashMap;
 use std::sync::Arc;
-
-#[derive(Clone)]
-pub struct Attention {
-    pub q_proj: Linear,
-    pub k_proj: Linear,
-    pub v_proj: Linear,
-    pub o_proj: Linear,
-    /// Qwen3 only: RMSNorm over each head's D features of q and k.
-    pub q_norm: Option<Param>,
-    pub k_norm: Option<Param>,
-}
-
-#[derive(Clone)]
-pub struct Mlp {
-    pub gate_proj: Linear,
-    pub up_proj: Linear,
-    pub down_proj: Linear,
-}
-
-#[derive(Clone)]
-pub struct Layer {
-    pub input_layernorm: Param,
-    pub self_attn: Attention,
-    pub post_attention_layernorm: Param,
-    pub mlp: Mlp,
-}
 
 /// Keys and values of one layer as produced by a full forward: (B, T, Hkv, D) each.
 pub type LayerKv = (Tensor, Tensor);
@@ -60,132 +40,51 @@ pub struct Model {
     device: Device,
 }
 
-/// Where an HF tensor lives and the shape it must have.
-fn expect(
-    t: &mut HashMap<String, Tensor>,
-    name: &str,
-    shape: &[usize],
-    dev: &Device,
-) -> Result<Tensor> {
-    let x = t.remove(name).ok_or_else(|| LmError::MissingTensor {
-        name: name.to_string(),
-        expected: shape.to_vec(),
-    })?;
-    if x.dims() != shape {
-        return Err(LmError::ShapeMismatch {
-            name: name.to_string(),
-            found: x.dims().to_vec(),
-            expected: shape.to_vec(),
-        });
-    }
-    let x = x.to_dtype(DType::F32)?;
-    // A NaN or inf weight poisons every logit downstream; say which tensor holds it here,
-    // where the name is still known, instead of failing later at a sampling step.
-    let values = x.flatten_all()?.to_vec1::<f32>()?;
-    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(LmError::NonFinite(format!(
-            "weight `{name}` holds {} at element {i}",
-            values[i]
-        )));
-    }
-    Ok(x.to_device(dev)?)
-}
-
 impl Model {
     /// Build from tensors named as in the HF checkpoint (any float dtype; converted to f32).
-    pub fn from_tensors(
-        cfg: Config,
-        mut t: HashMap<String, Tensor>,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn from_tensors(cfg: Config, t: HashMap<String, Tensor>, device: &Device) -> Result<Self> {
+        let mut src = Checkpoint { tensors: t, device };
+        Self::build(cfg, &mut src, device)
+    }
+
+    /// A randomly initialised model: weights ~ N(0, 0.02²) as transformers' `initializer_range`,
+    /// norms 1, biases 0. Seeded.
+    pub fn random(cfg: Config, seed: u64, device: &Device) -> Result<Self> {
+        let mut src = RandomInit {
+            rng: StdRng::seed_from_u64(seed),
+            device,
+        };
+        Self::build(cfg, &mut src, device)
+    }
+
+    /// Every tensor of the checkpoint with its shape, in HF names.
+    pub fn tensor_shapes(cfg: &Config) -> Result<Vec<(String, Vec<usize>)>> {
+        let mut list = ShapeList::default();
+        Self::build(cfg.clone(), &mut list, &Device::Cpu)?;
+        Ok(list.0)
+    }
+
+    fn build(cfg: Config, src: &mut dyn TensorSource, device: &Device) -> Result<Self> {
         cfg.validate()?;
         let family = cfg.family()?;
-        let (c, v, i) = (cfg.hidden_size, cfg.vocab_size, cfg.intermediate_size);
-        let (h, kv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
-        let dev = device;
-        let lin = |t: &mut HashMap<String, Tensor>, n: &str, o: usize, i: usize, bias: bool| {
-            let w = expect(t, &format!("{n}.weight"), &[o, i], dev)?;
-            let b = if bias {
-                Some(expect(t, &format!("{n}.bias"), &[o], dev)?)
-            } else {
-                None
-            };
-            Ok::<_, LmError>(Linear::new(w, b)?)
-        };
-        let embed = expect(&mut t, "model.embed_tokens.weight", &[v, c], dev)?;
+        let (c, v) = (cfg.hidden_size, cfg.vocab_size);
+        let embed_tokens = param(src, "model.embed_tokens", &[v, c])?;
         // Not `with_capacity(num_hidden_layers)`: the count comes from a file, and a layer the
         // file does not hold is a missing-tensor error below, not an allocation.
         let mut layers = Vec::new();
         for l in 0..cfg.num_hidden_layers {
-            let p = format!("model.layers.{l}");
-            let (qn, kn) = if family == Family::Qwen3 {
-                (
-                    Some(Param::new(expect(
-                        &mut t,
-                        &format!("{p}.self_attn.q_norm.weight"),
-                        &[d],
-                        dev,
-                    )?)?),
-                    Some(Param::new(expect(
-                        &mut t,
-                        &format!("{p}.self_attn.k_norm.weight"),
-                        &[d],
-                        dev,
-                    )?)?),
-                )
-            } else {
-                (None, None)
-            };
-            let qb = cfg.qkv_bias();
-            layers.push(Layer {
-                input_layernorm: Param::new(expect(
-                    &mut t,
-                    &format!("{p}.input_layernorm.weight"),
-                    &[c],
-                    dev,
-                )?)?,
-                self_attn: Attention {
-                    q_proj: lin(&mut t, &format!("{p}.self_attn.q_proj"), h * d, c, qb)?,
-                    k_proj: lin(&mut t, &format!("{p}.self_attn.k_proj"), kv * d, c, qb)?,
-                    v_proj: lin(&mut t, &format!("{p}.self_attn.v_proj"), kv * d, c, qb)?,
-                    o_proj: lin(
-                        &mut t,
-                        &format!("{p}.self_attn.o_proj"),
-                        c,
-                        h * d,
-                        cfg.o_bias(),
-                    )?,
-                    q_norm: qn,
-                    k_norm: kn,
-                },
-                post_attention_layernorm: Param::new(expect(
-                    &mut t,
-                    &format!("{p}.post_attention_layernorm.weight"),
-                    &[c],
-                    dev,
-                )?)?,
-                mlp: Mlp {
-                    gate_proj: lin(&mut t, &format!("{p}.mlp.gate_proj"), i, c, false)?,
-                    up_proj: lin(&mut t, &format!("{p}.mlp.up_proj"), i, c, false)?,
-                    down_proj: lin(&mut t, &format!("{p}.mlp.down_proj"), c, i, false)?,
-                },
-            });
+            layers.push(Layer::new(&cfg, src, &format!("model.layers.{l}"))?);
         }
-        let norm = Param::new(expect(&mut t, "model.norm.weight", &[c], dev)?)?;
+        let norm = param(src, "model.norm", &[c])?;
         let lm_head = if cfg.tie_word_embeddings {
             None
-        } else if t.contains_key("lm_head.weight") {
-            Some(lin(&mut t, "lm_head", v, c, false)?)
         } else {
-            return Err(LmError::MissingTensor {
-                name: "lm_head.weight".into(),
-                expected: vec![v, c],
-            });
+            Some(linear(src, "lm_head", v, c, false)?)
         };
         Ok(Model {
             cfg,
             family,
-            embed_tokens: Param::new(embed)?,
+            embed_tokens,
             layers,
             norm,
             lm_head,
@@ -194,63 +93,29 @@ impl Model {
         })
     }
 
-    /// A randomly initialised model: weights ~ N(0, 0.02²) as transformers' `initializer_range`,
-    /// norms 1, biases 0. Seeded.
-    pub fn random(cfg: Config, seed: u64, device: &Device) -> Result<Self> {
-        cfg.validate()?;
-        let mut rng = StdRng::seed_from_u64(seed);
-        let mut t = HashMap::new();
-        for (name, shape) in Self::tensor_shapes(&cfg)? {
-            let n: usize = shape.iter().product();
-            let data: Vec<f32> = if name.ends_with("norm.weight") {
-                vec![1.0; n]
-            } else if name.ends_with(".bias") {
-                vec![0.0; n]
-            } else {
-                (0..n).map(|_| 0.02 * normal(&mut rng)).collect()
-            };
-            t.insert(name, Tensor::from_vec(data, shape, device)?);
+    /// Every parameter of the model under its HF module path, in the order of
+    /// `tensor_shapes`: the one walk every list of names below comes from.
+    pub fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&str, Part<'a>)) {
+        f("model.embed_tokens", Part::Param(&self.embed_tokens));
+        for (l, layer) in self.layers.iter().enumerate() {
+            layer.visit_params(&format!("model.layers.{l}"), f);
         }
-        Self::from_tensors(cfg, t, device)
+        f("model.norm", Part::Param(&self.norm));
+        if let Some(h) = &self.lm_head {
+            f("lm_head", Part::Linear(h));
+        }
     }
 
-    /// Every tensor of the checkpoint with its shape, in HF names.
-    pub fn tensor_shapes(cfg: &Config) -> Result<Vec<(String, Vec<usize>)>> {
-        let family = cfg.family()?;
-        let (c, v, i) = (cfg.hidden_size, cfg.vocab_size, cfg.intermediate_size);
-        let (h, kv, d) = (cfg.num_attention_heads, cfg.num_kv_heads(), cfg.head_dim());
-        let mut out = vec![("model.embed_tokens.weight".to_string(), vec![v, c])];
-        for l in 0..cfg.num_hidden_layers {
-            let p = format!("model.layers.{l}");
-            out.push((format!("{p}.input_layernorm.weight"), vec![c]));
-            out.push((format!("{p}.post_attention_layernorm.weight"), vec![c]));
-            for (n, o, inp) in [
-                ("q_proj", h * d, c),
-                ("k_proj", kv * d, c),
-                ("v_proj", kv * d, c),
-            ] {
-                out.push((format!("{p}.self_attn.{n}.weight"), vec![o, inp]));
-                if cfg.qkv_bias() {
-                    out.push((format!("{p}.self_attn.{n}.bias"), vec![o]));
-                }
-            }
-            out.push((format!("{p}.self_attn.o_proj.weight"), vec![c, h * d]));
-            if cfg.o_bias() {
-                out.push((format!("{p}.self_attn.o_proj.bias"), vec![c]));
-            }
-            if family == Family::Qwen3 {
-                out.push((format!("{p}.self_attn.q_norm.weight"), vec![d]));
-                out.push((format!("{p}.self_attn.k_norm.weight"), vec![d]));
-            }
-            out.push((format!("{p}.mlp.gate_proj.weight"), vec![i, c]));
-            out.push((format!("{p}.mlp.up_proj.weight"), vec![i, c]));
-            out.push((format!("{p}.mlp.down_proj.weight"), vec![c, i]));
+    /// `visit_params` by mutable reference.
+    pub fn visit_params_mut<'a>(&'a mut self, f: &mut dyn FnMut(&str, PartMut<'a>)) {
+        f("model.embed_tokens", PartMut::Param(&mut self.embed_tokens));
+        for (l, layer) in self.layers.iter_mut().enumerate() {
+            layer.visit_params_mut(&format!("model.layers.{l}"), f);
         }
-        out.push(("model.norm.weight".to_string(), vec![c]));
-        if !cfg.tie_word_embeddings {
-            out.push(("lm_head.weight".to_string(), vec![v, c]));
+        f("model.norm", PartMut::Param(&mut self.norm));
+        if let Some(h) = &mut self.lm_head {
+            f("lm_head", PartMut::Linear(h));
         }
-        Ok(out)
     }
 
     pub fn device(&self) -> &Device {
@@ -264,112 +129,54 @@ impl Model {
     /// Every linear layer with its HF module path (`model.layers.0.self_attn.q_proj`).
     pub fn linears(&self) -> Vec<(String, &Linear)> {
         let mut out = Vec::new();
-        for (l, layer) in self.layers.iter().enumerate() {
-            let p = format!("model.layers.{l}");
-            let a = &layer.self_attn;
-            let m = &layer.mlp;
-            for (n, lin) in [
-                ("self_attn.q_proj", &a.q_proj),
-                ("self_attn.k_proj", &a.k_proj),
-                ("self_attn.v_proj", &a.v_proj),
-                ("self_attn.o_proj", &a.o_proj),
-                ("mlp.gate_proj", &m.gate_proj),
-                ("mlp.up_proj", &m.up_proj),
-                ("mlp.down_proj", &m.down_proj),
-            ] {
-                out.push((format!("{p}.{n}"), lin));
+        self.visit_params(&mut |name, part| {
+            if let Part::Linear(l) = part {
+                out.push((name.to_string(), l));
             }
-        }
-        if let Some(h) = &self.lm_head {
-            out.push(("lm_head".to_string(), h));
-        }
+        });
         out
     }
 
     pub fn linears_mut(&mut self) -> Vec<(String, &mut Linear)> {
         let mut out = Vec::new();
-        for (l, layer) in self.layers.iter_mut().enumerate() {
-            let p = format!("model.layers.{l}");
-            let a = &mut layer.self_attn;
-            let m = &mut layer.mlp;
-            out.push((format!("{p}.self_attn.q_proj"), &mut a.q_proj));
-            out.push((format!("{p}.self_attn.k_proj"), &mut a.k_proj));
-            out.push((format!("{p}.self_attn.v_proj"), &mut a.v_proj));
-            out.push((format!("{p}.self_attn.o_proj"), &mut a.o_proj));
-            out.push((format!("{p}.mlp.gate_proj"), &mut m.gate_proj));
-            out.push((format!("{p}.mlp.up_proj"), &mut m.up_proj));
-            out.push((format!("{p}.mlp.down_proj"), &mut m.down_proj));
-        }
-        if let Some(h) = &mut self.lm_head {
-            out.push(("lm_head".to_string(), h));
-        }
+        self.visit_params_mut(&mut |name, part| {
+            if let PartMut::Linear(l) = part {
+                out.push((name.to_string(), l));
+            }
+        });
         out
     }
 
-    /// Every base parameter under its HF tensor name (LoRA tensors excluded).
+    /// Every base parameter under its HF tensor name (LoRA tensors excluded): the single
+    /// weights first, then the linear layers' weights and biases, each in walk order (the
+    /// order of the optimiser's variables, and so of its saved moments).
     pub fn params(&self) -> Vec<(String, &Param)> {
-        let mut out = vec![("model.embed_tokens.weight".to_string(), &self.embed_tokens)];
-        for (l, layer) in self.layers.iter().enumerate() {
-            let p = format!("model.layers.{l}");
-            out.push((
-                format!("{p}.input_layernorm.weight"),
-                &layer.input_layernorm,
-            ));
-            out.push((
-                format!("{p}.post_attention_layernorm.weight"),
-                &layer.post_attention_layernorm,
-            ));
-            if let Some(n) = &layer.self_attn.q_norm {
-                out.push((format!("{p}.self_attn.q_norm.weight"), n));
+        let mut single = Vec::new();
+        let mut linear = Vec::new();
+        self.visit_params(&mut |name, part| match part {
+            Part::Param(p) => single.push((format!("{name}.weight"), p)),
+            Part::Linear(l) => {
+                linear.push((format!("{name}.weight"), &l.weight));
+                if let Some(b) = &l.bias {
+                    linear.push((format!("{name}.bias"), b));
+                }
             }
-            if let Some(n) = &layer.self_attn.k_norm {
-                out.push((format!("{p}.self_attn.k_norm.weight"), n));
-            }
-        }
-        out.push(("model.norm.weight".to_string(), &self.norm));
-        for (name, lin) in self.linears() {
-            out.push((format!("{name}.weight"), &lin.weight));
-            if let Some(b) = &lin.bias {
-                out.push((format!("{name}.bias"), b));
-            }
-        }
-        out
+        });
+        single.extend(linear);
+        single
     }
 
     fn params_mut(&mut self) -> Vec<&mut Param> {
-        let mut out = vec![&mut self.embed_tokens, &mut self.norm];
-        for layer in self.layers.iter_mut() {
-            out.push(&mut layer.input_layernorm);
-            out.push(&mut layer.post_attention_layernorm);
-            let a = &mut layer.self_attn;
-            let m = &mut layer.mlp;
-            if let Some(n) = &mut a.q_norm {
-                out.push(n);
-            }
-            if let Some(n) = &mut a.k_norm {
-                out.push(n);
-            }
-            for lin in [
-                &mut a.q_proj,
-                &mut a.k_proj,
-                &mut a.v_proj,
-                &mut a.o_proj,
-                &mut m.gate_proj,
-                &mut m.up_proj,
-                &mut m.down_proj,
-            ] {
-                out.push(&mut lin.weight);
-                if let Some(b) = &mut lin.bias {
+        let mut out = Vec::new();
+        self.visit_params_mut(&mut |_, part| match part {
+            PartMut::Param(p) => out.push(p),
+            PartMut::Linear(l) => {
+                out.push(&mut l.weight);
+                if let Some(b) = &mut l.bias {
                     out.push(b);
                 }
             }
-        }
-        if let Some(h) = &mut self.lm_head {
-            out.push(&mut h.weight);
-            if let Some(b) = &mut h.bias {
-                out.push(b);
-            }
-        }
+        });
         out
     }
 
@@ -609,4 +416,54 @@ pub fn causal_lm_loss(
 /// Argmax over the last dimension of a (…, V) tensor.
 pub fn argmax_last(t: &Tensor) -> Result<Vec<u32>> {
     Ok(t.argmax(D::Minus1)?.flatten_all()?.to_vec1()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tiny::{tiny_config, TinySpec};
+
+    /// The walk over a built model meets exactly the tensors `tensor_shapes` lists (the
+    /// constructors' requests), in the same order and with the same shapes, for each family
+    /// with and without biases and a tied head.
+    #[test]
+    fn walk_meets_the_checkpoint_tensors_in_order() {
+        let spec = TinySpec {
+            vocab_size: 40,
+            hidden_size: 16,
+            intermediate_size: 24,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: 2,
+            head_dim: 4,
+            max_position_embeddings: 32,
+        };
+        for (model_type, bias, tie) in [
+            ("qwen3", false, true),
+            ("qwen2", false, false),
+            ("llama", true, false),
+        ] {
+            let mut cfg = tiny_config(&spec, 40, 0, None);
+            cfg.model_type = model_type.into();
+            cfg.attention_bias = bias;
+            cfg.tie_word_embeddings = tie;
+            let model = Model::random(cfg.clone(), 3, &Device::Cpu).unwrap();
+            let mut walked = Vec::new();
+            model.visit_params(&mut |name, part| match part {
+                Part::Param(p) => walked.push((format!("{name}.weight"), p.var.dims().to_vec())),
+                Part::Linear(l) => {
+                    walked.push((format!("{name}.weight"), l.weight.var.dims().to_vec()));
+                    if let Some(b) = &l.bias {
+                        walked.push((format!("{name}.bias"), b.var.dims().to_vec()));
+                    }
+                }
+            });
+            assert_eq!(walked, Model::tensor_shapes(&cfg).unwrap(), "{model_type}");
+            let mut names: Vec<String> = model.params().into_iter().map(|(n, _)| n).collect();
+            names.sort();
+            let mut want: Vec<String> = walked.into_iter().map(|(n, _)| n).collect();
+            want.sort();
+            assert_eq!(names, want, "{model_type}: params");
+        }
+    }
 }
