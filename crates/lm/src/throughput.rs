@@ -4,8 +4,8 @@
 
 use crate::error::LmError;
 use crate::error::Result;
-use crate::generation::{generate_group, SamplingConfig};
-use crate::lora::LoraConfig;
+use crate::generate::{generate_group, SamplingConfig};
+use crate::model::lora::LoraConfig;
 use crate::model::Model;
 use crate::optim::{AdamW, AdamWConfig};
 use crate::train_pass::PackedBatch;
@@ -133,13 +133,13 @@ pub fn measure(model: &Model, spec: &ThroughputSpec) -> Result<ThroughputReport>
 pub fn benchmark_model(name: Option<&str>, device: &candle_core::Device) -> Result<Model> {
     match name {
         None | Some("tiny") => {
-            let s = crate::tiny::TinySpec::default();
+            let s = crate::model::tiny::TinySpec::default();
             Model::random(
-                crate::tiny::tiny_config(&s, s.vocab_size, 0, Some(1)),
+                crate::model::tiny::tiny_config(&s, s.vocab_size, 0, Some(1)),
                 0,
                 device,
             )
         }
-        Some(p) => Ok(crate::weights::load_path(std::path::Path::new(p), device)?.0),
+        Some(p) => Ok(crate::model::weights::load_path(std::path::Path::new(p), device)?.0),
     }
 }

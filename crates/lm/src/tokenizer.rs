@@ -2,8 +2,8 @@
 //! the built-in model. One wrapper type carries the ids generation needs (EOS, BOS) and the
 //! chat template when the checkpoint has one.
 
-use crate::config::Config;
 use crate::error::{LmError, Result};
+use crate::model::config::Config;
 use std::path::Path;
 use tokenizers::models::bpe::{BpeTrainerBuilder, BPE};
 use tokenizers::models::TrainerWrapper;

@@ -3,9 +3,9 @@
 //! `Model::forward_hidden`.
 
 use super::source::{linear, param, TensorSource};
-use crate::config::{Config, Family};
 use crate::error::Result;
-use crate::linear::{Linear, Param};
+use crate::model::config::{Config, Family};
+use crate::model::linear::{Linear, Param};
 
 /// A parameter as a walk over the model meets it, under its HF module path
 /// (`model.layers.0.self_attn.q_proj`): one weight (the tensor `<path>.weight`) or a linear

@@ -5,17 +5,23 @@
 //! without candle and are tested against it.
 
 mod blocks;
+pub mod config;
+pub mod gguf;
+pub mod linear;
+pub mod lora;
+pub mod peft;
 mod source;
+pub mod tiny;
+pub mod weights;
 
 pub use blocks::{Attention, Layer, Mlp, Part, PartMut};
 
 use crate::attention::causal_attention;
 use crate::autograd::{self, RopeTable};
-use crate::config::{Config, Family};
 use crate::error::{LmError, Result};
-use crate::kv_cache::RowCache;
-use crate::linear::{Linear, Param};
-use crate::lora::LoraConfig;
+use crate::model::config::{Config, Family};
+use crate::model::linear::{Linear, Param};
+use crate::model::lora::LoraConfig;
 use candle_core::{DType, Device, Tensor, D};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -247,7 +253,8 @@ impl Model {
         Ok(e.reshape(shape)?)
     }
 
-    fn head(&self, h: &Tensor) -> Result<Tensor> {
+    /// Logits (…, V) of final hidden states (…, C).
+    pub(crate) fn head(&self, h: &Tensor) -> Result<Tensor> {
         Ok(match &self.lm_head {
             Some(lin) => lin.forward(h, None)?,
             None if self.embed_tokens.trainable => {
@@ -356,22 +363,6 @@ impl Model {
         let x = autograd::rms_norm(&x, &self.norm.t(), eps)?;
         Ok((x, kvs))
     }
-
-    /// Run a prompt (batch 1) and return its cache row plus the logits (V,) of its last token.
-    pub fn prefill(&self, prompt: &[u32]) -> Result<(RowCache, Vec<f32>)> {
-        if prompt.is_empty() {
-            return Err(LmError::Generation("empty prompt".into()));
-        }
-        let ids = Tensor::from_slice(prompt, (1, prompt.len()), &self.device)?;
-        let (h, kvs) = self.forward_hidden(&ids, None, None, true)?;
-        let last = h.narrow(1, prompt.len() - 1, 1)?;
-        let logits: Vec<f32> = self.head(&last)?.flatten_all()?.to_vec1()?;
-        let mut layers = Vec::with_capacity(kvs.len());
-        for (k, v) in kvs {
-            layers.push((k.flatten_all()?.to_vec1()?, v.flatten_all()?.to_vec1()?));
-        }
-        Ok((RowCache::new(layers, prompt.len()), logits))
-    }
 }
 
 /// Standard normal draw (Box–Muller), so initialisation depends only on the seed.
@@ -421,7 +412,7 @@ pub fn argmax_last(t: &Tensor) -> Result<Vec<u32>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tiny::{tiny_config, TinySpec};
+    use crate::model::tiny::{tiny_config, TinySpec};
 
     /// The walk over a built model meets exactly the tensors `tensor_shapes` lists (the
     /// constructors' requests), in the same order and with the same shapes, for each family

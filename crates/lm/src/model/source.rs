@@ -3,7 +3,7 @@
 
 use super::normal;
 use crate::error::{LmError, Result};
-use crate::linear::{Linear, Param};
+use crate::model::linear::{Linear, Param};
 use candle_core::{DType, Device, Tensor};
 use rand::rngs::StdRng;
 use std::collections::HashMap;

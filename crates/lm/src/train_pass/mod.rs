@@ -28,7 +28,7 @@ use forward::LoraActs;
 use crate::attention::PackedSeq;
 use crate::error::{LmError, Result};
 use crate::kernels::RopeTable;
-use crate::linear::{Linear, Param};
+use crate::model::linear::{Linear, Param};
 use crate::model::Model;
 use candle_core::{CpuStorage, Layout, Storage, Tensor};
 

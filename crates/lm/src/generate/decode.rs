@@ -11,11 +11,11 @@
 //! matmul.
 
 use crate::error::{LmError, Result};
+use crate::generate::kv_cache::{KvCache, RowCache};
 use crate::kernels::panels::{pack_panels, PANEL};
 use crate::kernels::q8::Q8Matrix;
 use crate::kernels::{add_assign, rope, Kernels};
-use crate::kv_cache::{KvCache, RowCache};
-use crate::linear::Linear;
+use crate::model::linear::Linear;
 use crate::model::Model;
 use rayon::prelude::*;
 
@@ -127,7 +127,7 @@ fn effective_weight(lin: &Linear) -> Result<Vec<f32>> {
     Ok(w.flatten_all()?.to_vec1::<f32>()?)
 }
 
-fn param_vec(p: &crate::linear::Param) -> Result<Vec<f32>> {
+fn param_vec(p: &crate::model::linear::Param) -> Result<Vec<f32>> {
     Ok(p.var.as_tensor().flatten_all()?.to_vec1::<f32>()?)
 }
 
@@ -528,7 +528,7 @@ impl DecodeWeights {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tiny::{tiny_config, TinySpec};
+    use crate::model::tiny::{tiny_config, TinySpec};
     use candle_core::Device;
 
     /// The step on every ISA this CPU runs agrees with the step on the portable kernels (the

@@ -3,8 +3,8 @@
 //! the other types candle reads), the tokenizer rebuilt from `tokenizer.ggml.*`, and q/k
 //! weights un-permuted for the half-split RoPE this model uses.
 
-use crate::config::{Config, RopeParameters, TokenIds};
 use crate::error::{LmError, Result};
+use crate::model::config::{Config, RopeParameters, TokenIds};
 use crate::model::Model;
 use crate::tokenizer::{bpe_from_vocab, Tokenizer};
 use candle_core::quantized::gguf_file::{Content, Value};

@@ -1,8 +1,8 @@
 //! Weights I/O in the Hugging Face layout: a directory with `config.json`, one or sharded
 //! `*.safetensors` (with `model.safetensors.index.json`) and `tokenizer.json`.
 
-use crate::config::Config;
 use crate::error::{LmError, Result};
+use crate::model::config::Config;
 use crate::model::Model;
 use crate::tokenizer::Tokenizer;
 use candle_core::{Device, Tensor};
@@ -100,7 +100,7 @@ pub fn load_path(path: &Path, device: &Device) -> Result<(Model, Tokenizer)> {
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("gguf"))
     {
-        crate::gguf::load_gguf(path, device)
+        crate::model::gguf::load_gguf(path, device)
     } else if path.is_dir() {
         load_hf(path, device)
     } else {

@@ -2,8 +2,8 @@
 //! parameters and a byte-level BPE trained on the caller's corpus (the task texts), saved in
 //! the HF layout so any HF tool can open it.
 
-use crate::config::{Config, RopeParameters, TokenIds};
 use crate::error::{LmError, Result};
+use crate::model::config::{Config, RopeParameters, TokenIds};
 use crate::model::Model;
 use crate::tokenizer::{train_bpe, Tokenizer};
 use candle_core::Device;

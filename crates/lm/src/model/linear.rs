@@ -1,7 +1,7 @@
 //! Parameters and the linear layer (optionally frozen, optionally carrying a LoRA adapter).
 
 use crate::autograd::{frozen_matmul, plain_matmul};
-use crate::lora::LoraLayer;
+use crate::model::lora::LoraLayer;
 use candle_core::{Result, Tensor, Var};
 use rand::rngs::StdRng;
 
