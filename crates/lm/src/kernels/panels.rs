@@ -23,6 +23,7 @@ pub fn pack_panels(w: &[f32], out_f: usize, in_f: usize) -> Vec<f32> {
 
 /// x (rows, in) transposed in tiles of 4 rows, (tile, in, 4), rows past `rows` zero: a kernel
 /// then reads the 4 values it broadcasts from one place, without bounds checks.
+#[inline]
 pub(super) fn transpose_tiles(x: &[f32], rows: usize, k: usize) -> Vec<[f32; TILE_ROWS]> {
     let mut xt = vec![[0f32; TILE_ROWS]; rows.div_ceil(TILE_ROWS) * k];
     for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
@@ -35,6 +36,7 @@ pub(super) fn transpose_tiles(x: &[f32], rows: usize, k: usize) -> Vec<[f32; TIL
 }
 
 /// Write the 16 outputs n0.. of a tile's rows (those below `rows`) into y (rows, n).
+#[inline]
 pub(super) fn store_tile(
     acc: &[[f32; PANEL]; TILE_ROWS],
     tile: usize,
