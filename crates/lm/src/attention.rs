@@ -42,9 +42,9 @@ fn mm(
         par,
     )
 }
-use crate::autograd::f32_data;
+use crate::autograd::{F32Op3, F32};
 use crate::kernels::{exp_f32, Kernels};
-use candle_core::{bail, CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{bail, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
 
@@ -482,29 +482,24 @@ struct FusedAttention {
     probs: OnceLock<Vec<Vec<f32>>>,
 }
 
-impl CustomOp3 for FusedAttention {
-    fn name(&self) -> &'static str {
-        "llmctrl-causal-attention"
-    }
+impl F32Op3 for FusedAttention {
+    const NAME: &'static str = "llmctrl-causal-attention";
 
-    fn cpu_fwd(
+    fn fwd(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let q = f32_data(s1, l1, self.name())?;
-        let k = f32_data(s2, l2, self.name())?;
-        let v = f32_data(s3, l3, self.name())?;
+        q: &[f32],
+        _: &Layout,
+        k: &[f32],
+        _: &Layout,
+        v: &[f32],
+        _: &Layout,
+    ) -> CResult<(Vec<f32>, Shape)> {
         let Dims { b, t, h, d, .. } = self.dims;
         let (out, probs) = forward_all(self.dims, q, k, v, self.scale, &self.mask, self.keep);
         if self.keep {
             let _ = self.probs.set(probs);
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, t, h * d))))
+        Ok((out, Shape::from((b, t, h * d))))
     }
 
     fn bwd(
@@ -566,13 +561,13 @@ pub fn causal_attention(
         }
     }
     let track = q.track_op() || k.track_op() || v.track_op();
-    let op = FusedAttention {
+    let op = F32(FusedAttention {
         dims: Dims { b, t, h, hkv, d },
         scale: scale as f32,
         mask: key_mask,
         keep: track,
         probs: OnceLock::new(),
-    };
+    });
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if track {
         q.apply_op3(&k, &v, op)

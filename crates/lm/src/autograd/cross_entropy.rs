@@ -1,9 +1,9 @@
 //! Cross-entropy per row: loss_i = w_i · (logsumexp(z_i) − z_i[t_i]), and its backward
 //! dz_i = g_i · w_i · (softmax(z_i) − onehot(t_i)).
 
-use super::{f32_data, CResult};
+use super::{CResult, F32Op1, F32Op2, F32};
 use crate::kernels::{exp_f32, for_rows, Kernels};
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{bail, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -12,13 +12,10 @@ struct CrossEntropy {
     weights: Arc<Vec<f32>>,
 }
 
-impl CustomOp1 for CrossEntropy {
-    fn name(&self) -> &'static str {
-        "llmctrl-cross-entropy"
-    }
+impl F32Op1 for CrossEntropy {
+    const NAME: &'static str = "llmctrl-cross-entropy";
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> CResult<(CpuStorage, Shape)> {
-        let z = f32_data(s, l, self.name())?;
+    fn fwd(&self, z: &[f32], l: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let v = *l.dims().last().unwrap_or(&1);
         let n = z.len() / v;
         if self.targets.len() != n || self.weights.len() != n {
@@ -43,17 +40,17 @@ impl CustomOp1 for CrossEntropy {
                 w * (kernels.log_sum_exp(zr) - zr[self.targets[r] as usize])
             })
             .collect();
-        Ok((CpuStorage::F32(out), Shape::from(n)))
+        Ok((out, Shape::from(n)))
     }
 
     fn bwd(&self, z: &Tensor, _res: &Tensor, g: &Tensor) -> CResult<Option<Tensor>> {
         let g = g.contiguous()?;
         Ok(Some(z.apply_op2_no_bwd(
             &g,
-            &CrossEntropyBwd {
+            &F32(CrossEntropyBwd {
                 targets: self.targets.clone(),
                 weights: self.weights.clone(),
-            },
+            }),
         )?))
     }
 }
@@ -64,20 +61,10 @@ struct CrossEntropyBwd {
     weights: Arc<Vec<f32>>,
 }
 
-impl CustomOp2 for CrossEntropyBwd {
-    fn name(&self) -> &'static str {
-        "llmctrl-cross-entropy-bwd"
-    }
+impl F32Op2 for CrossEntropyBwd {
+    const NAME: &'static str = "llmctrl-cross-entropy-bwd";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let z = f32_data(s1, l1, self.name())?;
-        let g = f32_data(s2, l2, self.name())?;
+    fn fwd(&self, z: &[f32], l1: &Layout, g: &[f32], _l2: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let v = *l1.dims().last().unwrap_or(&1);
         let mut out = vec![0f32; z.len()];
         let kernels = Kernels::detected();
@@ -93,7 +80,7 @@ impl CustomOp2 for CrossEntropyBwd {
             }
             o[self.targets[r] as usize] -= k;
         });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((out, l1.shape().clone()))
     }
 }
 
@@ -101,8 +88,8 @@ impl CustomOp2 for CrossEntropyBwd {
 /// A weight of 0 removes a row (prompt or padding token) from loss and gradient.
 pub fn cross_entropy_rows(logits: &Tensor, targets: &[u32], weights: &[f32]) -> CResult<Tensor> {
     let logits = logits.contiguous()?;
-    logits.apply_op1(CrossEntropy {
+    logits.apply_op1(F32(CrossEntropy {
         targets: Arc::new(targets.to_vec()),
         weights: Arc::new(weights.to_vec()),
-    })
+    }))
 }

@@ -4,29 +4,19 @@
 //! trained one. Here the backward pass writes dL/dx = g·W and, only when the weight trains,
 //! dL/dW = gᵀ·x straight into contiguous (N, in) and (out, in) buffers.
 
-use super::{f32_data, CResult};
+use super::{CResult, F32Op2, F32};
 use crate::kernels::matmul::{linear_dw, linear_dx, linear_fwd};
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{bail, Layout, Shape, Tensor};
 
 struct LinearOp {
     /// Compute dL/dW in the backward pass (false for a frozen weight).
     weight_grad: bool,
 }
 
-impl CustomOp2 for LinearOp {
-    fn name(&self) -> &'static str {
-        "llmctrl-linear"
-    }
+impl F32Op2 for LinearOp {
+    const NAME: &'static str = "llmctrl-linear";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_data(s1, l1, self.name())?;
-        let w = f32_data(s2, l2, self.name())?;
+    fn fwd(&self, x: &[f32], l1: &Layout, w: &[f32], l2: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let (rows, inp) = l1.shape().dims2()?;
         let (out, win) = l2.shape().dims2()?;
         if win != inp {
@@ -34,7 +24,7 @@ impl CustomOp2 for LinearOp {
         }
         let mut y = vec![0f32; rows * out];
         linear_fwd(x, w, rows, inp, out, &mut y);
-        Ok((CpuStorage::F32(y), Shape::from((rows, out))))
+        Ok((y, Shape::from((rows, out))))
     }
 
     fn bwd(
@@ -45,9 +35,9 @@ impl CustomOp2 for LinearOp {
         g: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
-        let dx = g.apply_op2_no_bwd(w, &LinearDx)?;
+        let dx = g.apply_op2_no_bwd(w, &F32(LinearDx))?;
         let dw = if self.weight_grad {
-            Some(g.apply_op2_no_bwd(x, &LinearDw)?)
+            Some(g.apply_op2_no_bwd(x, &F32(LinearDw))?)
         } else {
             None
         };
@@ -58,50 +48,30 @@ impl CustomOp2 for LinearOp {
 /// dL/dx = g (N, out) · W (out, in).
 struct LinearDx;
 
-impl CustomOp2 for LinearDx {
-    fn name(&self) -> &'static str {
-        "llmctrl-linear-dx"
-    }
+impl F32Op2 for LinearDx {
+    const NAME: &'static str = "llmctrl-linear-dx";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let g = f32_data(s1, l1, self.name())?;
-        let w = f32_data(s2, l2, self.name())?;
+    fn fwd(&self, g: &[f32], l1: &Layout, w: &[f32], l2: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dx = vec![0f32; rows * inp];
         linear_dx(g, w, rows, out, inp, &mut dx, false);
-        Ok((CpuStorage::F32(dx), Shape::from((rows, inp))))
+        Ok((dx, Shape::from((rows, inp))))
     }
 }
 
 /// dL/dW = gᵀ (out, N) · x (N, in).
 struct LinearDw;
 
-impl CustomOp2 for LinearDw {
-    fn name(&self) -> &'static str {
-        "llmctrl-linear-dw"
-    }
+impl F32Op2 for LinearDw {
+    const NAME: &'static str = "llmctrl-linear-dw";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let g = f32_data(s1, l1, self.name())?;
-        let x = f32_data(s2, l2, self.name())?;
+    fn fwd(&self, g: &[f32], l1: &Layout, x: &[f32], l2: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let (rows, out) = l1.shape().dims2()?;
         let (_, inp) = l2.shape().dims2()?;
         let mut dw = vec![0f32; out * inp];
         linear_dw(g, x, rows, out, inp, &mut dw, false);
-        Ok((CpuStorage::F32(dw), Shape::from((out, inp))))
+        Ok((dw, Shape::from((out, inp))))
     }
 }
 
@@ -111,7 +81,7 @@ fn linear(x: &Tensor, weight: &Tensor, weight_grad: bool) -> CResult<Tensor> {
     let out = weight.dim(0)?;
     let x2 = x.reshape(((), inp))?.contiguous()?;
     let weight = weight.contiguous()?;
-    let op = LinearOp { weight_grad };
+    let op = F32(LinearOp { weight_grad });
     let y = if x2.track_op() || (weight_grad && weight.track_op()) {
         x2.apply_op2(&weight, op)?
     } else {

@@ -1,9 +1,9 @@
 //! Rotary position embedding as an autograd op: the rotation by −θ is the transpose of the
 //! rotation by θ, hence its backward pass. The tables and the kernel are `kernels::rope`.
 
-use super::{f32_data, CResult};
+use super::{CResult, F32Op1, F32};
 use crate::kernels::RopeTable;
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, Tensor};
+use candle_core::{bail, Layout, Shape, Tensor};
 
 impl RopeTable {
     /// Rotate `x` of shape (B, T, H, D), B·T equal to the number of positions of the table.
@@ -18,11 +18,11 @@ impl RopeTable {
                 2 * self.half
             );
         }
-        x.apply_op1(RopeOp {
+        x.apply_op1(F32(RopeOp {
             table: self.clone(),
             heads: dims[2],
             inverse: false,
-        })
+        }))
     }
 }
 
@@ -33,25 +33,22 @@ struct RopeOp {
     inverse: bool,
 }
 
-impl CustomOp1 for RopeOp {
-    fn name(&self) -> &'static str {
-        "llmctrl-rope"
-    }
+impl F32Op1 for RopeOp {
+    const NAME: &'static str = "llmctrl-rope";
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_data(s, l, self.name())?;
+    fn fwd(&self, x: &[f32], l: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let mut out = vec![0f32; x.len()];
         self.table.rotate(x, self.heads, self.inverse, &mut out);
-        Ok((CpuStorage::F32(out), l.shape().clone()))
+        Ok((out, l.shape().clone()))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> CResult<Option<Tensor>> {
         let g = g.contiguous()?;
-        let inv = RopeOp {
+        let inv = F32(RopeOp {
             table: self.table.clone(),
             heads: self.heads,
             inverse: !self.inverse,
-        };
+        });
         Ok(Some(g.apply_op1_no_bwd(&inv)?))
     }
 }

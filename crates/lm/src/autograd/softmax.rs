@@ -1,8 +1,8 @@
 //! Attention softmax with the scale, the causal mask and the key-padding mask folded in.
 
-use super::{f32_data, CResult};
+use super::{CResult, F32Op1, F32Op2, F32};
 use crate::kernels::{exp_f32, for_rows};
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{bail, Layout, Shape, Tensor};
 use std::sync::Arc;
 
 /// Which keys each query row may see.
@@ -23,13 +23,10 @@ struct MaskedSoftmax {
     mask: AttnMask,
 }
 
-impl CustomOp1 for MaskedSoftmax {
-    fn name(&self) -> &'static str {
-        "llmctrl-masked-softmax"
-    }
+impl F32Op1 for MaskedSoftmax {
+    const NAME: &'static str = "llmctrl-masked-softmax";
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_data(s, l, self.name())?;
+    fn fwd(&self, x: &[f32], l: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let tk = *l.dims().last().unwrap_or(&1);
         let m = &self.mask;
         if let Some(km) = &m.key_mask {
@@ -76,14 +73,15 @@ impl CustomOp1 for MaskedSoftmax {
                 *v *= inv;
             }
         });
-        Ok((CpuStorage::F32(out), l.shape().clone()))
+        Ok((out, l.shape().clone()))
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, g: &Tensor) -> CResult<Option<Tensor>> {
         let g = g.contiguous()?;
-        Ok(Some(
-            res.apply_op2_no_bwd(&g, &SoftmaxBwd { scale: self.scale })?,
-        ))
+        Ok(Some(res.apply_op2_no_bwd(
+            &g,
+            &F32(SoftmaxBwd { scale: self.scale }),
+        )?))
     }
 }
 
@@ -92,20 +90,10 @@ struct SoftmaxBwd {
     scale: f32,
 }
 
-impl CustomOp2 for SoftmaxBwd {
-    fn name(&self) -> &'static str {
-        "llmctrl-softmax-bwd"
-    }
+impl F32Op2 for SoftmaxBwd {
+    const NAME: &'static str = "llmctrl-softmax-bwd";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let y = f32_data(s1, l1, self.name())?;
-        let g = f32_data(s2, l2, self.name())?;
+    fn fwd(&self, y: &[f32], l1: &Layout, g: &[f32], _l2: &Layout) -> CResult<(Vec<f32>, Shape)> {
         let n = *l1.dims().last().unwrap_or(&1);
         let scale = self.scale;
         let mut out = vec![0f32; y.len()];
@@ -117,7 +105,7 @@ impl CustomOp2 for SoftmaxBwd {
                 o[j] = scale * yr[j] * (gr[j] - dot);
             }
         });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((out, l1.shape().clone()))
     }
 }
 
@@ -125,8 +113,8 @@ impl CustomOp2 for SoftmaxBwd {
 /// entries are exactly 0.
 pub fn masked_softmax(x: &Tensor, scale: f64, mask: AttnMask) -> CResult<Tensor> {
     let x = x.contiguous()?;
-    x.apply_op1(MaskedSoftmax {
+    x.apply_op1(F32(MaskedSoftmax {
         scale: scale as f32,
         mask,
-    })
+    }))
 }
