@@ -9,7 +9,7 @@
 //! for the backward pass, which produces dq, dk and dv with four more chunked products.
 //! Blocks run in parallel on rayon; each product is a single-threaded `gemm` call.
 
-use crate::matmul::{mm_with, Kernel, View};
+use crate::kernels::matmul::{mm_with, Gemm, View};
 
 /// The small per-chunk products of attention (k or n = head_dim) go to the gemm crate: the
 /// AVX-512 kernel packs a transposed operand per call, which costs as much as these products.
@@ -28,7 +28,7 @@ fn mm(
     par: bool,
 ) {
     mm_with(
-        Kernel::GemmCrate,
+        Gemm::Crate,
         dst,
         off,
         rs,
@@ -42,8 +42,9 @@ fn mm(
         par,
     )
 }
-use crate::ops::{exp_f32, exp_sub_sum, f32_data, max_f32};
-use candle_core::{bail, CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use crate::autograd::{F32Op3, F32};
+use crate::kernels::{exp_f32, Kernels};
+use candle_core::{bail, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
 
@@ -105,6 +106,7 @@ fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
         d,
         ..
     } = bl;
+    let kernels = Kernels::detected();
     let mut o = vec![0f32; rep * tq * d];
     // Without a backward pass one chunk of probabilities at a time is enough.
     let mut p = vec![
@@ -140,8 +142,8 @@ fn block_forward(bl: Block, scale: f32, keep: bool) -> (Vec<f32>, Vec<f32>) {
                 let visible = &mut row[..=pos];
                 if pos < first_pad {
                     // Every key up to the query is a real token (right padding).
-                    let max = max_f32(visible);
-                    let inv = 1.0 / exp_sub_sum(visible, max);
+                    let max = kernels.max_f32(visible);
+                    let inv = 1.0 / kernels.exp_sub_sum(visible, max);
                     visible.iter_mut().for_each(|s| *s *= inv);
                     continue;
                 }
@@ -480,29 +482,24 @@ struct FusedAttention {
     probs: OnceLock<Vec<Vec<f32>>>,
 }
 
-impl CustomOp3 for FusedAttention {
-    fn name(&self) -> &'static str {
-        "llmctrl-causal-attention"
-    }
+impl F32Op3 for FusedAttention {
+    const NAME: &'static str = "llmctrl-causal-attention";
 
-    fn cpu_fwd(
+    fn fwd(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let q = f32_data(s1, l1, self.name())?;
-        let k = f32_data(s2, l2, self.name())?;
-        let v = f32_data(s3, l3, self.name())?;
+        q: &[f32],
+        _: &Layout,
+        k: &[f32],
+        _: &Layout,
+        v: &[f32],
+        _: &Layout,
+    ) -> CResult<(Vec<f32>, Shape)> {
         let Dims { b, t, h, d, .. } = self.dims;
         let (out, probs) = forward_all(self.dims, q, k, v, self.scale, &self.mask, self.keep);
         if self.keep {
             let _ = self.probs.set(probs);
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, t, h * d))))
+        Ok((out, Shape::from((b, t, h * d))))
     }
 
     fn bwd(
@@ -564,13 +561,13 @@ pub fn causal_attention(
         }
     }
     let track = q.track_op() || k.track_op() || v.track_op();
-    let op = FusedAttention {
+    let op = F32(FusedAttention {
         dims: Dims { b, t, h, hkv, d },
         scale: scale as f32,
         mask: key_mask,
         keep: track,
         probs: OnceLock::new(),
-    };
+    });
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if track {
         q.apply_op3(&k, &v, op)
