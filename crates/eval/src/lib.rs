@@ -7,6 +7,7 @@
 //! - [`output`]: `eval/summary.json` and `eval/per_state.jsonl`, written atomically.
 //! - [`logs`]: readers of the SFT and GRPO training logs.
 //! - [`plots`]: the paper's figures as PNG and SVG.
+//! - [`run_dir`]: the layout of a run directory ([`RunDir`]).
 //! - [`report`]: `report/index.html` and `report/README.md` of a run directory.
 //! - [`degradation`]: final error and J ratio against the size of a perturbation, from
 //!   several evaluations (`llmctrl report --eval`).
@@ -29,6 +30,7 @@ pub mod plant;
 pub mod plots;
 pub mod report;
 pub mod rewards;
+pub mod run_dir;
 pub mod shield;
 pub mod smoke;
 pub mod starts;
@@ -45,6 +47,7 @@ pub use error::EvalError;
 pub use evaluate::{evaluate, Answer, EvalOptions, Evaluation, StateMetrics, StateResult};
 pub use output::{read, write, EvalFiles};
 pub use report::{write_report, ReportFiles};
+pub use run_dir::{RunDir, Stage};
 pub use smoke::{smoke_check, SmokeReport};
 pub use stats::Stats;
 pub use summary::{ControllerSummary, Summary};

@@ -16,6 +16,7 @@ use crate::output::{read, write_atomic, SUMMARY_FILE, SYSTEM_FILE};
 use crate::plots::{
     final_error_histogram, grpo_reward_curve, sft_loss_curve, trajectories, PlotFiles,
 };
+use crate::run_dir::RunDir;
 use crate::stats::Stats;
 use crate::summary::{ControllerSummary, Summary};
 
@@ -49,9 +50,10 @@ pub fn discover(run_dir: &Path) -> RunLayout {
         run_dir: run_dir.to_path_buf(),
         ..Default::default()
     };
-    let cfg = run_dir.join("config.toml");
+    let run = RunDir::new(run_dir);
+    let cfg = run.config();
     lay.config = cfg.is_file().then_some(cfg);
-    let eval = run_dir.join("eval");
+    let eval = run.eval();
     if eval.join(SUMMARY_FILE).is_file() {
         lay.evals.push(eval.clone());
     }
@@ -60,7 +62,7 @@ pub fn discover(run_dir: &Path) -> RunLayout {
             lay.evals.push(sub);
         }
     }
-    let logs = run_dir.join("logs");
+    let logs = run.logs();
     let mut files = Vec::new();
     for p in sorted_entries(&logs) {
         if p.is_dir() {
@@ -88,7 +90,8 @@ pub fn discover(run_dir: &Path) -> RunLayout {
 
 /// A label for a log file: its stem, with the subdirectory for per-system logs.
 fn log_label(run_dir: &Path, p: &Path) -> String {
-    let rel = p.strip_prefix(run_dir.join("logs")).unwrap_or(p);
+    let logs = RunDir::new(run_dir).logs();
+    let rel = p.strip_prefix(&logs).unwrap_or(p);
     rel.with_extension("")
         .to_string_lossy()
         .replace(['/', '\\'], "_")
@@ -184,12 +187,13 @@ fn system_of(name: &str, eval_dir: &Path, run_dir: &Path) -> Option<Box<dyn Syst
 /// Reads the run in `run_dir` and writes `report/index.html`, `report/README.md` and
 /// `report/plots/`.
 pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
+    let run = RunDir::new(run_dir);
     let lay = discover(run_dir);
     if lay.evals.is_empty() {
         return Err(EvalError::Missing(format!(
             "{}: no eval/summary.json (nor eval/<system>/summary.json); run `llmctrl eval --out {}` first",
             run_dir.display(),
-            run_dir.join("eval").display()
+            run.eval().display()
         )));
     }
     let evals = lay
@@ -203,8 +207,8 @@ pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
             })
         })
         .collect::<Result<Vec<_>, EvalError>>()?;
-    let report_dir = run_dir.join("report");
-    let plots = write_plots(&lay, &evals, &report_dir.join("plots"))?;
+    let report_dir = run.report();
+    let plots = write_plots(&lay, &evals, &run.plots())?;
     let config = match &lay.config {
         Some(p) => Some(std::fs::read_to_string(p).map_err(|e| EvalError::io(p, e))?),
         None => None,

@@ -7,6 +7,7 @@ use crate::error::EvalError;
 use crate::logs::{read_grpo, read_sft};
 use crate::output::read;
 use crate::report::discover;
+use crate::run_dir::RunDir;
 
 /// The PNG file signature (RFC 2083 §12.11).
 pub const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
@@ -91,7 +92,7 @@ pub fn smoke_check(run_dir: &Path) -> Result<SmokeReport, EvalError> {
         read_grpo(p)?;
         out.logs.push(p.clone());
     }
-    let report = run_dir.join("report");
+    let report = RunDir::new(run_dir).report();
     let html_path = report.join("index.html");
     let md_path = report.join("README.md");
     let html = std::fs::read_to_string(&html_path).map_err(|e| EvalError::io(&html_path, e))?;
@@ -99,7 +100,7 @@ pub fn smoke_check(run_dir: &Path) -> Result<SmokeReport, EvalError> {
     if !html.contains("<table") {
         return Err(fail(format!("{}: no summary table", html_path.display())));
     }
-    let plots = report.join("plots");
+    let plots = RunDir::new(run_dir).plots();
     let mut entries: Vec<PathBuf> = std::fs::read_dir(&plots)
         .map_err(|e| EvalError::io(&plots, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))

@@ -362,14 +362,19 @@ pub fn write_jsonl(path: &Path, records: &[Record]) -> Result<(), TaskError> {
     crate::atomic::write_atomic(path, &out).map_err(io)
 }
 
+/// The train split of a dataset directory.
+pub const TRAIN_FILE: &str = "train.jsonl";
+/// The eval split of a dataset directory.
+pub const EVAL_FILE: &str = "eval.jsonl";
+
 /// Writes `train.jsonl` and `eval.jsonl` into `dir` (created if missing).
 pub fn write_dataset(dir: &Path, data: &Dataset) -> Result<(), TaskError> {
     std::fs::create_dir_all(dir).map_err(|e| TaskError::Io {
         path: dir.display().to_string(),
         why: e.to_string(),
     })?;
-    write_jsonl(&dir.join("train.jsonl"), &data.train)?;
-    write_jsonl(&dir.join("eval.jsonl"), &data.eval)
+    write_jsonl(&dir.join(TRAIN_FILE), &data.train)?;
+    write_jsonl(&dir.join(EVAL_FILE), &data.eval)
 }
 
 /// Reads records from a JSON-lines file; blank lines are skipped, a bad line is an error that

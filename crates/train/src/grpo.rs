@@ -324,21 +324,8 @@ fn sampling_config(cfg: &GrpoConfig, seed: u64) -> SamplingConfig {
     }
 }
 
-/// Where a GRPO run writes.
-#[derive(Debug, Clone)]
-pub struct GrpoPaths {
-    pub out: PathBuf,
-    pub log: PathBuf,
-}
-
-impl GrpoPaths {
-    pub fn checkpoint(&self) -> PathBuf {
-        self.out.join("checkpoint")
-    }
-    pub fn report(&self) -> PathBuf {
-        self.out.join("report.json")
-    }
-}
+/// Where a GRPO run writes: its stage directory and its log.
+pub type GrpoPaths = crate::stage_dir::StagePaths;
 
 fn mean(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));

@@ -13,6 +13,7 @@ pub mod policy;
 pub mod pretrain;
 pub mod schedule;
 pub mod sft;
+pub mod stage_dir;
 pub mod step;
 
 pub use config::{GrpoConfig, Preset, PretrainConfig, SftConfig};

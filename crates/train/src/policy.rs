@@ -12,6 +12,7 @@ use llmctrl_lm::{LoraConfig, Model, Tokenizer};
 use thiserror::Error;
 
 use crate::config::LoraSettings;
+use crate::stage_dir::{ADAPTER_DIR, MODEL_DIR};
 
 #[derive(Debug, Error)]
 pub enum PolicyError {
@@ -149,11 +150,11 @@ impl Policy {
     /// Saves the trained policy under `dir`: `adapter/` (PEFT) or `model/` (HF).
     pub fn save(&self, dir: &Path) -> Result<PathBuf, PolicyError> {
         if self.lora {
-            let out = dir.join("adapter");
+            let out = dir.join(ADAPTER_DIR);
             self.model.save_lora(&out, Some(&self.base))?;
             Ok(out)
         } else {
-            let out = dir.join("model");
+            let out = dir.join(MODEL_DIR);
             llmctrl_lm::save_pretrained(&self.model, &self.tok, &out)?;
             Ok(out)
         }
@@ -166,7 +167,7 @@ impl Policy {
         base: Option<&str>,
         device: &Device,
     ) -> Result<Self, PolicyError> {
-        let adapter = dir.join("adapter");
+        let adapter = dir.join(ADAPTER_DIR);
         if adapter.join("adapter_config.json").exists() {
             let recorded = read_adapter_base(&adapter)?;
             let base_spec = base.map(str::to_string).or(recorded).ok_or_else(|| {
@@ -180,7 +181,7 @@ impl Policy {
             p.lora = true;
             return Ok(p);
         }
-        let model_dir = dir.join("model");
+        let model_dir = dir.join(MODEL_DIR);
         if model_dir.join("config.json").exists() {
             let (model, tok) = llmctrl_lm::load_hf(&model_dir, device)?;
             return Ok(Self {

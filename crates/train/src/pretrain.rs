@@ -55,7 +55,7 @@ pub struct PretrainReport {
 
 /// Where a pretraining run writes: the stage layout of SFT (`checkpoint/`, `report.json`,
 /// the saved model, and the log).
-pub type PretrainPaths = crate::sft::SftPaths;
+pub type PretrainPaths = crate::stage_dir::StagePaths;
 
 /// Where the scored part of a compact answer starts: after the plan line's first word. The
 /// `<REASONING>` tag and `Plan:` go with the prompt, so the corpus never teaches that a

@@ -482,23 +482,8 @@ fn evaluate(
     })
 }
 
-/// Where an SFT run writes.
-#[derive(Debug, Clone)]
-pub struct SftPaths {
-    /// The stage directory: `checkpoint/`, the saved policy and `report.json`.
-    pub out: PathBuf,
-    /// `logs/sft.jsonl`.
-    pub log: PathBuf,
-}
-
-impl SftPaths {
-    pub fn checkpoint(&self) -> PathBuf {
-        self.out.join("checkpoint")
-    }
-    pub fn report(&self) -> PathBuf {
-        self.out.join("report.json")
-    }
-}
+/// Where an SFT run writes: its stage directory and its log.
+pub type SftPaths = crate::stage_dir::StagePaths;
 
 /// Runs SFT on `policy` (already prepared for training: LoRA added or all weights trainable).
 #[allow(clippy::too_many_arguments)]

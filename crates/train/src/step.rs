@@ -178,7 +178,7 @@ pub fn write_report<T: serde::Serialize>(path: &Path, report: &T) -> Result<(), 
 
 /// Reads the `report.json` a finished stage wrote in `dir`.
 pub fn read_report<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, TrainError> {
-    let p = dir.join("report.json");
+    let p = crate::stage_dir::report(dir);
     let text = std::fs::read_to_string(&p)
         .map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", p.display())))

@@ -53,8 +53,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.out.display()
         )));
     }
-    let train = args.out.join("train.jsonl");
-    let eval = args.out.join("eval.jsonl");
+    let train = args.out.join(llmctrl_tasks::dataset::TRAIN_FILE);
+    let eval = args.out.join(llmctrl_tasks::dataset::EVAL_FILE);
     if !args.force && (train.exists() || eval.exists()) {
         return Err(input_error(format!(
             "--out {} already holds a dataset: pass --force to replace it, or choose another --out",

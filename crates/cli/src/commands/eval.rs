@@ -159,7 +159,7 @@ fn default_name(spec: &str, adapter: Option<&Path>) -> String {
 
 fn eval_file(data: &Path) -> PathBuf {
     if data.is_dir() {
-        data.join("eval.jsonl")
+        data.join(llmctrl_tasks::dataset::EVAL_FILE)
     } else {
         data.to_path_buf()
     }

@@ -86,7 +86,7 @@ pub fn grpo_stage(
     policy.model.set_all_trainable(!policy.lora);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     llmctrl_train::checkpoint::write_atomic(
-        &out.join("config.toml"),
+        &llmctrl_train::stage_dir::config(out),
         toml::to_string(cfg)?.as_bytes(),
     )?;
     let paths = GrpoPaths {
@@ -116,10 +116,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     )?;
     config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
     let start = super::guard::stage_out(&args.out, "GRPO", &cfg, args.resume, args.force)?;
-    let log = args
-        .log
-        .clone()
-        .unwrap_or_else(|| args.out.join("logs").join("grpo.jsonl"));
+    let log = args.log.clone().unwrap_or_else(|| {
+        llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Grpo)
+    });
     let report = grpo_stage(
         &task,
         &args.model,

@@ -12,6 +12,8 @@
 
 use std::path::Path;
 
+use llmctrl_train::stage_dir;
+
 use crate::input::input_error;
 
 /// How a stage command was asked to treat its output directory.
@@ -44,8 +46,8 @@ pub fn stage_out<T: serde::Serialize>(
             out.display()
         )));
     }
-    let finished = out.join("report.json").exists();
-    let checkpoint = llmctrl_train::checkpoint::exists(&out.join("checkpoint"));
+    let finished = stage_dir::finished(out);
+    let checkpoint = llmctrl_train::checkpoint::exists(&stage_dir::checkpoint(out));
     if resume {
         if !checkpoint {
             return Err(input_error(format!(
@@ -58,14 +60,14 @@ pub fn stage_out<T: serde::Serialize>(
                 }
             )));
         }
-        same_config(&out.join("config.toml"), cfg)?;
+        same_config(&stage_dir::config(out), cfg)?;
         return Ok(Start::Resume);
     }
     if force {
-        for dir in ["checkpoint", "checkpoint.prev"] {
-            remove(&out.join(dir))?;
-        }
-        remove(&out.join("report.json"))?;
+        let checkpoint = stage_dir::checkpoint(out);
+        remove(&checkpoint)?;
+        remove(&llmctrl_train::checkpoint::previous(&checkpoint))?;
+        remove(&stage_dir::report(out))?;
         return Ok(Start::Fresh);
     }
     if finished {

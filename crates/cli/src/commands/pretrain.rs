@@ -66,7 +66,7 @@ pub fn pretrain_stage(
     let device = Device::Cpu;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     llmctrl_train::checkpoint::write_atomic(
-        &out.join("config.toml"),
+        &llmctrl_train::stage_dir::config(out),
         toml::to_string(cfg)?.as_bytes(),
     )?;
     let mut policy: Policy = base_policy(
@@ -139,9 +139,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &eval,
         &cfg,
         &args.out,
-        args.log
-            .clone()
-            .unwrap_or_else(|| args.out.join("logs").join("pretrain.jsonl")),
+        args.log.clone().unwrap_or_else(|| {
+            llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Pretrain)
+        }),
         start == super::guard::Start::Resume,
         !args.json,
     )?;

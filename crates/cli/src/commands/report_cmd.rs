@@ -38,7 +38,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     run.display()
                 )));
             }
-            (write_report(run), run.join("report/plots"))
+            (write_report(run), llmctrl_eval::RunDir::new(run).plots())
         }
         (None, Some(out)) => {
             if out.exists() && !out.is_dir() {

@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use llmctrl_eval::{Controller, EvalOptions, ModelPolicy};
+use llmctrl_eval::{Controller, EvalOptions, ModelPolicy, RunDir, Stage};
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{GenerateOptions, Task};
 use llmctrl_train::config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
-use llmctrl_train::Policy;
+use llmctrl_train::{stage_dir, Policy};
 use serde::Serialize;
 
 use super::grpo::grpo_stage;
@@ -73,8 +73,8 @@ struct RunConfig<'a> {
     grpo: &'a GrpoConfig,
 }
 
-fn stage(name: &str, run_dir: &Path) {
-    eprintln!("== {name} ({})", run_dir.display());
+fn stage(name: &str, run: &RunDir) {
+    eprintln!("== {name} ({})", run.root().display());
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -103,13 +103,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// Refuses to continue a run of a system file whose text has changed since the run began
 /// (its data and models are of the old system), then keeps the text as `DIR/system.toml`.
-fn keep_system_file(file: &SystemFile, dir: &Path) -> anyhow::Result<()> {
-    let copy = dir.join(llmctrl_eval::output::SYSTEM_FILE);
+fn keep_system_file(file: &SystemFile, run: &RunDir) -> anyhow::Result<()> {
+    let copy = run.system_file();
     if let Ok(old) = std::fs::read_to_string(&copy) {
         if old != file.text {
             return Err(input_error(format!(
                 "{} was started with another version of {} (its copy is {}): restore the file, or start over in another --out",
-                dir.display(),
+                run.root().display(),
                 file.path,
                 copy.display()
             )));
@@ -121,6 +121,7 @@ fn keep_system_file(file: &SystemFile, dir: &Path) -> anyhow::Result<()> {
 }
 
 fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> anyhow::Result<()> {
+    let run = RunDir::new(dir);
     let system = loaded.sys.name();
     let task = Task::from_system(loaded.sys);
     let full = args.model == "tiny";
@@ -168,19 +169,16 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     };
     // A run directory continues only the run it holds: other settings would mix two runs'
     // stages in one report.
-    super::guard::same_config(&dir.join("config.toml"), &cfg)?;
+    super::guard::same_config(&run.config(), &cfg)?;
     if let Some(file) = &loaded.file {
-        keep_system_file(file, dir)?;
+        keep_system_file(file, &run)?;
     }
-    llmctrl_train::checkpoint::write_atomic(
-        &dir.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
+    llmctrl_train::checkpoint::write_atomic(&run.config(), toml::to_string(&cfg)?.as_bytes())?;
     let mut times: Vec<(&str, f64)> = Vec::new();
 
-    let data_dir = dir.join("data");
-    if !data_dir.join("eval.jsonl").exists() {
-        stage("data", dir);
+    let data_dir = run.data();
+    if !data_dir.join(llmctrl_tasks::dataset::EVAL_FILE).exists() {
+        stage("data", &run);
         let t = Instant::now();
         let data = task.generate(&GenerateOptions {
             samples,
@@ -193,21 +191,20 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     }
     let (train, eval) = read_data(&data_dir, system)?;
     let device = Device::Cpu;
-    let logs = dir.join("logs");
 
-    let pretrain_dir = dir.join("pretrain");
+    let pretrain_dir = run.stage(Stage::Pretrain);
     let pretrained = full && pretrain_cfg.total_steps() > 0;
-    if pretrained && !pretrain_dir.join("report.json").exists() {
-        stage("pretrain", dir);
+    if pretrained && !stage_dir::finished(&pretrain_dir) {
+        stage("pretrain", &run);
         let t = Instant::now();
-        let resume = pretrain_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&pretrain_dir).exists();
         let r = pretrain_stage(
             &task,
             &train,
             &eval,
             &pretrain_cfg,
             &pretrain_dir,
-            logs.join("pretrain.jsonl"),
+            run.log(Stage::Pretrain),
             resume,
             true,
         )?;
@@ -223,13 +220,13 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         );
         times.push(("pretrain", t.elapsed().as_secs_f64()));
     }
-    let init = pretrained.then(|| pretrain_dir.join("model"));
+    let init = pretrained.then(|| pretrain_dir.join(stage_dir::MODEL_DIR));
 
-    let sft_dir = dir.join("sft");
-    if !sft_dir.join("report.json").exists() {
-        stage("sft", dir);
+    let sft_dir = run.stage(Stage::Sft);
+    if !stage_dir::finished(&sft_dir) {
+        stage("sft", &run);
         let t = Instant::now();
-        let resume = sft_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&sft_dir).exists();
         let r = sft_stage(
             &task,
             &args.model,
@@ -238,7 +235,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
             &eval,
             &sft_cfg,
             &sft_dir,
-            logs.join("sft.jsonl"),
+            run.log(Stage::Sft),
             resume,
             true,
         )?;
@@ -257,11 +254,11 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     }
     let base = (!full).then_some(args.model.as_str());
 
-    let grpo_dir = dir.join("grpo");
-    if !grpo_dir.join("report.json").exists() {
-        stage("grpo", dir);
+    let grpo_dir = run.stage(Stage::Grpo);
+    if !stage_dir::finished(&grpo_dir) {
+        stage("grpo", &run);
         let t = Instant::now();
-        let resume = grpo_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&grpo_dir).exists();
         // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
         let ignore_gate = args.ignore_gate || preset == Preset::Smoke;
         let r = grpo_stage(
@@ -272,7 +269,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
             &eval,
             &grpo_cfg,
             &grpo_dir,
-            logs.join("grpo.jsonl"),
+            run.log(Stage::Grpo),
             resume,
             ignore_gate,
             true,
@@ -284,16 +281,17 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         times.push(("grpo", t.elapsed().as_secs_f64()));
     }
 
-    let eval_dir = dir.join("eval");
-    if !eval_dir.join("summary.json").exists() {
-        stage("eval", dir);
+    let eval_dir = run.eval();
+    if !eval_dir.join(llmctrl_eval::output::SUMMARY_FILE).exists() {
+        stage("eval", &run);
         let t = Instant::now();
         let mut controllers = vec![Controller::Expert, Controller::Zero];
-        for (name, stage_dir) in [("sft", &sft_dir), ("grpo", &grpo_dir)] {
-            let p = Policy::load_trained(stage_dir, base, &device)?;
-            let source = stage_dir.display().to_string();
+        for trained in [Stage::Sft, Stage::Grpo] {
+            let trained_dir = run.stage(trained);
+            let p = Policy::load_trained(&trained_dir, base, &device)?;
+            let source = trained_dir.display().to_string();
             controllers.push(Controller::model(
-                ModelPolicy::new(name, &source, p.model, p.tok)
+                ModelPolicy::new(trained.name(), &source, p.model, p.tok)
                     .with_max_new_tokens(sft_cfg.eval_max_new_tokens),
             ));
         }
@@ -312,7 +310,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         llmctrl_eval::write(&evaluation, &eval_dir)?;
         times.push(("eval", t.elapsed().as_secs_f64()));
     }
-    stage("report", dir);
+    stage("report", &run);
     let files = llmctrl_eval::write_report(dir)?;
     for (s, secs) in &times {
         eprintln!("time {s}: {secs:.1} s");

@@ -77,7 +77,8 @@ pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<R
         }
         Ok(recs)
     };
-    Ok((read("train.jsonl")?, read("eval.jsonl")?))
+    use llmctrl_tasks::dataset::{EVAL_FILE, TRAIN_FILE};
+    Ok((read(TRAIN_FILE)?, read(EVAL_FILE)?))
 }
 
 /// The preset's config with the keys of `file` laid over it. The merge goes through JSON,
@@ -196,7 +197,7 @@ pub fn sft_stage(
         &device,
     )?;
     llmctrl_train::checkpoint::write_atomic(
-        &out.join("config.toml"),
+        &llmctrl_train::stage_dir::config(out),
         toml::to_string(cfg)?.as_bytes(),
     )?;
     policy.prepare_training(cfg.lora.as_ref(), cfg.seed)?;
@@ -256,10 +257,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     )?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
     let start = super::guard::stage_out(&args.out, "SFT", &cfg, args.resume, args.force)?;
-    let log = args
-        .log
-        .clone()
-        .unwrap_or_else(|| args.out.join("logs").join("sft.jsonl"));
+    let log = args.log.clone().unwrap_or_else(|| {
+        llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Sft)
+    });
     let report = sft_stage(
         &task,
         &args.model,
