@@ -88,7 +88,7 @@ fn train(e: &TrainError) -> i32 {
 
 fn policy(e: &PolicyError) -> i32 {
     match e {
-        PolicyError::Lm(l) => lm(l),
+        PolicyError::Lm(l) | PolicyError::Adapter { source: l, .. } => lm(l),
         PolicyError::Invalid(_) => INPUT,
         PolicyError::Candle(_) => FAILURE,
     }

@@ -4,6 +4,7 @@ mod commands;
 mod endpoint;
 mod exit;
 mod input;
+mod model;
 mod server;
 
 use clap::{Parser, Subcommand};

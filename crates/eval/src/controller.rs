@@ -4,11 +4,7 @@
 
 use std::path::Path;
 
-use llmctrl_lm::candle_core::Device;
 use llmctrl_lm::generation::SamplingConfig;
-use llmctrl_lm::tiny::{tiny_model, TinySpec};
-use llmctrl_lm::tokenizer::train_bpe;
-use llmctrl_lm::weights::load_path;
 use llmctrl_lm::{Model, Tokenizer};
 use llmctrl_tasks::prompt;
 use serde::{Deserialize, Serialize};
@@ -267,55 +263,10 @@ impl Controller {
     }
 }
 
-/// Loads a model spec: `tiny` (the built-in architecture with random weights and a BPE
-/// trained on `tiny_corpus`; its answers are noise until trained), a HF directory, or a .gguf
-/// file; then the PEFT adapter in `adapter`, if any.
-pub fn load_model(
-    spec: &str,
-    adapter: Option<&Path>,
-    tiny_corpus: &[String],
-    seed: u64,
-) -> Result<(Model, Tokenizer), EvalError> {
-    let dev = Device::Cpu;
-    let err = |why: String| EvalError::Model {
-        name: spec.to_string(),
-        why,
-    };
-    let (mut model, tok) = if spec == "tiny" {
-        let s = TinySpec::default();
-        let mut corpus: Vec<String> = tiny_corpus.to_vec();
-        // Every printable character, so that any prompt tokenises.
-        corpus.push((32u8..127).map(char::from).collect());
-        let tok = train_bpe(&corpus, s.vocab_size).map_err(|e| err(e.to_string()))?;
-        let model = tiny_model(&s, &tok, seed, &dev).map_err(|e| err(e.to_string()))?;
-        (model, tok)
-    } else {
-        let p = Path::new(spec);
-        if !p.exists() {
-            return Err(err(
-                "no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
-                    .into(),
-            ));
-        }
-        load_path(p, &dev).map_err(|e| err(e.to_string()))?
-    };
-    if let Some(dir) = adapter {
-        if !dir.join("adapter_config.json").exists() {
-            return Err(err(format!(
-                "adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                dir.display()
-            )));
-        }
-        model
-            .load_lora(dir)
-            .map_err(|e| err(format!("adapter {}: {e}", dir.display())))?;
-    }
-    Ok((model, tok))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use llmctrl_lm::tokenizer::train_bpe;
     use llmctrl_tasks::dataset::generate_record;
     use llmctrl_tasks::{Strategy, Task};
 

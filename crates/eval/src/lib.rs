@@ -38,8 +38,7 @@ pub mod stats;
 pub mod summary;
 
 pub use controller::{
-    load_model, render_prompt, CompletionSet, Controller, ControllerKind, Decoding, ModelPolicy,
-    PromptStyle,
+    render_prompt, CompletionSet, Controller, ControllerKind, Decoding, ModelPolicy, PromptStyle,
 };
 pub use decision::{decide, Decision, Outcome};
 pub use degradation::write_degradation_report;

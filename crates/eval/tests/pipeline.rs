@@ -8,9 +8,10 @@ use llmctrl_control::systems::by_name;
 use llmctrl_eval::plots::{final_error_histogram, grpo_reward_curve, sft_loss_curve, trajectories};
 use llmctrl_eval::smoke::{check_svg, is_png, PNG_SIGNATURE};
 use llmctrl_eval::{
-    evaluate, load_model, read, smoke_check, write, write_report, Controller, ControllerKind,
-    EvalOptions, Evaluation, ModelPolicy,
+    evaluate, read, smoke_check, write, write_report, Controller, ControllerKind, EvalOptions,
+    Evaluation, ModelPolicy,
 };
+use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::dataset::generate_record;
 use llmctrl_tasks::{Record, Strategy, Task};
 
@@ -34,9 +35,9 @@ fn fixture() -> &'static (Vec<Record>, Evaluation) {
     F.get_or_init(|| {
         let recs = records("double_integrator", 4);
         let corpus: Vec<String> = recs.iter().map(|r| r.prompt.clone()).collect();
-        let (model, tok) = load_model("tiny", None, &corpus, 0).unwrap();
+        let p = llmctrl_train::policy::load_policy("tiny", None, &corpus, 0, &Device::Cpu).unwrap();
         let policy =
-            ModelPolicy::new("tiny", "tiny (untrained)", model, tok).with_max_new_tokens(6);
+            ModelPolicy::new("tiny", "tiny (untrained)", p.model, p.tok).with_max_new_tokens(6);
         let sys = by_name("double_integrator").unwrap();
         let controllers = [
             Controller::Expert,

@@ -27,9 +27,9 @@ use llmctrl_lm::optim::AdamWConfig;
 use llmctrl_lm::{causal_lm_loss, AdamW, SamplingConfig};
 use llmctrl_train::grpo::completion_logprobs;
 use llmctrl_train::grpo_loss::{group_advantages, Aggregation, GrpoObjective};
+use llmctrl_train::policy::load_policy;
 use llmctrl_train::sft::{completion_nll_grads, Example};
 use llmctrl_train::step::clip_and_step;
-use llmctrl_train::Policy;
 use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -129,7 +129,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
 
     // ---- SFT
-    let mut policy = Policy::load_base(model_dir.to_str().ok_or("model path")?, &dev)?;
+    let mut policy = load_policy(model_dir.to_str().ok_or("model path")?, None, &[], 0, &dev)?;
     policy.model.set_all_trainable(true);
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();
     let mut opt = AdamW::new(vars.clone(), adam.clone())?;
@@ -168,7 +168,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
 
     // ---- GRPO (fresh weights, as a separate TRL run would have)
-    let mut policy = Policy::load_base(model_dir.to_str().ok_or("model path")?, &dev)?;
+    let mut policy = load_policy(model_dir.to_str().ok_or("model path")?, None, &[], 0, &dev)?;
     policy.model.set_all_trainable(true);
     let reference = policy.model.deep_clone()?;
     let vars: Vec<_> = policy.trainable().into_iter().map(|(_, v)| v).collect();

@@ -22,6 +22,13 @@ pub enum PolicyError {
     Candle(#[from] candle_core::Error),
     #[error("{0}")]
     Invalid(String),
+    /// A PEFT adapter that does not fit its model or cannot be read.
+    #[error("adapter {}: {source}", path.display())]
+    Adapter {
+        path: PathBuf,
+        #[source]
+        source: llmctrl_lm::LmError,
+    },
 }
 
 /// A model, its tokenizer, and where its base weights came from.
@@ -36,9 +43,36 @@ pub struct Policy {
 
 pub use llmctrl_tasks::prompt::{render_prompt, PROMPT_SEPARATOR};
 
-impl Policy {
-    /// Loads a HF directory or a `.gguf` file as a policy to fine-tune.
-    pub fn load_base(spec: &str, device: &Device) -> Result<Self, PolicyError> {
+/// Every printable ASCII character, added to the tokenizer corpus of an untrained `tiny` so
+/// that any prompt tokenises.
+fn printable() -> String {
+    (32u8..127).map(char::from).collect()
+}
+
+/// The one model loader of llmctrl: the policy `spec` names, with the PEFT LoRA adapter in
+/// `adapter` applied on top when given.
+///
+/// `spec` is what every `--model` takes:
+/// - `tiny`: the built-in architecture with random weights from `seed` (noise until trained),
+///   its BPE tokenizer trained on `tiny_corpus` and every printable character;
+/// - a Hugging Face directory (config.json, *.safetensors, tokenizer.json), such as the
+///   `model/` of a stage trained in full;
+/// - a `.gguf` file.
+///
+/// A trained stage directory is read by [`Policy::load_trained`], which finds its `model/` or
+/// `adapter/` and loads that through this function.
+pub fn load_policy(
+    spec: &str,
+    adapter: Option<&Path>,
+    tiny_corpus: &[String],
+    seed: u64,
+    device: &Device,
+) -> Result<Policy, PolicyError> {
+    let mut policy = if spec == "tiny" {
+        let mut corpus = tiny_corpus.to_vec();
+        corpus.push(printable());
+        Policy::tiny(&corpus, seed, device)?
+    } else {
         let path = Path::new(spec);
         if !path.exists() {
             return Err(PolicyError::Invalid(format!(
@@ -46,14 +80,33 @@ impl Policy {
             )));
         }
         let (model, tok) = llmctrl_lm::weights::load_path(path, device)?;
-        Ok(Self {
+        Policy {
             model,
             tok,
             base: spec.to_string(),
             lora: false,
-        })
+        }
+    };
+    if let Some(dir) = adapter {
+        if !dir.join("adapter_config.json").is_file() {
+            return Err(PolicyError::Invalid(format!(
+                "adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
+                dir.display()
+            )));
+        }
+        policy
+            .model
+            .load_lora(dir)
+            .map_err(|source| PolicyError::Adapter {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        policy.lora = true;
     }
+    Ok(policy)
+}
 
+impl Policy {
     /// The built-in `tiny` model: a BPE tokenizer trained on `corpus` and a fresh model.
     pub fn tiny(corpus: &[String], seed: u64, device: &Device) -> Result<Self, PolicyError> {
         Self::tiny_with(corpus, &llmctrl_lm::TinySpec::default(), seed, device)
@@ -160,8 +213,9 @@ impl Policy {
         }
     }
 
-    /// Loads a policy saved by [`Policy::save`] under `dir`. An adapter needs its base: the
-    /// one recorded in `adapter_config.json`, unless `base` overrides it.
+    /// Loads a policy saved by [`Policy::save`] under `dir` (a stage directory) through
+    /// [`load_policy`]. An adapter needs its base: the one recorded in `adapter_config.json`,
+    /// unless `base` overrides it.
     pub fn load_trained(
         dir: &Path,
         base: Option<&str>,
@@ -176,20 +230,17 @@ impl Policy {
                     adapter.display()
                 ))
             })?;
-            let mut p = Self::load_base(&base_spec, device)?;
-            p.model.load_lora(&adapter)?;
-            p.lora = true;
-            return Ok(p);
+            // The random `tiny` cannot be rebuilt: a LoRA on it names its saved base/ instead.
+            if base_spec == "tiny" {
+                return Err(PolicyError::Invalid(format!(
+                    "model '{base_spec}' is neither `tiny` nor an existing HF directory or .gguf file"
+                )));
+            }
+            return load_policy(&base_spec, Some(&adapter), &[], 0, device);
         }
         let model_dir = dir.join(MODEL_DIR);
         if model_dir.join("config.json").exists() {
-            let (model, tok) = llmctrl_lm::load_hf(&model_dir, device)?;
-            return Ok(Self {
-                model,
-                tok,
-                base: model_dir.display().to_string(),
-                lora: false,
-            });
+            return load_policy(&model_dir.display().to_string(), None, &[], 0, device);
         }
         Err(PolicyError::Invalid(format!(
             "{} holds no trained policy (expected adapter/adapter_config.json or model/config.json)",

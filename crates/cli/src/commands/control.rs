@@ -1,10 +1,9 @@
 //! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
 //! gives the controls; both its controls and the expert's are simulated side by side.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::Context;
-use llmctrl_eval::{decide, load_model, Decoding, ModelPolicy, Outcome, PromptStyle};
+use llmctrl_eval::{decide, Decoding, ModelPolicy, Outcome, PromptStyle};
 
 use crate::input::{input_error, parse_state, parse_system};
 
@@ -108,26 +107,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.temperature
         )));
     }
-    if args.model != "tiny" && !Path::new(&args.model).exists() {
-        return Err(input_error(format!(
-            "--model {}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)",
-            args.model
-        )));
-    }
-    if let Some(a) = &args.adapter {
-        if !a.join("adapter_config.json").is_file() {
-            return Err(input_error(format!(
-                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                a.display()
-            )));
-        }
-    }
     if args.model == "tiny" {
         eprintln!("note: `--model tiny` has random weights: pass a trained model directory for a real decision");
     }
-    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), &[], args.seed)
-        .with_context(|| format!("loading --model {}", args.model))?;
-    let mut policy = ModelPolicy::new("model", &args.model, model, tok)
+    let p = crate::model::load(&args.model, args.adapter.as_deref(), &[], args.seed)?;
+    let mut policy = ModelPolicy::new("model", &args.model, p.model, p.tok)
         .with_max_new_tokens(args.max_tokens)
         .with_prompt_style(if args.chat {
             PromptStyle::Chat

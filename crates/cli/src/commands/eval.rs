@@ -5,8 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_eval::{
-    evaluate, load_model, write, Controller, ControllerSummary, Decoding, EvalOptions, ModelPolicy,
-    PromptStyle,
+    evaluate, write, Controller, ControllerSummary, Decoding, EvalOptions, ModelPolicy, PromptStyle,
 };
 use llmctrl_tasks::read_jsonl;
 
@@ -443,31 +442,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .get(i)
             .filter(|a| a.as_str() != "-")
             .map(PathBuf::from);
-        if spec != "tiny" && !Path::new(spec).exists() {
-            return Err(input_error(format!(
-                "--model {spec}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
-            )));
-        }
-        if let Some(a) = &adapter {
-            if !a.join("adapter_config.json").is_file() {
-                return Err(input_error(format!(
-                    "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                    a.display()
-                )));
-            }
-        }
         let name = args
             .name
             .get(i)
             .cloned()
             .unwrap_or_else(|| default_name(spec, adapter.as_deref()));
-        let (model, tok) = load_model(spec, adapter.as_deref(), &corpus, args.seed)
-            .with_context(|| format!("loading --model {spec}"))?;
+        let p = crate::model::load(spec, adapter.as_deref(), &corpus, args.seed)?;
         let source = match &adapter {
             Some(a) => format!("{spec} + adapter {}", a.display()),
             None => spec.clone(),
         };
-        let mut policy = ModelPolicy::new(&name, &source, model, tok)
+        let mut policy = ModelPolicy::new(&name, &source, p.model, p.tok)
             .with_max_new_tokens(args.max_tokens)
             .with_prompt_style(if args.chat {
                 PromptStyle::Chat

@@ -2,12 +2,8 @@
 //! GGUF file), optionally with a PEFT LoRA adapter.
 
 use crate::input::InputError;
-use anyhow::Context;
-use llmctrl_lm::candle_core::Device;
 use llmctrl_lm::generation::{generate, SamplingConfig};
-use llmctrl_lm::tiny::{tiny_model, TinySpec};
-use llmctrl_lm::tokenizer::{train_bpe, TAG_TOKENS};
-use llmctrl_lm::weights::load_path;
+use llmctrl_lm::tokenizer::TAG_TOKENS;
 use llmctrl_lm::{Model, Tokenizer};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -63,9 +59,10 @@ pub struct Args {
 }
 
 /// A fixed corpus for the tokenizer of an untrained `tiny`: the protocol's shape (tags, digits,
-/// signs, units) so the random model at least speaks in the right alphabet.
+/// signs, units) so the random model at least speaks in the right alphabet (the loader adds
+/// every printable character).
 fn tiny_corpus() -> Vec<String> {
-    let mut c: Vec<String> = (0..64)
+    (0..64)
         .map(|i| {
             let x = (i as f64 * 0.37).sin();
             let v = (i as f64 * 0.61).cos();
@@ -74,53 +71,21 @@ fn tiny_corpus() -> Vec<String> {
                 TAG_TOKENS[0], TAG_TOKENS[1], TAG_TOKENS[2], -x, -v, x * v, TAG_TOKENS[3]
             )
         })
-        .collect();
-    c.push((32u8..127).map(char::from).collect());
-    c
+        .collect()
 }
 
-/// Resolve `--model` (and `--adapter`) to a model and its tokenizer.
+/// `--model` (and `--adapter`) with the untrained `tiny`'s tokenizer trained on
+/// [`tiny_corpus`].
 pub fn load_model(
     spec: &str,
     adapter: Option<&Path>,
     seed: u64,
 ) -> anyhow::Result<(Model, Tokenizer)> {
-    let dev = Device::Cpu;
-    let (mut model, tok) = if spec == "tiny" {
-        eprintln!(
-            "note: `--model tiny` is the built-in architecture with random weights (seed {seed}); \
-             pass the directory of a trained tiny model for meaningful output"
-        );
-        let s = TinySpec::default();
-        let tok = train_bpe(&tiny_corpus(), s.vocab_size).context("training the tiny tokenizer")?;
-        let model = tiny_model(&s, &tok, seed, &dev)?;
-        (model, tok)
-    } else {
-        let p = Path::new(spec);
-        if !p.exists() {
-            return Err(anyhow::Error::new(InputError(format!(
-                "--model {spec}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
-            ))));
-        }
-        load_path(p, &dev).map_err(|e| match e {
-            llmctrl_lm::LmError::Config(_) | llmctrl_lm::LmError::Io { .. } => {
-                anyhow::Error::new(InputError(format!("--model {spec}: {e}")))
-            }
-            e => anyhow::Error::new(e).context(format!("loading --model {spec}")),
-        })?
-    };
-    if let Some(dir) = adapter {
-        if !dir.join("adapter_config.json").exists() {
-            return Err(anyhow::Error::new(InputError(format!(
-                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                dir.display()
-            ))));
-        }
-        model
-            .load_lora(dir)
-            .with_context(|| format!("loading --adapter {}", dir.display()))?;
+    if spec == "tiny" {
+        crate::model::note_random_tiny(seed);
     }
-    Ok((model, tok))
+    let p = crate::model::load(spec, adapter, &tiny_corpus(), seed)?;
+    Ok((p.model, p.tok))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

@@ -6,6 +6,7 @@ use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{read_jsonl, Record, Task};
 use llmctrl_train::config::{self, Preset, SftConfig};
+use llmctrl_train::policy::load_policy;
 use llmctrl_train::{run_sft, Policy, SftPaths, SftReport};
 
 use crate::input::{input_error, parse_system};
@@ -140,7 +141,7 @@ pub fn base_policy(
     device: &Device,
 ) -> anyhow::Result<Policy> {
     if model != "tiny" {
-        return Policy::load_base(model, device).map_err(|e| input_error(format!("--model: {e}")));
+        return crate::model::load_base("--model", model);
     }
     if let Some(dir) = init {
         let spec = dir.display().to_string();
@@ -149,12 +150,12 @@ pub fn base_policy(
                 "--init: {spec} holds no pretrained model (expected {spec}/config.json from `llmctrl pretrain`)"
             )));
         }
-        return Policy::load_base(&spec, device).map_err(|e| input_error(format!("--init: {e}")));
+        return crate::model::load_base("--init", &spec);
     }
     let base_dir = out.join("base");
     if resume && base_dir.join("config.json").exists() {
-        let mut p = Policy::load_base(&base_dir.display().to_string(), device)?;
-        p.base = base_dir.display().to_string();
+        // Its `base` names base/, as the adapter config of a LoRA on it must.
+        let p = load_policy(&base_dir.display().to_string(), None, &[], 0, device)?;
         return Ok(p);
     }
     let corpus: Vec<String> = train
