@@ -14,15 +14,16 @@ use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts;
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_control::systems::{SystemKind, SystemSpec};
+use llmctrl_control::systems::SystemSpec;
 use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::Record;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+use crate::answers::answer_prompts;
 use crate::controller::Controller;
 use crate::error::EvalError;
-use crate::evaluate::{answer_prompts, Answer};
+use crate::per_state::Answer;
 use crate::plant::Plant;
 
 /// How the loop runs.
@@ -35,50 +36,11 @@ pub struct ClosedLoop {
     pub seed: u64,
 }
 
-/// `spec`'s problem from step `start` on: `remaining` steps of `step_s` each. Orbit raising's
-/// thrust acceleration T/(m0 − ṁ t) depends on the clock, so its problem starts at
-/// t0 = start × step_s (its `start_s`, on top of any the spec has); the other built-ins are
-/// time-invariant and start at t = 0.
-pub fn shortened(
-    spec: &SystemSpec,
-    step_s: f64,
-    start: usize,
-    remaining: usize,
-) -> Result<Box<dyn System>, EvalError> {
-    let mut v = serde_json::to_value(spec).map_err(|e| EvalError::Missing(e.to_string()))?;
-    v["steps"] = remaining.into();
-    v["horizon_s"] = (remaining as f64 * step_s).into();
-    if let SystemSpec::OrbitRaising(p) = spec {
-        if start > 0 {
-            v["start_s"] = (p.start_s + start as f64 * step_s).into();
-        }
-    }
-    let spec: SystemSpec =
-        serde_json::from_value(v).map_err(|e| EvalError::Missing(e.to_string()))?;
-    Ok(spec.build())
-}
-
-/// `sys` with only `remaining` steps of `step_s` each: a system file directly, a built-in
-/// through its `spec`.
-fn shortened_system(
-    sys: &dyn System,
-    spec: Option<&SystemSpec>,
-    step_s: f64,
-    start: usize,
-    remaining: usize,
-) -> Result<Box<dyn System>, EvalError> {
-    if let Some(f) = SystemKind::of(sys).file() {
-        return Ok(Box::new(
-            f.with_horizon(remaining, remaining as f64 * step_s),
-        ));
-    }
-    match spec {
-        Some(spec) => shortened(spec, step_s, start, remaining),
-        None => Err(EvalError::Missing(format!(
-            "closed loop: {} is neither a built-in system nor a system file",
-            sys.name()
-        ))),
-    }
+/// `sys` over `steps` of its steps from step `start` on (`llmctrl_tasks::task::shortened`,
+/// which `Task::remaining` uses too).
+fn shortened(sys: &dyn System, start: usize, steps: usize) -> Result<Box<dyn System>, EvalError> {
+    llmctrl_tasks::task::shortened(sys, start, steps)
+        .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))
 }
 
 /// One state's planned controls and the answer of its first plan (model rows).
@@ -100,7 +62,6 @@ pub fn plans(
     let n = nominal.steps();
     let m = nominal.control_dim();
     let every = lp.every.clamp(1, n);
-    let dt = nominal.step_s();
     let nominal_spec = SystemSpec::default_for(nominal.name());
     // The nominal plant of a built-in is rebuilt from its spec, as an off-nominal one is; a
     // system file is its own nominal plant.
@@ -111,7 +72,7 @@ pub fn plans(
     let plant = plant.or(builtin_plant.as_ref());
     let plant_sys: Box<dyn System> = match plant {
         Some(p) => p.system(),
-        None => shortened_system(nominal, None, dt, 0, n)?,
+        None => shortened(nominal, 0, n)?,
     };
     let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); records.len()];
     let mut first: Vec<Option<Answer>> = vec![None; records.len()];
@@ -119,7 +80,7 @@ pub fn plans(
     let mut tails: Vec<Option<Vec<f64>>> = vec![None; records.len()];
     let mut k = 0;
     while k < n {
-        let short = shortened_system(nominal, nominal_spec.as_ref(), dt, k, n - k)?;
+        let short = shortened(nominal, k, n - k)?;
         // Where each start stands after the controls so far, measured through the sensor.
         let measured: Vec<Vec<f64>> = records
             .iter()
@@ -209,7 +170,7 @@ fn state_after(
         Some(p) => p
             .first_steps(k)
             .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))?,
-        None => shortened_system(plant_sys, None, plant_sys.step_s(), 0, k)?,
+        None => shortened(plant_sys, 0, k)?,
     };
     // The actuator acts on the whole sequence so far (its delay and noise are causal), and
     // the process noise of the first k steps is the one the whole horizon's simulation draws.
@@ -250,6 +211,7 @@ fn measure(sys: &dyn System, s: &[f64], lp: &ClosedLoop, index: usize, k: usize)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use llmctrl_control::systems::SystemKind;
 
     /// The rest of an orbit transfer after step 5 of 10 starts its clock at t0 = 2 TU: its
     /// mass there is m0 − ṁ t0 = 0.85, and its prompt says so; the time-invariant systems are
@@ -257,7 +219,7 @@ mod tests {
     #[test]
     fn a_shortened_orbit_transfer_starts_at_the_replan_time() {
         let spec = SystemSpec::default_for("orbit_raising").unwrap();
-        let rest = shortened(&spec, 0.4, 5, 5).unwrap();
+        let rest = shortened(spec.build().as_ref(), 5, 5).unwrap();
         let SystemKind::OrbitRaising(o) = SystemKind::of(rest.as_ref()) else {
             panic!("not an orbit")
         };
@@ -273,12 +235,13 @@ mod tests {
         assert!(prompt(rest.as_ref()).contains("m = 0.85 - 0.075*t"));
         assert!(prompt(spec.build().as_ref()).contains("m = 1 - 0.075*t"));
         // From step 0 the transfer is the whole one, bit for bit.
-        let whole = shortened(&spec, 0.4, 0, 10).unwrap();
+        let whole = shortened(spec.build().as_ref(), 0, 10).unwrap();
         let SystemKind::OrbitRaising(o) = SystemKind::of(whole.as_ref()) else {
             panic!("not an orbit")
         };
         assert_eq!(o.params.start_s, 0.0);
-        let vdp = shortened(&SystemSpec::default_for("van_der_pol").unwrap(), 0.5, 4, 6).unwrap();
+        let vdp = SystemSpec::default_for("van_der_pol").unwrap().build();
+        let vdp = shortened(vdp.as_ref(), 4, 6).unwrap();
         assert_eq!(vdp.steps(), 6);
     }
 }

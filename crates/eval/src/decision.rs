@@ -8,9 +8,10 @@ use llmctrl_tasks::prompt::encode;
 use llmctrl_tasks::strategy::expert;
 use serde::{Deserialize, Serialize};
 
+use crate::answers::answer_prompts;
 use crate::controller::ModelPolicy;
 use crate::error::EvalError;
-use crate::evaluate::{answer_prompts, cost_ratio, Answer, StateMetrics};
+use crate::per_state::{cost_ratio, Answer, StateMetrics};
 
 /// A simulated control sequence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -20,8 +20,6 @@ pub enum EvalError {
     },
     #[error("record {id}: {why}")]
     Record { id: String, why: String },
-    #[error("model {name}: {why}")]
-    Model { name: String, why: String },
     #[error("two controllers are both named {0:?}: give each a distinct name")]
     DuplicateController(String),
     #[error("plot {path}: {why}")]

@@ -2,20 +2,18 @@
 //! its controls are simulated with the same integrator as everywhere else, and each state's
 //! metrics are recorded next to the expert's.
 
-use std::time::Instant;
-
-use llmctrl_control::cost::{evaluate as trajectory_metrics, CostWeights, Metrics};
+use llmctrl_control::cost::{evaluate as trajectory_metrics, CostWeights};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
-use llmctrl_lm::generation::{generate, FinishReason};
-use llmctrl_tasks::decoder::{decode, zero_control, Decoded, Defect};
+use llmctrl_tasks::decoder::zero_control;
 use llmctrl_tasks::Record;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
-use crate::controller::{render_prompt, Controller, ControllerKind, ModelPolicy};
+use crate::answers::{answer_prompts, read_completion};
+use crate::controller::{Controller, ControllerKind};
 use crate::error::EvalError;
-use crate::summary::{summarize, Summary};
+use crate::per_state::{cost_ratio, Answer, ShieldNote, StateMetrics, StateResult};
+use crate::summary::{summarize, Conditions, Summary};
 
 /// How to run an evaluation.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,109 +46,6 @@ impl Default for EvalOptions {
     }
 }
 
-/// The metrics of one simulated control sequence.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StateMetrics {
-    /// ‖s_N − s*‖ (state units mixed, as in the paper).
-    pub final_error: f64,
-    /// J with the paper's weights (DESIGN.md §3).
-    pub cost: f64,
-    /// No state or control bound broken at any step boundary.
-    pub constraints_satisfied: bool,
-    pub violations: usize,
-    /// Largest distance outside a bound (0 when none).
-    pub max_violation: f64,
-    /// Σ‖a_t‖².
-    pub effort: f64,
-    /// Σ‖a_{t+1} − a_t‖².
-    pub smoothness: f64,
-    /// Fraction of steps in which ‖s_t − s*‖ decreases.
-    pub convergence: f64,
-}
-
-impl From<&Metrics> for StateMetrics {
-    fn from(m: &Metrics) -> Self {
-        Self {
-            final_error: m.final_error,
-            cost: m.cost,
-            constraints_satisfied: m.satisfies_constraints(),
-            violations: m.violations.len(),
-            max_violation: m.max_violation(),
-            effort: m.effort,
-            smoothness: m.smoothness,
-            convergence: m.convergence,
-        }
-    }
-}
-
-/// What a model said and what the decoder made of it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Answer {
-    /// The input text the model saw (after the prompt style was applied).
-    pub prompt: String,
-    /// The raw completion.
-    pub response: String,
-    /// The text between the reasoning tags, when the section was found.
-    pub reasoning: Option<String>,
-    /// Characters of the (trimmed) reasoning; 0 when missing.
-    pub reasoning_chars: usize,
-    /// The answer follows the protocol: all tags, N well-formed steps, nothing extra
-    /// (clipping and wrapping aside).
-    pub format_ok: bool,
-    /// The decoder read exactly N × m finite numbers: the simulated controls are all the
-    /// model's own (possibly clipped) values.
-    pub parsed: bool,
-    /// Nothing could be read and zero control was simulated instead.
-    pub fallback: bool,
-    pub defects: Vec<Defect>,
-    pub tokens: usize,
-    pub finish: Option<FinishReason>,
-    /// Wall time of the generation, per answer of its batch, s.
-    pub seconds: f64,
-    /// Why generation failed (the answer is then empty and zero control is simulated).
-    pub error: Option<String>,
-}
-
-/// One controller on one eval state.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StateResult {
-    pub system: String,
-    pub controller: String,
-    pub kind: ControllerKind,
-    pub record_id: String,
-    /// Position of the record in the eval split.
-    pub index: usize,
-    pub initial_state: Vec<f64>,
-    pub target: Vec<f64>,
-    /// The simulated controls, one row per step.
-    pub controls: Vec<Vec<f64>>,
-    /// s_N, when the simulation ran.
-    pub final_state: Option<Vec<f64>>,
-    pub metrics: Option<StateMetrics>,
-    /// Why the simulation failed, when it did.
-    pub simulation_error: Option<String>,
-    /// J of the expert's controls from this state (simulated here, like every row).
-    pub expert_cost: Option<f64>,
-    /// J / J_expert of this state (None when either is missing or J_expert ≤ 1e-12).
-    pub cost_ratio: Option<f64>,
-    /// The model's answer (model rows only).
-    pub answer: Option<Answer>,
-    /// The reasoning's claims against the simulation of the answer's controls (model rows
-    /// whose reasoning was found and whose controls simulated).
-    #[serde(default)]
-    pub faithfulness: Option<llmctrl_tasks::claims::Faithfulness>,
-    /// Shielded rows only: whose plan was applied, and why the model's was rejected.
-    #[serde(default)]
-    pub shield: Option<ShieldNote>,
-}
-
-/// What the shield decided on one state (the applied controls are the row's `controls`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ShieldNote {
-    pub acting: crate::shield::Acting,
-    pub reason: Option<String>,
-}
-
 /// Everything an evaluation produced.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Evaluation {
@@ -176,21 +71,6 @@ impl Evaluation {
             .map(|c| c.name.as_str())
             .collect()
     }
-}
-
-/// Whether the decoder read every number of the answer (no fallback, count, dimension or
-/// finiteness defect).
-pub fn parse_succeeded(d: &Decoded) -> bool {
-    !d.fallback
-        && !d.defects.iter().any(|x| {
-            matches!(
-                x,
-                Defect::NoControls
-                    | Defect::WrongCount { .. }
-                    | Defect::WrongDimension { .. }
-                    | Defect::NonFinite { .. }
-            )
-        })
 }
 
 fn rows(flat: &[f64], m: usize) -> Vec<Vec<f64>> {
@@ -267,94 +147,6 @@ fn simulate(
         faithfulness,
         shield: None,
     }
-}
-
-/// The model's answers to (system prompt, user prompt) pairs, generated in batches of
-/// `batch_size`; never fails: a failed generation is an empty answer that says why.
-pub fn answer_prompts(
-    sys: &dyn System,
-    policy: &ModelPolicy,
-    prompts: &[(&str, &str)],
-    batch_size: usize,
-    progress: bool,
-) -> Vec<(Decoded, Answer)> {
-    let tok = &policy.tokenizer;
-    let max_pos = policy.model.cfg.max_position_embeddings;
-    let mut out = Vec::with_capacity(prompts.len());
-    let batch = batch_size.max(1);
-    for (b, chunk) in prompts.chunks(batch).enumerate() {
-        let t0 = Instant::now();
-        let texts: Vec<String> = chunk
-            .iter()
-            .map(|(system, user)| render_prompt(tok, system, user, policy.prompt_style))
-            .collect();
-        let encoded: Vec<Result<Vec<u32>, String>> = texts
-            .iter()
-            .map(|t| {
-                // No BOS is added: the training stage encodes `render_prompt(prompt)` as it is
-                // (llmctrl_train::policy::Policy::prompt_ids), and answers must see the same ids.
-                let ids = tok.encode(t).map_err(|e| e.to_string())?;
-                if ids.is_empty() {
-                    return Err("the prompt encodes to no tokens".into());
-                }
-                if ids.len() + 1 >= max_pos {
-                    return Err(format!(
-                        "the prompt has {} tokens, the model's context is {max_pos}",
-                        ids.len()
-                    ));
-                }
-                Ok(ids)
-            })
-            .collect();
-        let ok: Vec<Vec<u32>> = encoded.iter().filter_map(|e| e.clone().ok()).collect();
-        let longest = ok.iter().map(Vec::len).max().unwrap_or(0);
-        // Generation stops with an error at the context length: budget within it.
-        let budget = policy
-            .max_new_tokens
-            .min(max_pos.saturating_sub(longest + 1));
-        let generated = if ok.is_empty() || budget == 0 {
-            Ok(Vec::new())
-        } else {
-            generate(&policy.model, &ok, &policy.sampling(budget), Some(tok))
-        };
-        let secs = t0.elapsed().as_secs_f64() / chunk.len() as f64;
-        let mut completions = match &generated {
-            Ok(c) => c.clone().into_iter(),
-            Err(_) => Vec::new().into_iter(),
-        };
-        for (text, enc) in texts.into_iter().zip(encoded) {
-            let (response, tokens, finish, error) = match (&enc, &generated) {
-                (Err(why), _) => (String::new(), 0, None, Some(why.clone())),
-                (Ok(_), Err(e)) => (String::new(), 0, None, Some(e.to_string())),
-                (Ok(_), Ok(_)) => match completions.next() {
-                    Some(c) => match tok.decode(&c.tokens) {
-                        Ok(s) => (s, c.tokens.len(), Some(c.finish), None),
-                        Err(e) => (
-                            String::new(),
-                            c.tokens.len(),
-                            Some(c.finish),
-                            Some(e.to_string()),
-                        ),
-                    },
-                    None => (String::new(), 0, None, Some("no token budget left".into())),
-                },
-            };
-            out.push(read_answer(
-                sys, text, response, tokens, finish, secs, error,
-            ));
-        }
-        if progress {
-            eprintln!(
-                "eval {}: {} batch {}/{} ({:.1} s per answer)",
-                sys.name(),
-                policy.name,
-                b + 1,
-                prompts.len().div_ceil(batch),
-                secs
-            );
-        }
-    }
-    out
 }
 
 /// Evaluates every controller on `records` (the eval split of `system`).
@@ -540,102 +332,15 @@ pub fn evaluate(
         }
     }
     let mut summary = summarize(system.name(), records.len(), names, &results);
-    summary.conditions = Some(crate::summary::Conditions::of(system, opts));
+    summary.conditions = Some(Conditions::of(
+        system,
+        opts.plant.as_ref(),
+        opts.closed_loop.as_ref(),
+    ));
     Ok(Evaluation { summary, results })
-}
-
-/// A completion from a [`crate::controller::CompletionSet`] for `rec`, decoded; a record it
-/// does not answer, or failed to, is an empty answer that says why (zero control is simulated).
-fn read_completion(
-    sys: &dyn System,
-    rec: &Record,
-    set: &crate::controller::CompletionSet,
-) -> (Decoded, Answer) {
-    let (response, error) = match (set.answers.get(&rec.id), set.failures.get(&rec.id)) {
-        (Some(t), _) => (t.clone(), None),
-        (None, Some(why)) => (String::new(), Some(why.clone())),
-        (None, None) => (
-            String::new(),
-            Some(format!("no completion for record {}", rec.id)),
-        ),
-    };
-    let d = set.details.get(&rec.id).copied().unwrap_or_default();
-    read_answer(
-        sys,
-        rec.prompt.clone(),
-        response,
-        d.tokens,
-        d.finish,
-        d.seconds,
-        error,
-    )
-}
-
-/// Decodes `response` and describes it as an [`Answer`]: the one place where a model's
-/// text (generated here or elsewhere) becomes the controls and the format metrics.
-fn read_answer(
-    sys: &dyn System,
-    prompt: String,
-    response: String,
-    tokens: usize,
-    finish: Option<FinishReason>,
-    seconds: f64,
-    error: Option<String>,
-) -> (Decoded, Answer) {
-    let decoded = decode(sys, &response);
-    let reasoning_chars = decoded
-        .reasoning
-        .as_deref()
-        .map(|r| r.trim().chars().count())
-        .unwrap_or(0);
-    let answer = Answer {
-        prompt,
-        reasoning: decoded.reasoning.clone(),
-        reasoning_chars,
-        format_ok: decoded.format_ok(),
-        parsed: parse_succeeded(&decoded),
-        fallback: decoded.fallback,
-        defects: decoded.defects.clone(),
-        tokens,
-        finish,
-        seconds,
-        error,
-        response,
-    };
-    (decoded, answer)
 }
 
 /// The summary row of `model` behind the shield.
 pub fn shielded_name(model: &str) -> String {
     format!("{model}+shield")
-}
-
-/// J / J_expert of one state, when both exist and J_expert is not (numerically) zero.
-pub fn cost_ratio(cost: Option<f64>, expert_cost: Option<f64>) -> Option<f64> {
-    match (cost, expert_cost) {
-        (Some(j), Some(je)) if je > 1e-12 && j.is_finite() => Some(j / je),
-        _ => None,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use llmctrl_tasks::dataset::generate_record;
-    use llmctrl_tasks::{Strategy, Task};
-
-    #[test]
-    fn a_demonstration_parses_and_a_truncated_one_does_not() {
-        let task = Task::new("double_integrator").unwrap();
-        let rec = generate_record(&task, 1, 0, Strategy::Optimal).unwrap();
-        let d = decode(task.system(), &rec.completion);
-        assert!(parse_succeeded(&d) && d.format_ok());
-        // Cut inside the controls: fewer than N values, no closing tag.
-        let cut = &rec.completion[..rec.completion.len() - 30];
-        let d = decode(task.system(), cut);
-        assert!(!parse_succeeded(&d) && !d.format_ok());
-        // Reasoning alone: nothing to read, zero control.
-        let d = decode(task.system(), "<REASONING>push left</REASONING>");
-        assert!(d.fallback && !parse_succeeded(&d));
-    }
 }

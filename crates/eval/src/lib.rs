@@ -1,6 +1,10 @@
 //! llmctrl-eval: how good is a trained controller, why, and how far from the optimum
 //! (DESIGN.md §9).
 //!
+//! Inside the crate data flows one way: [`controller`], [`plant`] and [`shield`] → the
+//! [`per_state`] rows → [`answers`] (a model's text becomes controls) → [`closed_loop`] →
+//! [`summary`] → [`evaluate`] → [`output`], [`plots`], [`report`].
+//!
 //! - [`evaluate`]: the expert, zero control and language-model policies on the eval split,
 //!   simulated with the one integrator, with per-state metrics.
 //! - [`summary`] and [`stats`]: mean, median, 90th percentile and the J ratio per controller.
@@ -17,6 +21,7 @@
 //! - [`rewards`]: batched rewards, each completion from its own start (the Python package,
 //!   `llmctrl serve-reward`); [`openrlhf`]: OpenRLHF's remote-reward rows and answer.
 
+pub mod answers;
 pub mod closed_loop;
 pub mod controller;
 pub mod decision;
@@ -26,6 +31,7 @@ pub mod evaluate;
 pub mod logs;
 pub mod openrlhf;
 pub mod output;
+pub mod per_state;
 pub mod plant;
 pub mod plots;
 pub mod report;
@@ -43,8 +49,9 @@ pub use controller::{
 pub use decision::{decide, Decision, Outcome};
 pub use degradation::write_degradation_report;
 pub use error::EvalError;
-pub use evaluate::{evaluate, Answer, EvalOptions, Evaluation, StateMetrics, StateResult};
+pub use evaluate::{evaluate, EvalOptions, Evaluation};
 pub use output::{read, write, EvalFiles};
+pub use per_state::{Answer, StateMetrics, StateResult};
 pub use report::{write_report, ReportFiles};
 pub use run_dir::{RunDir, Stage};
 pub use smoke::{smoke_check, SmokeReport};

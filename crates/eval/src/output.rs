@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::error::EvalError;
-use crate::evaluate::{Evaluation, StateResult};
+use crate::evaluate::Evaluation;
+use crate::per_state::StateResult;
 use crate::summary::Summary;
 
 pub const SUMMARY_FILE: &str = "summary.json";

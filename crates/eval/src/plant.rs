@@ -320,7 +320,8 @@ impl Plant {
         let horizon_s = steps as f64 * step_s;
         Ok(match &self.model {
             PlantModel::Builtin(spec) => {
-                crate::closed_loop::shortened(spec, step_s, 0, steps).map_err(|e| e.to_string())?
+                llmctrl_tasks::task::shortened(spec.build().as_ref(), 0, steps)
+                    .map_err(|e| e.to_string())?
             }
             PlantModel::File(f) => Box::new(f.with_horizon(steps, horizon_s)),
             PlantModel::FullInertia(b) => Box::new(b.with_horizon(steps, horizon_s)),

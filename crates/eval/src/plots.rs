@@ -15,8 +15,9 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::EvalError;
-use crate::evaluate::{Evaluation, StateResult};
+use crate::evaluate::Evaluation;
 use crate::logs::{GrpoStep, SftLog};
+use crate::per_state::StateResult;
 use crate::stats::moving_average;
 
 static FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");

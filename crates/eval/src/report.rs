@@ -10,9 +10,10 @@ use llmctrl_control::systems::{by_name, FileSystem};
 
 use crate::controller::ControllerKind;
 use crate::error::EvalError;
-use crate::evaluate::{Evaluation, StateResult};
+use crate::evaluate::Evaluation;
 use crate::logs::{read_grpo, read_sft};
 use crate::output::{read, write_atomic, SUMMARY_FILE, SYSTEM_FILE};
+use crate::per_state::StateResult;
 use crate::plots::{
     final_error_histogram, grpo_reward_curve, sft_loss_curve, trajectories, PlotFiles,
 };

@@ -2,8 +2,10 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::closed_loop::ClosedLoop;
 use crate::controller::ControllerKind;
-use crate::evaluate::StateResult;
+use crate::per_state::{StateMetrics, StateResult};
+use crate::plant::{Actuator, Plant};
 use crate::stats::{fraction, Stats};
 
 /// How the J ratio is aggregated, written into `summary.json` so the number explains itself.
@@ -75,7 +77,7 @@ pub struct Conditions {
     pub size: Option<f64>,
     /// The plant's physical parameters (name, value), as the simulation used them.
     pub plant_parameters: Vec<(String, f64)>,
-    pub actuator: crate::plant::Actuator,
+    pub actuator: Actuator,
     /// Standard deviation of the process noise per state, in its units (empty: none).
     pub process_std: Vec<f64>,
     /// Replanned every K steps (`None`: open loop).
@@ -85,8 +87,13 @@ pub struct Conditions {
 }
 
 impl Conditions {
-    /// The conditions of an evaluation of `nominal` with `opts`.
-    pub fn of(nominal: &dyn llmctrl_control::system::System, opts: &crate::EvalOptions) -> Self {
+    /// The conditions of an evaluation of `nominal` on `plant` (`None`: the nominal model),
+    /// in `closed_loop` (`None`: open loop).
+    pub fn of(
+        nominal: &dyn llmctrl_control::system::System,
+        plant: Option<&Plant>,
+        closed_loop: Option<&ClosedLoop>,
+    ) -> Self {
         let params = |sys: &dyn llmctrl_control::system::System| {
             sys.parameters()
                 .into_iter()
@@ -94,31 +101,24 @@ impl Conditions {
                 .collect()
         };
         // A perturbation that changes nothing (an empty file) has size 0 without saying so.
-        let unchanged = |p: &crate::plant::Plant| {
-            crate::plant::Plant::from_toml_for(nominal, "").is_ok_and(|n| n == *p)
-        };
-        let (size, plant_parameters, actuator, process_std) = match &opts.plant {
+        let unchanged = |p: &Plant| Plant::from_toml_for(nominal, "").is_ok_and(|n| n == *p);
+        let (size, plant_parameters, actuator, process_std) = match plant {
             Some(p) => (
                 p.size.or(unchanged(p).then_some(0.0)),
                 params(p.system().as_ref()),
                 p.actuator,
                 p.noise.process_std.clone(),
             ),
-            None => (
-                Some(0.0),
-                params(nominal),
-                crate::plant::Actuator::default(),
-                Vec::new(),
-            ),
+            None => (Some(0.0), params(nominal), Actuator::default(), Vec::new()),
         };
         Self {
-            perturbed: opts.plant.is_some(),
+            perturbed: plant.is_some(),
             size,
             plant_parameters,
             actuator,
             process_std,
-            closed_loop: opts.closed_loop.map(|c| c.every),
-            sensor_noise: opts.closed_loop.map_or(0.0, |c| c.sensor_noise),
+            closed_loop: closed_loop.map(|c| c.every),
+            sensor_noise: closed_loop.map_or(0.0, |c| c.sensor_noise),
         }
     }
 }
@@ -159,9 +159,7 @@ pub fn summarize(
         .into_iter()
         .map(|(name, kind, source)| {
             let rs: Vec<&StateResult> = results.iter().filter(|r| r.controller == name).collect();
-            let metric = |f: fn(&crate::evaluate::StateMetrics) -> f64| {
-                stats_of(&rs, |r| r.metrics.as_ref().map(f))
-            };
+            let metric = |f: fn(&StateMetrics) -> f64| stats_of(&rs, |r| r.metrics.as_ref().map(f));
             let ratio_rows: Vec<(f64, f64)> = rs
                 .iter()
                 .filter(|r| r.cost_ratio.is_some())
@@ -250,7 +248,7 @@ pub fn summarize(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluate::{cost_ratio, StateMetrics};
+    use crate::per_state::cost_ratio;
 
     fn row(controller: &str, kind: ControllerKind, j: f64, je: f64, ok: bool) -> StateResult {
         StateResult {

@@ -197,34 +197,7 @@ impl Task {
                 steps: n,
             });
         }
-        let (steps, dt) = (n - start, sys.step_s());
-        let kind = SystemKind::of(sys);
-        let short: Box<dyn System> = if let SystemKind::File(f) = kind {
-            Box::new(f.with_horizon(steps, steps as f64 * dt))
-        } else {
-            let spec = match kind {
-                SystemKind::DoubleIntegrator(s) => SystemSpec::DoubleIntegrator(s.params.clone()),
-                SystemKind::VanDerPol(s) => SystemSpec::VanDerPol(s.params.clone()),
-                SystemKind::OrbitRaising(s) => SystemSpec::OrbitRaising(s.params.clone()),
-                SystemKind::Detumbling(s) => SystemSpec::Detumbling(s.params.clone()),
-                // An off-nominal plant has no spec to shorten (the file is handled above).
-                SystemKind::FullInertiaDetumbling(_) | SystemKind::File(_) => {
-                    return Err(TaskError::UnknownSystem(sys.name().to_string()));
-                }
-            };
-            let mut v = serde_json::to_value(&spec)
-                .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
-            v["steps"] = steps.into();
-            v["horizon_s"] = (steps as f64 * dt).into();
-            if let SystemSpec::OrbitRaising(p) = &spec {
-                if start > 0 {
-                    v["start_s"] = (p.start_s + start as f64 * dt).into();
-                }
-            }
-            let spec: SystemSpec = serde_json::from_value(v)
-                .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
-            spec.build()
-        };
+        let short = shortened(sys, start, n - start)?;
         Ok(Task::from_system(short).with_reward_config(self.reward.clone()))
     }
 
@@ -266,4 +239,43 @@ impl Task {
     pub fn format_answer(&self, reasoning: &str, controls: &[f64]) -> String {
         format_response(self.system(), reasoning, controls)
     }
+}
+
+/// `sys` over `steps` of its steps from step `start` on, each of the same length: the rest of
+/// the problem a closed loop replans at step `start` (`steps` = N − `start`), or the first
+/// steps a plant has taken (`start` = 0). Orbit raising's clock starts at `start` × Δt (its
+/// mass m0 − ṁ t is the transfer's); the other systems are time-invariant. A system file is
+/// shortened as itself; an off-nominal plant that is neither a built-in nor a file (a full
+/// inertia tensor) has no spec to shorten.
+pub fn shortened(
+    sys: &dyn System,
+    start: usize,
+    steps: usize,
+) -> Result<Box<dyn System>, TaskError> {
+    let dt = sys.step_s();
+    let kind = SystemKind::of(sys);
+    if let SystemKind::File(f) = kind {
+        return Ok(Box::new(f.with_horizon(steps, steps as f64 * dt)));
+    }
+    let spec = match kind {
+        SystemKind::DoubleIntegrator(s) => SystemSpec::DoubleIntegrator(s.params.clone()),
+        SystemKind::VanDerPol(s) => SystemSpec::VanDerPol(s.params.clone()),
+        SystemKind::OrbitRaising(s) => SystemSpec::OrbitRaising(s.params.clone()),
+        SystemKind::Detumbling(s) => SystemSpec::Detumbling(s.params.clone()),
+        SystemKind::FullInertiaDetumbling(_) | SystemKind::File(_) => {
+            return Err(TaskError::UnknownSystem(sys.name().to_string()));
+        }
+    };
+    let mut v = serde_json::to_value(&spec)
+        .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
+    v["steps"] = steps.into();
+    v["horizon_s"] = (steps as f64 * dt).into();
+    if let SystemSpec::OrbitRaising(p) = &spec {
+        if start > 0 {
+            v["start_s"] = (p.start_s + start as f64 * dt).into();
+        }
+    }
+    let spec: SystemSpec = serde_json::from_value(v)
+        .map_err(|e| TaskError::Simulation(format!("{}: {e}", sys.name())))?;
+    Ok(spec.build())
 }
