@@ -29,11 +29,6 @@ pub fn load_system(value: &str) -> anyhow::Result<LoadedSystem> {
     llmctrl_tasks::input::load_system(value).map_err(|e| input_error(e.0))
 }
 
-/// The system a `--system` value names (see [`load_system`]).
-pub fn parse_system(value: &str) -> anyhow::Result<Box<dyn System>> {
-    load_system(value).map(|l| l.sys)
-}
-
 /// A comma-separated state such as `0.5,-0.3`, checked against the system's dimension, its
 /// finiteness and its bounds (`llmctrl_tasks::input::parse_state`).
 pub fn parse_state(sys: &dyn System, text: &str) -> anyhow::Result<Vec<f64>> {

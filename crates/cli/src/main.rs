@@ -1,5 +1,6 @@
 //! `llmctrl`: train language models to act as reasoning controllers for dynamical systems.
 
+mod args;
 mod commands;
 mod endpoint;
 mod exit;
@@ -41,7 +42,7 @@ enum Command {
     Eval(Box<commands::eval::Args>),
     /// Write a run's report (report/index.html, README.md and plots) from its directory, or
     /// with --eval the degradation plots of several evaluations against perturbation size.
-    Report(commands::report_cmd::Args),
+    Report(commands::report::Args),
     /// One decision: the model's reasoning and controls from a state, simulated next to the expert's.
     Control(commands::control::Args),
     /// Pretrain the built-in model on many expert solutions in the compact form.
@@ -81,7 +82,7 @@ fn main() {
         Command::Generate(args) => commands::generate::run(args),
         Command::Score(args) => commands::score::run(args),
         Command::Eval(args) => commands::eval::run(*args),
-        Command::Report(args) => commands::report_cmd::run(args),
+        Command::Report(args) => commands::report::run(args),
         Command::Control(args) => commands::control::run(args),
         Command::Pretrain(args) => commands::pretrain::run(args),
         Command::Sft(args) => commands::sft::run(args),
@@ -93,5 +94,53 @@ fn main() {
     if let Err(err) = result {
         eprintln!("error: {err:#}");
         std::process::exit(exit::code(&err));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// `llmctrl <command> --help` is a manual: every flag of every command says what it does.
+    #[test]
+    fn every_flag_has_a_help_text() {
+        let cli = Cli::command();
+        let mut missing = Vec::new();
+        for cmd in cli.get_subcommands() {
+            for arg in cmd.get_arguments() {
+                let id = arg.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                if arg.get_help().is_none() && arg.get_long_help().is_none() {
+                    missing.push(format!("{} --{}", cmd.get_name(), id));
+                }
+            }
+        }
+        assert!(missing.is_empty(), "flags without help: {missing:?}");
+    }
+
+    /// Each `--system` lists the built-in systems in its help.
+    #[test]
+    fn the_system_flag_lists_the_built_in_systems() {
+        let cli = Cli::command();
+        for cmd in cli.get_subcommands() {
+            let Some(arg) = cmd.get_arguments().find(|a| a.get_id() == "system") else {
+                continue;
+            };
+            let values: Vec<String> = arg
+                .get_possible_values()
+                .iter()
+                .map(|v| v.get_name().to_string())
+                .collect();
+            for name in llmctrl_control::systems::NAMES {
+                assert!(
+                    values.iter().any(|v| v == name),
+                    "{}: {values:?}",
+                    cmd.get_name()
+                );
+            }
+        }
     }
 }

@@ -1,34 +1,28 @@
 //! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
 //! gives the controls; both its controls and the expert's are simulated side by side.
 
-use std::path::PathBuf;
-
 use llmctrl_eval::{decide, Decoding, ModelPolicy, Outcome, PromptStyle};
 
-use crate::input::{input_error, parse_state, parse_system};
+use crate::args::{ModelArgs, SystemArgs};
+use crate::input::{input_error, parse_state};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
-    /// such as examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// The initial state, comma-separated (e.g. `0.5,-0.3`).
     #[arg(long, allow_hyphen_values = true)]
     pub state: String,
-    /// The model: a trained model directory (e.g. runs/x/grpo), any HF model directory, a
-    /// .gguf file, or `tiny` (random weights: noise, for trying the command).
-    #[arg(long)]
-    pub model: String,
-    /// A PEFT LoRA adapter directory to apply on the model.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Sample the answer (temperature --temperature, min-p 0.1, seeded by --seed) instead of
     /// decoding greedily.
     #[arg(long)]
     pub sample: bool,
+    /// Sampling temperature with --sample (> 0).
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f64,
+    /// Seed of the sampler with --sample (and of the random `tiny` weights).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Most new tokens of the answer.
@@ -99,7 +93,7 @@ fn print_outcome(who: &str, o: &Outcome) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
+    let sys = args.system.system()?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
     if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
         return Err(input_error(format!(
@@ -107,11 +101,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.temperature
         )));
     }
-    if args.model == "tiny" {
+    if args.model.model == "tiny" {
         eprintln!("note: `--model tiny` has random weights: pass a trained model directory for a real decision");
     }
-    let p = crate::model::load(&args.model, args.adapter.as_deref(), &[], args.seed)?;
-    let mut policy = ModelPolicy::new("model", &args.model, p.model, p.tok)
+    let p = args.model.load(&[], args.seed)?;
+    let mut policy = ModelPolicy::new("model", &args.model.model, p.model, p.tok)
         .with_max_new_tokens(args.max_tokens)
         .with_prompt_style(if args.chat {
             PromptStyle::Chat

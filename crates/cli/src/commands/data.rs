@@ -5,14 +5,13 @@ use std::time::Instant;
 
 use llmctrl_tasks::{GenerateOptions, Task};
 
-use crate::input::{input_error, parse_system};
+use crate::args::SystemArgs;
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Number of records; 90 % go to train.jsonl, 10 % to eval.jsonl.
     #[arg(long, default_value_t = 2000)]
     samples: usize,
@@ -46,7 +45,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.samples
         )));
     }
-    let task = Task::from_system(parse_system(&args.system)?);
+    let task = Task::from_system(args.system.system()?);
     if args.out.exists() && !args.out.is_dir() {
         return Err(input_error(format!(
             "--out {} is a file; `data` writes a directory (train.jsonl and eval.jsonl)",

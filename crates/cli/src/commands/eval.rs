@@ -9,14 +9,13 @@ use llmctrl_eval::{
 };
 use llmctrl_tasks::read_jsonl;
 
-use crate::input::{input_error, load_system};
+use crate::args::SystemArgs;
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
-    /// such as examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// The dataset directory written by `llmctrl data` (its eval.jsonl is used), or an
     /// eval.jsonl file.
     #[arg(long)]
@@ -145,15 +144,6 @@ pub struct Args {
     /// Print the summary as JSON instead of a table.
     #[arg(long)]
     pub json: bool,
-}
-
-/// The default row name of a model: its adapter's or its own directory name.
-fn default_name(spec: &str, adapter: Option<&Path>) -> String {
-    let from = adapter.unwrap_or_else(|| Path::new(spec));
-    from.file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .filter(|s| !s.is_empty() && s != "." && s != "..")
-        .unwrap_or_else(|| "model".into())
 }
 
 fn eval_file(data: &Path) -> PathBuf {
@@ -288,7 +278,7 @@ fn ask_endpoint(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let loaded = load_system(&args.system)?;
+    let loaded = args.system.load()?;
     let sys = loaded.sys;
     if !args.adapter.is_empty() && args.adapter.len() != args.model.len() {
         return Err(input_error(format!(
@@ -411,7 +401,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Err(input_error(format!(
             "--data {}: no eval.jsonl there (write one with `llmctrl data --system {} --out DIR`)",
             args.data.display(),
-            args.system
+            args.system.system
         )));
     }
     let records = read_jsonl(&path).map_err(|e| input_error(e.to_string()))?;
@@ -446,7 +436,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .name
             .get(i)
             .cloned()
-            .unwrap_or_else(|| default_name(spec, adapter.as_deref()));
+            .unwrap_or_else(|| crate::args::default_name(spec, adapter.as_deref()));
         let p = crate::model::load(spec, adapter.as_deref(), &corpus, args.seed)?;
         let source = match &adapter {
             Some(a) => format!("{spec} + adapter {}", a.display()),

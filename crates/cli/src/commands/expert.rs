@@ -3,15 +3,14 @@
 use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts::{self, Method};
 
-use super::report;
-use crate::input::{input_error, parse_state, parse_system};
+use super::outcome;
+use crate::args::SystemArgs;
+use crate::input::{input_error, parse_state};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Initial state, comma-separated, e.g. `0.5,-0.3`.
     #[arg(long, allow_hyphen_values = true)]
     state: String,
@@ -24,7 +23,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
+    let sys = args.system.system()?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
     let method = match args.method.as_deref() {
         None => None,
@@ -39,7 +38,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         experts::ExpertError::Unsupported { .. } => input_error(e.to_string()),
         e => anyhow::anyhow!("{e}"),
     })?;
-    report::print_outcome(
+    outcome::print_outcome(
         sys.as_ref(),
         &sol.trajectory,
         &sol.target,

@@ -1,25 +1,19 @@
 //! `llmctrl generate`: sample a completion from a model (built-in `tiny`, a HF directory or a
 //! GGUF file), optionally with a PEFT LoRA adapter.
 
+use crate::args::ModelArgs;
 use crate::input::InputError;
 use llmctrl_lm::generation::{generate, SamplingConfig};
 use llmctrl_lm::tokenizer::TAG_TOKENS;
 use llmctrl_lm::{Model, Tokenizer};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(clap::Args)]
 #[command(group(clap::ArgGroup::new("input").required(true).args(["prompt", "prompt_file"])))]
 pub struct Args {
-    /// The model: `tiny` (the built-in architecture, randomly initialised: its output is noise
-    /// until trained), the directory of a trained tiny model or any HF model directory
-    /// (config.json, *.safetensors, tokenizer.json), or a .gguf file (llama architecture).
-    #[arg(long)]
-    pub model: String,
-    /// A LoRA adapter directory in the PEFT layout (adapter_config.json,
-    /// adapter_model.safetensors) to apply on top of the model.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// The prompt text.
     #[arg(long)]
     pub prompt: Option<String>,
@@ -74,17 +68,12 @@ fn tiny_corpus() -> Vec<String> {
         .collect()
 }
 
-/// `--model` (and `--adapter`) with the untrained `tiny`'s tokenizer trained on
-/// [`tiny_corpus`].
-pub fn load_model(
-    spec: &str,
-    adapter: Option<&Path>,
-    seed: u64,
-) -> anyhow::Result<(Model, Tokenizer)> {
-    if spec == "tiny" {
+/// `--model` (and `--adapter`), the untrained `tiny`'s tokenizer trained on [`tiny_corpus`].
+pub fn load_model(model: &ModelArgs, seed: u64) -> anyhow::Result<(Model, Tokenizer)> {
+    if model.model == "tiny" {
         crate::model::note_random_tiny(seed);
     }
-    let p = crate::model::load(spec, adapter, &tiny_corpus(), seed)?;
+    let p = model.load(&tiny_corpus(), seed)?;
     Ok((p.model, p.tok))
 }
 
@@ -114,7 +103,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             )))
         }
     };
-    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), args.seed)?;
+    let (model, tok) = load_model(&args.model, args.seed)?;
     if args.chat {
         prompt = tok.chat_prompt(None, &prompt).ok_or_else(|| {
             anyhow::Error::new(InputError(
@@ -156,7 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let text = tok.decode(&c.tokens)?;
     if args.json {
         let v = serde_json::json!({
-            "model": args.model,
+            "model": args.model.model,
             "prompt_tokens": ids.len(),
             "text": text,
             "tokens": c.tokens,

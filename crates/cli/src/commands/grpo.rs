@@ -6,44 +6,27 @@ use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{Record, Task};
 use llmctrl_train::config::{self, GrpoConfig};
+use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_grpo, GrpoPaths, GrpoReport, Policy};
 
-use super::sft::{layered, parse_preset, read_data};
-use crate::input::{input_error, parse_system};
+use crate::args::{StageArgs, SystemArgs};
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// The base model of the SFT stage: `tiny`, a HF directory or a .gguf file.
     #[arg(long, default_value = "tiny")]
     pub model: String,
     /// The SFT output directory (its adapter/ or model/).
     #[arg(long)]
     pub adapter: PathBuf,
-    /// Directory with train.jsonl and eval.jsonl: the states to train and evaluate on.
-    #[arg(long)]
-    pub data: PathBuf,
-    #[arg(long)]
-    pub out: PathBuf,
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    #[arg(long)]
-    pub resume: bool,
-    /// Start over in an OUT that holds a finished or interrupted GRPO run.
-    #[arg(long)]
-    pub force: bool,
     /// Train even if the SFT policy did not reach the format gate.
     #[arg(long)]
     pub ignore_gate: bool,
-    #[arg(long)]
-    pub log: Option<PathBuf>,
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub stage: StageArgs,
 }
 
 /// The GRPO stage: the SFT policy in `sft_dir` (checked against the format gate unless
@@ -107,18 +90,13 @@ pub fn grpo_stage(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let task = Task::from_system(parse_system(&args.system)?);
-    let (train, eval) = read_data(&args.data, task.name())?;
+    let task = Task::from_system(args.system.system()?);
+    let stage = &args.stage;
+    let (train, eval) = stage.read_data(task.name())?;
     let full = args.model == "tiny";
-    let cfg: GrpoConfig = layered(
-        GrpoConfig::preset(parse_preset(&args.preset)?, task.name(), full),
-        args.config.as_deref(),
-    )?;
+    let cfg: GrpoConfig = stage.config(GrpoConfig::preset(stage.preset()?, task.name(), full))?;
     config::validate_grpo(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let start = super::guard::stage_out(&args.out, "GRPO", &cfg, args.resume, args.force)?;
-    let log = args.log.clone().unwrap_or_else(|| {
-        llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Grpo)
-    });
+    let (resume, log) = stage.start(Stage::Grpo, "GRPO", &cfg)?;
     let report = grpo_stage(
         &task,
         &args.model,
@@ -126,13 +104,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &train,
         &eval,
         &cfg,
-        &args.out,
+        &stage.out,
         log,
-        start == super::guard::Start::Resume,
+        resume,
         args.ignore_gate,
-        !args.json,
+        !stage.json,
     )?;
-    if args.json {
+    if stage.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(

@@ -2,14 +2,13 @@
 
 use llmctrl_tasks::Task;
 
-use crate::input::{parse_system, read_text};
+use crate::args::SystemArgs;
+use crate::input::read_text;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Read the response from this file instead of stdin (`-`).
     #[arg(long, default_value = "-")]
     input: String,
@@ -20,7 +19,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let task = Task::from_system(parse_system(&args.system)?);
+    let task = Task::from_system(args.system.system()?);
     let text = read_text(&args.input)?;
     let d = task.decode(&text);
     let m = task.system().control_dim().max(1);

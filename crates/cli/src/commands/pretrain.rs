@@ -7,43 +7,21 @@ use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{corpus, CorpusOptions, Record, Task};
 use llmctrl_train::config::{self, PretrainConfig};
+use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_pretrain, Policy, PretrainPaths, PretrainReport};
 
-use super::sft::{base_policy, layered, parse_preset, read_data};
-use crate::input::{input_error, parse_system};
+use super::sft::base_policy;
+use crate::args::{StageArgs, SystemArgs};
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
-    /// Directory with train.jsonl and eval.jsonl (from `llmctrl data`): the tokenizer is
-    /// trained on the demonstrations, and no eval state enters the corpus.
-    #[arg(long)]
-    pub data: PathBuf,
-    /// Output directory: model/ (the pretrained base for `sft --init`), base/, checkpoint/,
-    /// report.json, logs/.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// TOML file whose keys override the preset (unknown keys are errors).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// smoke (seconds), quick (minutes on a CPU) or paper (longer).
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// Continue from out/checkpoint.
-    #[arg(long)]
-    pub resume: bool,
-    /// Where the JSONL log goes (default: OUT/logs/pretrain.jsonl).
-    #[arg(long)]
-    pub log: Option<PathBuf>,
-    /// Start over in an OUT that holds a finished or interrupted pretraining.
-    #[arg(long)]
-    pub force: bool,
-    /// Print the report as JSON.
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub system: SystemArgs,
+    // The tokenizer is trained on --data's demonstrations, and no eval state enters the
+    // corpus; OUT/model/ is the pretrained base for `sft --init`.
+    #[command(flatten)]
+    pub stage: StageArgs,
 }
 
 /// Corpus examples held out for the pretraining evaluation.
@@ -119,33 +97,29 @@ pub fn pretrain_stage(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
-    let task = Task::from_system(sys);
-    let (train, eval) = read_data(&args.data, task.name())?;
-    let cfg: PretrainConfig = layered(
-        PretrainConfig::preset(parse_preset(&args.preset)?, task.name(), true),
-        args.config.as_deref(),
-    )?;
+    let task = Task::from_system(args.system.system()?);
+    let stage = &args.stage;
+    let (train, eval) = stage.read_data(task.name())?;
+    let cfg: PretrainConfig =
+        stage.config(PretrainConfig::preset(stage.preset()?, task.name(), true))?;
     if cfg.total_steps() == 0 {
         return Err(input_error(
             "--config: steps = 0 and map_steps = 0 mean no pretraining",
         ));
     }
     config::validate_pretrain(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let start = super::guard::stage_out(&args.out, "pretraining", &cfg, args.resume, args.force)?;
+    let (resume, log) = stage.start(Stage::Pretrain, "pretraining", &cfg)?;
     let report = pretrain_stage(
         &task,
         &train,
         &eval,
         &cfg,
-        &args.out,
-        args.log.clone().unwrap_or_else(|| {
-            llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Pretrain)
-        }),
-        start == super::guard::Start::Resume,
-        !args.json,
+        &stage.out,
+        log,
+        resume,
+        !stage.json,
     )?;
-    if args.json {
+    if stage.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(

@@ -2,14 +2,13 @@
 
 use llmctrl_tasks::Task;
 
-use crate::input::{parse_state, parse_system};
+use crate::args::SystemArgs;
+use crate::input::parse_state;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Initial state, comma-separated, e.g. `0.5,-0.3`.
     #[arg(long, allow_hyphen_values = true)]
     state: String,
@@ -19,7 +18,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let task = Task::from_system(parse_system(&args.system)?);
+    let task = Task::from_system(args.system.system()?);
     let s0 = parse_state(task.system(), &args.state)?;
     // Orbit raising's target is the circular orbit the expert reaches: it needs one solve.
     let target = llmctrl_control::experts::target(task.system(), &s0);

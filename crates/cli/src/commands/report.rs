@@ -1,86 +1,79 @@
-//! The shared printout of a simulated control sequence (table or one JSON object).
+//! `llmctrl report`: the report of a run directory — `report/index.html`, `report/README.md`
+//! and the plots in `report/plots/` — from its config, evaluation and training logs; or, with
+//! `--eval DIR…`, the degradation report of several evaluations under perturbations of
+//! different sizes.
 
-use llmctrl_control::cost::Metrics;
-use llmctrl_control::experts::Solution;
-use llmctrl_control::rollout::Trajectory;
-use llmctrl_control::system::System;
-use serde_json::json;
+use std::path::PathBuf;
 
-fn rows(flat: &[f64], width: usize) -> Vec<Vec<f64>> {
-    flat.chunks(width).map(|c| c.to_vec()).collect()
+use llmctrl_eval::{write_degradation_report, write_report, EvalError};
+
+use crate::input::input_error;
+
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("input").required(true).args(["run", "eval"])))]
+pub struct Args {
+    /// The run directory (runs/<name>, holding config.toml, eval/ and logs/).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Instead of a run: an evaluation directory (`llmctrl eval --out DIR`), once per
+    /// perturbation size and loop. The report plots final error and J / J* against each
+    /// perturbation file's `size` (0 for the nominal plant), one curve per controller and
+    /// loop, and writes OUT/index.html, OUT/README.md and OUT/plots/.
+    #[arg(long, requires = "out")]
+    pub eval: Vec<PathBuf>,
+    /// Where the degradation report of --eval goes.
+    #[arg(long, requires = "eval", conflicts_with = "run")]
+    pub out: Option<PathBuf>,
+    /// Print the written files as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
-pub fn print_outcome(
-    sys: &dyn System,
-    traj: &Trajectory,
-    target: &[f64],
-    metrics: &Metrics,
-    expert: Option<&Solution>,
-    as_json: bool,
-) {
-    if as_json {
-        let mut obj = json!({
-            "system": sys.name(),
-            "controls": rows(&traj.controls, traj.control_dim),
-            "states": rows(&traj.states, traj.state_dim),
-            "times": traj.times,
-            "target": target,
-            "cost": metrics.cost,
-            "final_error": metrics.final_error,
-            "effort": metrics.effort,
-            "smoothness": metrics.smoothness,
-            "convergence": metrics.convergence,
-            "violations": metrics.violations,
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (files, plots_dir) = match (&args.run, &args.out) {
+        (Some(run), _) => {
+            if !run.is_dir() {
+                return Err(input_error(format!(
+                    "--run {}: not a directory (expected a run directory such as runs/<name>)",
+                    run.display()
+                )));
+            }
+            (write_report(run), llmctrl_eval::RunDir::new(run).plots())
+        }
+        (None, Some(out)) => {
+            if out.exists() && !out.is_dir() {
+                return Err(input_error(format!(
+                    "--out {}: a file; the degradation report is a directory (index.html, README.md, plots/)",
+                    out.display()
+                )));
+            }
+            (write_degradation_report(&args.eval, out), out.join("plots"))
+        }
+        (None, None) => unreachable!("clap requires --run or --eval with --out"),
+    };
+    let files = match files {
+        Err(e @ (EvalError::Missing(_) | EvalError::Parse { .. })) => {
+            return Err(input_error(e.to_string()))
+        }
+        r => r?,
+    };
+    if args.json {
+        let v = serde_json::json!({
+            "html": files.html,
+            "markdown": files.markdown,
+            "plots": files.plots.iter().map(|p| serde_json::json!({
+                "name": p.name, "title": p.title, "png": p.png, "svg": p.svg, "panels": p.panels,
+            })).collect::<Vec<_>>(),
         });
-        if let Some(sol) = expert {
-            obj["method"] = json!(sol.method.name());
-            obj["sqp_iterations"] = json!(sol.sqp_iterations);
-            obj["pmp_residual"] = json!(sol.pmp_residual);
-        }
-        println!("{obj}");
-        return;
-    }
-    if let Some(sol) = expert {
-        print!("expert: {}", sol.method.name());
-        if let Some(r) = sol.pmp_residual {
-            print!(" (boundary residual {r:.2e})");
-        }
-        println!(", {} SQP iterations", sol.sqp_iterations);
-    }
-    let syms: Vec<&str> = sys.states().iter().map(|c| c.symbol.as_str()).collect();
-    let csyms: Vec<&str> = sys.controls().iter().map(|c| c.symbol.as_str()).collect();
-    println!(
-        "{:>4} {:>8}  {:<36} {}",
-        "step",
-        "t [s]",
-        syms.join(", "),
-        csyms.join(", ")
-    );
-    for k in 0..=traj.steps() {
-        let s: Vec<String> = traj.state(k).iter().map(|v| format!("{v:>9.4}")).collect();
-        let a = if k < traj.steps() {
-            traj.control(k)
-                .iter()
-                .map(|v| format!("{v:>8.3}"))
-                .collect::<Vec<_>>()
-                .join(" ")
-        } else {
-            String::new()
-        };
-        println!("{k:>4} {:>8.3}  {:<36} {a}", traj.times[k], s.join(" "));
-    }
-    let t: Vec<String> = target.iter().map(|v| format!("{v:.4}")).collect();
-    println!("target: [{}]", t.join(", "));
-    println!("cost J = {:.5}   final error = {:.3e}   effort = {:.4}   smoothness = {:.4}   convergence = {:.0} %", metrics.cost, metrics.final_error, metrics.effort, metrics.smoothness, 100.0 * metrics.convergence);
-    if metrics.violations.is_empty() {
-        println!("constraints: all satisfied");
+        println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!("constraints: {} violation(s)", metrics.violations.len());
-        for v in &metrics.violations {
-            println!(
-                "  {:?} {} at step {}: {:.4} is {:.4} outside its bound",
-                v.kind, v.symbol, v.step, v.value, v.excess
-            );
-        }
+        println!("wrote {}", files.html.display());
+        println!("wrote {}", files.markdown.display());
+        println!(
+            "{} plots (PNG and SVG) in {}",
+            files.plots.len(),
+            plots_dir.display()
+        );
     }
+    Ok(())
 }

@@ -2,14 +2,13 @@
 
 use llmctrl_tasks::Task;
 
-use crate::input::{input_error, parse_state, parse_system, read_text};
+use crate::args::SystemArgs;
+use crate::input::{input_error, parse_state, read_text};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Initial state, comma-separated, e.g. `0.5,-0.3`.
     #[arg(long, allow_hyphen_values = true)]
     state: String,
@@ -32,7 +31,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.progress
         )));
     }
-    let task = Task::from_system(parse_system(&args.system)?);
+    let task = Task::from_system(args.system.system()?);
     let s0 = parse_state(task.system(), &args.state)?;
     let text = read_text(&args.input)?;
     let reference = task.reference(&s0)?;

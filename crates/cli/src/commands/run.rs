@@ -15,14 +15,15 @@ use serde::Serialize;
 
 use super::grpo::grpo_stage;
 use super::pretrain::pretrain_stage;
-use super::sft::{layered, parse_preset, read_data, sft_stage};
+use super::sft::sft_stage;
+use crate::args::{layered, parse_preset, read_data, SystemValue};
 use crate::input::{input_error, load_system, LoadedSystem, SystemFile};
 
 #[derive(clap::Args)]
 pub struct Args {
     /// A built-in system name, a system file such as examples/systems/pendulum.toml
     /// (docs/systems.md), or `all` for the four built-in systems (one run directory each).
-    #[arg(long, default_value = "double_integrator")]
+    #[arg(long, default_value = "double_integrator", value_parser = SystemValue { all: true })]
     pub system: String,
     /// smoke (seconds: a plumbing check), quick (the CPU default) or paper (the paper's steps).
     #[arg(long, default_value = "quick")]
@@ -48,6 +49,8 @@ pub struct Args {
     /// TOML overrides for the GRPO stage.
     #[arg(long)]
     pub grpo_config: Option<PathBuf>,
+    /// Seed of every stage: the dataset, the model's initial weights, the sampling and the
+    /// data order (each stage's `seed`; the same seed makes the same run).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Run GRPO even when SFT missed the format gate (implied by the smoke preset).

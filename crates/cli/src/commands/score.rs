@@ -1,19 +1,15 @@
 //! `llmctrl score`: the mean negative log-likelihood per token of a text under a model.
 
 use super::generate::load_model;
+use crate::args::ModelArgs;
 use crate::input::InputError;
 use llmctrl_lm::candle_core::Tensor;
 use llmctrl_lm::next_token_logprobs;
-use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The model: `tiny` (built-in, random weights), a HF model directory or a .gguf file.
-    #[arg(long)]
-    pub model: String,
-    /// A LoRA adapter directory in the PEFT layout.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// The text to score.
     #[arg(long)]
     pub text: String,
@@ -23,7 +19,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), 0)?;
+    let (model, tok) = load_model(&args.model, 0)?;
     let mut ids = tok.encode(&args.text)?;
     // With a BOS token every text token is predicted; without one the first token is context.
     if let Some(b) = tok.bos_id {
@@ -51,12 +47,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // A NaN here is the model's, not the text's: its logits are not finite.
         return Err(anyhow::Error::new(llmctrl_lm::LmError::NonFinite(format!(
             "the mean NLL under {} is {nll}: the model's logits are not finite",
-            args.model
+            args.model.model
         ))));
     }
     if args.json {
         let v = serde_json::json!({
-            "model": args.model,
+            "model": args.model.model,
             "mean_nll": nll,
             "perplexity": nll.exp(),
             "tokens": n,

@@ -1,11 +1,11 @@
 //! `llmctrl serve`: a model (optionally with a LoRA adapter) behind the OpenAI API, with
 //! concurrent requests decoded together in one running batch.
 
-use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::args::ModelArgs;
 use crate::input::input_error;
 use crate::server::engine::{Engine, EngineLimits};
 use crate::server::http::{self, Limits};
@@ -14,14 +14,8 @@ use llmctrl_lm::DecodeFormat;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The model: a trained tiny model's directory (e.g. runs/x/grpo), any HF model directory
-    /// (config.json, *.safetensors, tokenizer.json), a .gguf file, or `tiny` (random weights:
-    /// for trying the API only).
-    #[arg(long)]
-    pub model: String,
-    /// A LoRA adapter directory in the PEFT layout to apply on top of the model.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// The model id clients name in requests and `/v1/models` lists (default: the adapter's or
     /// model's directory name).
     #[arg(long)]
@@ -73,14 +67,6 @@ fn parse_decode_weights(s: &str) -> Result<DecodeFormat, String> {
     DecodeFormat::parse(s).ok_or_else(|| format!("'{s}': expected f32 or q8"))
 }
 
-fn default_name(spec: &str, adapter: Option<&Path>) -> String {
-    let from = adapter.unwrap_or_else(|| Path::new(spec));
-    from.file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .filter(|s| !s.is_empty() && s != "." && s != "..")
-        .unwrap_or_else(|| "model".into())
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.max_batch == 0 || args.max_queue == 0 || args.max_connections == 0 {
         return Err(input_error(
@@ -93,18 +79,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let name = args
         .served_model_name
         .clone()
-        .unwrap_or_else(|| default_name(&args.model, args.adapter.as_deref()));
+        .unwrap_or_else(|| args.model.default_name());
     if name.trim().is_empty() {
         return Err(input_error(
             "--served-model-name: give a non-empty model id",
         ));
     }
-    let (model, tok) =
-        super::generate::load_model(&args.model, args.adapter.as_deref(), args.seed)?;
+    let (model, tok) = super::generate::load_model(&args.model, args.seed)?;
     eprintln!(
         "serving {} as '{name}': {} parameters, context {}, up to {} completions per batch, \
          {:?} decode weights",
-        args.model,
+        args.model.model,
         model.num_params(),
         model.cfg.max_position_embeddings,
         args.max_batch,

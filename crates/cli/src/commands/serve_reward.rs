@@ -16,7 +16,7 @@ pub struct Args {
     /// OpenRLHF labels that name none (bare starts) and of `/v1/reward` requests without
     /// `system`. Requests can name only the built-ins and these: a client never makes the
     /// server read a file.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::args::SystemValue::default())]
     pub system: Vec<String>,
     /// Address to listen on. Keep 127.0.0.1 unless the port is protected: the server has no
     /// authentication.

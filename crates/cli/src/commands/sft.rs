@@ -4,126 +4,29 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
-use llmctrl_tasks::{read_jsonl, Record, Task};
-use llmctrl_train::config::{self, Preset, SftConfig};
+use llmctrl_tasks::{Record, Task};
+use llmctrl_train::config::{self, SftConfig};
 use llmctrl_train::policy::load_policy;
+use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_sft, Policy, SftPaths, SftReport};
 
-use crate::input::{input_error, parse_system};
+use crate::args::{StageArgs, SystemArgs};
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// `tiny` (built in, trained from scratch on all parameters), a HF directory or a .gguf
     /// file (LoRA).
     #[arg(long, default_value = "tiny")]
     pub model: String,
-    /// Directory with train.jsonl and eval.jsonl (from `llmctrl data`).
-    #[arg(long)]
-    pub data: PathBuf,
-    /// Output directory: the trained policy, checkpoint/, report.json, config.toml, logs/.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// TOML file whose keys override the preset (unknown keys are errors).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
     /// Start `tiny` from a pretrained model (the `model/` directory `llmctrl pretrain` wrote)
     /// instead of random weights.
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// smoke (seconds), quick (minutes on a CPU) or paper (the paper's steps).
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// Continue from out/checkpoint.
-    #[arg(long)]
-    pub resume: bool,
-    /// Start over in an OUT that holds a finished or interrupted SFT run.
-    #[arg(long)]
-    pub force: bool,
-    /// Where the JSONL log goes (default: OUT/logs/sft.jsonl).
-    #[arg(long)]
-    pub log: Option<PathBuf>,
-    /// Print the report as JSON.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Reads `DIR/train.jsonl` and `DIR/eval.jsonl`, checking they belong to `system`.
-pub fn read_data(dir: &Path, system: &str) -> anyhow::Result<(Vec<Record>, Vec<Record>)> {
-    let read = |name: &str| -> anyhow::Result<Vec<Record>> {
-        let p = dir.join(name);
-        if !p.exists() {
-            return Err(input_error(format!(
-                "--data: {} does not exist (run `llmctrl data` first)",
-                p.display()
-            )));
-        }
-        let recs = read_jsonl(&p).map_err(|e| input_error(e.to_string()))?;
-        if recs.is_empty() {
-            return Err(input_error(format!(
-                "{}: no records (an empty dataset: run `llmctrl data` to make one)",
-                p.display()
-            )));
-        }
-        if let Some(r) = recs.iter().find(|r| r.system != system) {
-            return Err(input_error(format!(
-                "{}: record {} is for {}, not {system}",
-                p.display(),
-                r.id,
-                r.system
-            )));
-        }
-        Ok(recs)
-    };
-    use llmctrl_tasks::dataset::{EVAL_FILE, TRAIN_FILE};
-    Ok((read(TRAIN_FILE)?, read(EVAL_FILE)?))
-}
-
-/// The preset's config with the keys of `file` laid over it. The merge goes through JSON,
-/// which keeps a preset's `None` as `null`: TOML has no null, so a round trip through TOML
-/// would drop it and the field's serde default would come back (LoRA on the built-in model).
-pub fn layered<T>(preset: T, file: Option<&Path>) -> anyhow::Result<T>
-where
-    T: serde::Serialize + for<'de> serde::Deserialize<'de>,
-{
-    let Some(path) = file else { return Ok(preset) };
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
-    let overlay: toml::Table = toml::from_str(&text)
-        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))?;
-    let mut base = match serde_json::to_value(&preset).context("serialising the preset")? {
-        serde_json::Value::Object(m) => m,
-        _ => anyhow::bail!("a stage config serialises to a table"),
-    };
-    for (k, v) in overlay {
-        if let Some(bad) = non_finite(&v) {
-            return Err(input_error(format!(
-                "--config {}: {k} holds {bad}: numbers must be finite",
-                path.display()
-            )));
-        }
-        let v = serde_json::to_value(v).context("converting the config")?;
-        base.insert(k, v);
-    }
-    serde_json::from_value(serde_json::Value::Object(base))
-        .map_err(|e| input_error(format!("--config {}: {e}", path.display())))
-}
-
-/// A NaN or infinite float anywhere in `v` (JSON, the merge's medium, has neither).
-fn non_finite(v: &toml::Value) -> Option<f64> {
-    match v {
-        toml::Value::Float(x) if !x.is_finite() => Some(*x),
-        toml::Value::Array(a) => a.iter().find_map(non_finite),
-        toml::Value::Table(t) => t.values().find_map(non_finite),
-        _ => None,
-    }
-}
-
-pub fn parse_preset(s: &str) -> anyhow::Result<Preset> {
-    Preset::parse(s).map_err(|e| input_error(format!("--preset: {e}")))
+    #[command(flatten)]
+    pub stage: StageArgs,
 }
 
 /// The policy to fine-tune: a fresh `tiny` (kept in OUT/base so a resume finds the same
@@ -248,19 +151,13 @@ fn replay_corpus(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
-    let task = Task::from_system(sys);
-    let (train, eval) = read_data(&args.data, task.name())?;
+    let task = Task::from_system(args.system.system()?);
+    let stage = &args.stage;
+    let (train, eval) = stage.read_data(task.name())?;
     let full = args.model == "tiny";
-    let cfg: SftConfig = layered(
-        SftConfig::preset(parse_preset(&args.preset)?, task.name(), full),
-        args.config.as_deref(),
-    )?;
+    let cfg: SftConfig = stage.config(SftConfig::preset(stage.preset()?, task.name(), full))?;
     config::validate_sft(&cfg).map_err(|e| input_error(e.to_string()))?;
-    let start = super::guard::stage_out(&args.out, "SFT", &cfg, args.resume, args.force)?;
-    let log = args.log.clone().unwrap_or_else(|| {
-        llmctrl_train::stage_dir::log(&args.out, llmctrl_train::stage_dir::Stage::Sft)
-    });
+    let (resume, log) = stage.start(Stage::Sft, "SFT", &cfg)?;
     let report = sft_stage(
         &task,
         &args.model,
@@ -268,12 +165,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &train,
         &eval,
         &cfg,
-        &args.out,
+        &stage.out,
         log,
-        start == super::guard::Start::Resume,
-        !args.json,
+        resume,
+        !stage.json,
     )?;
-    if args.json {
+    if stage.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         let e = report.eval.as_ref();
@@ -293,35 +190,4 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("policy saved to {}", report.policy_dir.display());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_config_file_keeps_the_presets_none() {
-        let dir = std::env::temp_dir().join(format!("llmctrl-layered-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let file = dir.join("sft.toml");
-        std::fs::write(&file, "steps = 3\ncontrol_weight = 2.5\n").unwrap();
-        let preset = SftConfig::preset(Preset::Quick, "double_integrator", true);
-        assert!(preset.lora.is_none());
-        let cfg: SftConfig = layered(preset.clone(), Some(&file)).unwrap();
-        assert!(
-            cfg.lora.is_none(),
-            "a file that does not name lora turned it on"
-        );
-        assert_eq!((cfg.steps, cfg.control_weight), (3, 2.5));
-        assert_eq!(cfg.lr, preset.lr);
-        std::fs::write(&file, "lr = nan\n").unwrap();
-        let err = layered(preset.clone(), Some(&file))
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("lr") && err.contains("finite"), "{err}");
-        std::fs::write(&file, "stepz = 3\n").unwrap();
-        let err = layered(preset, Some(&file)).unwrap_err().to_string();
-        assert!(err.contains("stepz"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
 }

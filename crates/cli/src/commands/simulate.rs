@@ -4,15 +4,14 @@ use llmctrl_control::cost::{evaluate, CostWeights};
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
 
-use super::report;
-use crate::input::{input_error, parse_state, parse_system, read_text};
+use super::outcome;
+use crate::args::SystemArgs;
+use crate::input::{input_error, parse_state, read_text};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Initial state, comma-separated, e.g. `0.5,-0.3`.
     #[arg(long, allow_hyphen_values = true)]
     state: String,
@@ -67,7 +66,7 @@ pub fn parse_controls(sys: &dyn System, text: &str, source: &str) -> anyhow::Res
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
+    let sys = args.system.system()?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
     let text = read_text(&args.controls)?;
     let source = if args.controls == "-" {
@@ -86,6 +85,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &target,
         &CostWeights::for_system(sys.as_ref()),
     );
-    report::print_outcome(sys.as_ref(), &traj, &target, &metrics, None, args.json);
+    outcome::print_outcome(sys.as_ref(), &traj, &target, &metrics, None, args.json);
     Ok(())
 }

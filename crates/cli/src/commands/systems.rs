@@ -11,7 +11,7 @@ use crate::input::load_system;
 pub struct Args {
     /// Show only this system (repeatable): a built-in name or a system file such as
     /// examples/systems/pendulum.toml, which is loaded and checked (docs/systems.md).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::args::SystemValue::default())]
     system: Vec<String>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
