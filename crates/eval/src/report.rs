@@ -1,6 +1,7 @@
 //! The run report: `report/index.html` (self-contained, images by relative path) and
 //! `report/README.md`, from a run directory `runs/<name>/{config.toml, eval/, logs/}`. The plots
-//! are drawn into `report/plots/`.
+//! are drawn into `report/plots/`. The results come first — per system the summary table, its
+//! plots and sample answers, then the training curves — and the configuration last.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -454,13 +455,6 @@ impl Document<'_> {
             esc(&self.run_name),
             esc(&self.run_name)
         );
-        h.push_str("<h2>Configuration</h2>\n");
-        match &self.config {
-            Some(c) => {
-                let _ = writeln!(h, "<pre>{}</pre>", esc(c));
-            }
-            None => h.push_str("<p>No <code>config.toml</code> in the run directory.</p>\n"),
-        }
         for se in self.evals {
             let s = &se.eval.summary;
             let _ = writeln!(
@@ -514,6 +508,14 @@ impl Document<'_> {
                 figure_html(&mut h, p);
             }
         }
+        // The results come first; the settings that made them close the report.
+        h.push_str("<h2>Configuration</h2>\n");
+        match &self.config {
+            Some(c) => {
+                let _ = writeln!(h, "<pre>{}</pre>", esc(c));
+            }
+            None => h.push_str("<p>No <code>config.toml</code> in the run directory.</p>\n"),
+        }
         h.push_str("</body>\n</html>\n");
         h
     }
@@ -521,13 +523,6 @@ impl Document<'_> {
     fn markdown(&self) -> String {
         let mut m = String::new();
         let _ = writeln!(m, "# llmctrl run `{}`\n", self.run_name);
-        m.push_str("## Configuration\n\n");
-        match &self.config {
-            Some(c) => {
-                let _ = writeln!(m, "```toml\n{}\n```\n", c.trim_end());
-            }
-            None => m.push_str("No `config.toml` in the run directory.\n\n"),
-        }
         for se in self.evals {
             let s = &se.eval.summary;
             let _ = writeln!(
@@ -561,6 +556,13 @@ impl Document<'_> {
             for p in training {
                 figure_md(&mut m, p);
             }
+        }
+        m.push_str("## Configuration\n\n");
+        match &self.config {
+            Some(c) => {
+                let _ = writeln!(m, "```toml\n{}\n```\n", c.trim_end());
+            }
+            None => m.push_str("No `config.toml` in the run directory.\n\n"),
         }
         m
     }

@@ -195,6 +195,12 @@ fn files_round_trip_and_the_report_references_every_plot() {
         }
     }
     assert!(html.contains("<table") && html.contains("steps = 2"));
+    // The results first, the configuration last.
+    let at = |doc: &str, what: &str| doc.find(what).unwrap_or_else(|| panic!("no {what}"));
+    assert!(at(&html, "<table") < at(&html, "class=\"sample\""));
+    assert!(at(&html, "class=\"sample\"") < at(&html, "<h2>Configuration"));
+    assert!(at(&md, "| controller |") < at(&md, "## Configuration"));
+    assert!(at(&md, "## Training") < at(&md, "## Configuration"));
     for name in ["expert", "zero", "tiny"] {
         assert!(html.contains(&format!("<td>{name}</td>")));
     }

@@ -52,13 +52,19 @@ impl Preset {
     }
 }
 
-/// LoRA settings (DESIGN.md §7): rank 8, alpha 16, dropout 0.05 on q_proj and v_proj.
+/// LoRA settings (DESIGN.md §7): the paper's "LoRA-Based Fine-Tuning" section — rank 8,
+/// alpha 16, dropout 0.05 on the query and value projections of every attention block.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LoraSettings {
+    /// Rank r of the update B·A. Default 8: the paper (Table I, "LoRA (rank 8)").
     pub rank: usize,
+    /// Scale α: the update is (α / r)·B·A. Default 16: the paper's LoRA section.
     pub alpha: f64,
+    /// Dropout on the adapter's input while training. Default 0.05: the paper's LoRA section.
     pub dropout: f64,
+    /// The linear layers that get an adapter, by their HF names. Default `q_proj`, `v_proj`:
+    /// the paper's "query and value projection layers".
     pub target_modules: Vec<String>,
 }
 
@@ -73,28 +79,39 @@ impl Default for LoraSettings {
     }
 }
 
-/// Supervised fine-tuning (paper Table I).
+/// Supervised fine-tuning. The defaults are the paper's where it gives one: Table I
+/// ("Experimental Parameters"), Table II ("System-Specific Parameters": the step counts) and
+/// the text of its section "Stage 1: Supervised Fine-Tuning" (DESIGN.md §8). The others are
+/// llmctrl's, with the reason beside each; the presets (`SftConfig::preset`) change some of
+/// them for the built-in model, with their sources in docs/control-quality.md.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SftConfig {
-    /// Optimizer steps.
+    /// Optimizer steps. Default 1000: Table II, every system (the text says 500; the table
+    /// wins, DESIGN.md §8).
     pub steps: usize,
-    /// Peak learning rate (AdamW).
+    /// Peak learning rate of AdamW. Default 2e-4: Table I.
     pub lr: f64,
+    /// AdamW's decoupled weight decay. Default 0.01: not in the paper; the value of the
+    /// Unsloth SFT recipes the paper trains with.
     pub weight_decay: f64,
-    /// Linear warm-up steps before the cosine decay.
+    /// Linear warm-up steps before the cosine decay. Default 50: the Stage 1 text ("linear
+    /// warmup for 50 steps followed by cosine decay").
     pub warmup_steps: usize,
-    /// Sequences per micro-batch.
+    /// Sequences per micro-batch. Default 4: Table I ("Batch Size 4").
     pub batch_size: usize,
-    /// Micro-batches per optimizer step.
+    /// Micro-batches per optimizer step. Default 1: the paper's batch of 4 is one step.
     pub grad_accumulation: usize,
     /// Longest prompt + completion in tokens; longer records are reported and skipped.
+    /// Default 1024: the Stage 1 text ("sequences up to 1024 tokens").
     pub max_seq_len: usize,
-    /// Global gradient-norm clip.
+    /// Global gradient-norm clip. Default 1.0: the Stage 1 text ("gradient clipping at max
+    /// norm 1.0").
     pub grad_clip: f64,
-    /// Loss weight of the control-value tokens against the reasoning's (1: the paper's plain
-    /// mean NLL). The ~300 near-constant reasoning tokens otherwise outweigh the few dozen
-    /// tokens that carry the controls.
+    /// Loss weight of the control-value tokens against the reasoning's. Default 1: the
+    /// paper's plain mean NLL over the completion. The ~300 near-constant reasoning tokens
+    /// otherwise outweigh the few dozen tokens that carry the controls (the quick preset of
+    /// the built-in model uses 3).
     pub control_weight: f64,
     /// Compact-corpus examples (full prompt, plan line, controls) added to each micro-batch
     /// of the built-in model's SFT: they keep the copy of the state into the plan line and
@@ -108,22 +125,31 @@ pub struct SftConfig {
     /// docs/control-quality.md, row 22).
     pub replay_reasoning_every: usize,
     /// Weight each control digit of the demonstrations and the replay by what an error in it
-    /// costs at the end of the horizon (`pretrain::value_scales`).
+    /// costs at the end of the horizon (`pretrain::value_scales`). Default off: the paper
+    /// weights every token alike.
     pub value_weights: bool,
-    /// Evaluate every this many steps (0 = only at the end).
+    /// Evaluate every this many steps (0 = only at the end). Default 100: llmctrl's, ten
+    /// points on the loss curve of the paper's 1000 steps.
     pub eval_every: usize,
-    /// Eval-split records scored for loss at each evaluation.
+    /// Eval-split records scored for loss at each evaluation. Default 50: llmctrl's, a
+    /// quarter of the paper's 200 eval samples.
     pub eval_loss_samples: usize,
     /// Eval-split records answered greedily for format compliance and control metrics.
+    /// Default 20: llmctrl's (generation is the slow part of an evaluation).
     pub eval_generate_samples: usize,
-    /// Max new tokens of the greedy answers.
+    /// Max new tokens of the greedy answers. Default 768: llmctrl's, room for the paper's
+    /// 150-250-word reasoning and the controls.
     pub eval_max_new_tokens: usize,
-    /// Save a checkpoint every this many steps.
+    /// Save a checkpoint every this many steps. Default 100: llmctrl's.
     pub checkpoint_every: usize,
-    /// Format compliance the run must reach to pass the paper's gate.
+    /// Format compliance the run must reach to pass the gate into GRPO. Default 0.95: the
+    /// Stage 1 text ("format compliance rate (target: > 95%)").
     pub format_gate: f64,
-    /// LoRA on the base model; `None` trains every parameter (the built-in model).
+    /// LoRA on the base model; `None` trains every parameter (the built-in model). Default
+    /// the paper's LoRA ([`LoraSettings`]).
     pub lora: Option<LoraSettings>,
+    /// Seed of every random draw of the stage: the fresh built-in model's weights, the data
+    /// order, the LoRA initialisation and the replayed corpus. Default 0.
     pub seed: u64,
 }
 
@@ -332,39 +358,71 @@ pub fn validate_pretrain(c: &PretrainConfig) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// Group relative policy optimisation (paper Table II).
+/// Group relative policy optimisation. The defaults are the paper's where it gives one:
+/// Table I ("Experimental Parameters"), Table II (the step counts per system) and the text of
+/// its section "Stage 2: Group Relative Policy Optimization" (DESIGN.md §8; where the text
+/// and Table I differ, lr 3e-6 / 1e-6, G 4 / 8, KL 0.01 / 0.05, the table wins). Where the
+/// paper is silent the default is TRL's `GRPOConfig`'s, or llmctrl's with its reason.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GrpoConfig {
+    /// Optimizer steps, one group of states each. Default 1000: Table II for the double
+    /// integrator and orbit raising (`paper_grpo_steps`: Van der Pol 500, detumbling 3000).
     pub steps: usize,
+    /// Peak learning rate of AdamW. Default 1e-6: Table I.
     pub lr: f64,
+    /// AdamW's decoupled weight decay. Default 0: not in the paper; TRL's (transformers'
+    /// `TrainingArguments`) default.
     pub weight_decay: f64,
+    /// Linear warm-up steps before the cosine decay. Default 100: the Stage 2 text ("cosine
+    /// annealing with 100-step warmup").
     pub warmup_steps: usize,
-    /// States per step (each gets its own group).
+    /// States per step, each with its own group. Default 1: Table I ("Batch Size 1").
     pub states_per_step: usize,
-    /// Completions per state, G.
+    /// Completions per state, G. Default 8: Table I ("Candidates per State 8").
     pub group_size: usize,
+    /// Sampling temperature of the completions. Default 1.0: Table I.
     pub temperature: f64,
+    /// Min-p filter of the sampler (tokens below min-p × the top probability are dropped).
+    /// Default 0.1: the Stage 2 text ("min-p filtering (0.1)").
     pub min_p: f64,
+    /// Nucleus filter (1 = off). Default 1.0: off, as in TRL's `GRPOConfig`.
     pub top_p: f64,
+    /// Top-k filter (0 = off). Default 0: off, as in TRL's `GRPOConfig`.
     pub top_k: usize,
+    /// Most new tokens of a completion. Default 768: llmctrl's, room for the paper's
+    /// 150-250-word reasoning and the controls.
     pub max_new_tokens: usize,
-    /// Clip range ε.
+    /// Clip range ε of the policy ratio. Default 0.2: Table I.
     pub epsilon: f64,
-    /// KL coefficient β (k3 estimator against the frozen SFT policy).
+    /// KL coefficient β (k3 estimator against the frozen SFT policy). Default 0.05: Table I
+    /// ("KL Coefficient (c) 0.05").
     pub beta: f64,
-    /// Divide advantages by the group's reward std.
+    /// Divide advantages by the group's reward std. Default off: the paper's advantage is
+    /// A = R − mean(R) (its Eq. for A_ij); TRL's `scale_rewards` divides.
     pub scale_rewards_by_std: bool,
+    /// How per-token losses become one scalar. Default `grpo` (mean per sequence, then over
+    /// sequences): the paper's objective, TRL's `loss_type = "grpo"`; `dr_grpo` and `dapo`
+    /// are options.
     pub aggregation: Aggregation,
-    /// Optimisation passes over each generation batch, μ.
+    /// Optimisation passes over each generation batch, μ. Default 1: TRL's `num_iterations`
+    /// (the paper gives none).
     pub inner_iterations: usize,
-    /// Leave completions cut at `max_new_tokens` out of the loss.
+    /// Leave completions cut at `max_new_tokens` out of the loss. Default on: DAPO's
+    /// overlong filtering (Yu et al. 2025; TRL's `mask_truncated_completions`): an answer
+    /// cut short is not scored as though it had ended there.
     pub mask_truncated: bool,
+    /// Global gradient-norm clip. Default 1.0: the paper's SFT value, and TRL's
+    /// `max_grad_norm`.
     pub grad_clip: f64,
+    /// Save a checkpoint every this many steps. Default 50: llmctrl's.
     pub checkpoint_every: usize,
-    /// Eval-split states whose mean reward is measured before and after.
+    /// Eval-split states whose mean reward is measured before and after. Default 16:
+    /// llmctrl's (each costs a greedy generation).
     pub eval_states: usize,
-    /// Refuse an SFT model below the format gate unless forced.
+    /// Refuse an SFT model below this format compliance unless forced (`--ignore-gate`).
+    /// Default 0.95: the paper's gate (Stage 1: "only models meeting format compliance …
+    /// proceed to GRPO training").
     pub format_gate: f64,
     /// Weight w of the faithfulness term (issue 16): each completion's reward loses
     /// w × [`llmctrl_tasks::Task::faithfulness_penalty`], a penalty in [0, 1] for a
@@ -381,6 +439,9 @@ pub struct GrpoConfig {
     /// prompt the full horizon from a dataset start); K ≥ N is the open loop too.
     #[serde(skip_serializing_if = "is_zero_steps")]
     pub closed_loop_every: usize,
+    /// Seed of every random draw of the stage: the states, the sampling and the closed-loop
+    /// replans, all drawn from (seed, step) so a resumed run draws what an uninterrupted one
+    /// would. Default 0.
     pub seed: u64,
 }
 

@@ -167,6 +167,11 @@ pub struct PretrainEvalLine {
     pub answers: Option<usize>,
 }
 
+/// `e` with `path` in its message, of the same kind (the exit status goes by the kind).
+fn named(path: &Path, e: std::io::Error) -> std::io::Error {
+    std::io::Error::new(e.kind(), format!("{}: {e}", path.display()))
+}
+
 pub struct JsonlLog {
     path: PathBuf,
     file: File,
@@ -175,8 +180,13 @@ pub struct JsonlLog {
 
 impl JsonlLog {
     /// Opens `path` for a fresh run (truncating it) or for a resume (keeping its first
-    /// `keep_lines` lines and dropping any written after the checkpoint).
+    /// `keep_lines` lines and dropping any written after the checkpoint). An error names the
+    /// path.
     pub fn open(path: &Path, keep_lines: Option<usize>) -> std::io::Result<Self> {
+        Self::open_unnamed(path, keep_lines).map_err(|e| named(path, e))
+    }
+
+    fn open_unnamed(path: &Path, keep_lines: Option<usize>) -> std::io::Result<Self> {
         if let Some(dir) = path.parent() {
             fs::create_dir_all(dir)?;
         }
@@ -203,12 +213,14 @@ impl JsonlLog {
         })
     }
 
-    /// Appends `record` as one compact JSON line.
+    /// Appends `record` as one compact JSON line. An error names the path.
     pub fn write<T: Serialize>(&mut self, record: &T) -> std::io::Result<()> {
-        let mut line = serde_json::to_string(record)?;
+        let mut line = serde_json::to_string(record).map_err(|e| named(&self.path, e.into()))?;
         line.push('\n');
         // One write call per line: a concurrent reader or a kill never sees half a line.
-        self.file.write_all(line.as_bytes())?;
+        self.file
+            .write_all(line.as_bytes())
+            .map_err(|e| named(&self.path, e))?;
         self.lines += 1;
         Ok(())
     }

@@ -26,14 +26,22 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
     Lm(#[from] llmctrl_lm::LmError),
+    /// The message names the log's path ([`crate::logs::JsonlLog`]); not a `#[source]`, so
+    /// an error chain says it once.
     #[error("writing the log: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
     #[error("training diverged: {0}")]
     Diverged(String),
     #[error("interrupted; a checkpoint is in {0}: rerun with --resume to continue")]
     Interrupted(PathBuf),
     #[error("{0}")]
     Invalid(String),
+}
+
+impl From<std::io::Error> for TrainError {
+    fn from(e: std::io::Error) -> Self {
+        TrainError::Io(e)
+    }
 }
 
 /// Clips the global gradient norm to `max_norm` (when > 0), takes the optimizer step, and
