@@ -24,6 +24,14 @@ pub enum Stage {
 }
 
 impl Stage {
+    /// The three stages in the order a run trains them.
+    pub const ALL: [Stage; 3] = [Stage::Pretrain, Stage::Sft, Stage::Grpo];
+
+    /// The stage called `name` ([`Stage::name`]).
+    pub fn from_name(name: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| s.name() == name)
+    }
+
     /// The stage's name: its directory in a run, its log's stem, its label in the output.
     pub fn name(self) -> &'static str {
         match self {

@@ -58,6 +58,16 @@ pub struct Args {
     pub ignore_gate: bool,
 }
 
+/// The config a run records for one stage: the one it asked for, or, for a stage whose
+/// directory was finished before the run began (copied in from another run), the stage's own
+/// `config.toml`, as it wrote it.
+#[derive(Serialize)]
+#[serde(untagged)]
+enum StageConfig<'a, T> {
+    Requested(&'a T),
+    Recorded(toml::Table),
+}
+
 /// Everything a run was made with, written to `config.toml`.
 #[derive(Serialize)]
 struct RunConfig<'a> {
@@ -71,9 +81,45 @@ struct RunConfig<'a> {
     samples: usize,
     seed: u64,
     eval_states: usize,
-    pretrain: &'a PretrainConfig,
-    sft: &'a SftConfig,
-    grpo: &'a GrpoConfig,
+    /// Stages whose directory was already finished when the run began (copied in): the run
+    /// did not train them, and records the config in their own `config.toml`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    copied: Vec<&'static str>,
+    /// Of the copied stages, those without a readable `config.toml`: the config recorded for
+    /// them is the one this run asked for, not the one that trained them.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    unrecorded: Vec<&'static str>,
+    pretrain: StageConfig<'a, PretrainConfig>,
+    sft: StageConfig<'a, SftConfig>,
+    grpo: StageConfig<'a, GrpoConfig>,
+}
+
+/// The stages of `run` that were finished before the run began: on its first start, every
+/// finished stage it would train; later, the ones its `config.toml` lists as copied.
+fn copied_stages(run: &RunDir, pretrained: bool) -> anyhow::Result<Vec<Stage>> {
+    let path = run.config();
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(Stage::ALL
+            .into_iter()
+            .filter(|s| *s != Stage::Pretrain || pretrained)
+            .filter(|s| stage_dir::finished(&run.stage(*s)))
+            .collect());
+    };
+    let saved: toml::Table =
+        toml::from_str(&text).map_err(|e| input_error(format!("{}: {e}", path.display())))?;
+    Ok(saved
+        .get("copied")
+        .and_then(|v| v.as_array())
+        .into_iter()
+        .flatten()
+        .filter_map(|v| v.as_str().and_then(Stage::from_name))
+        .collect())
+}
+
+/// The config `stage` recorded in its own directory, when it has a readable one.
+fn recorded_config(run: &RunDir, stage: Stage) -> Option<toml::Table> {
+    let text = std::fs::read_to_string(stage_dir::config(&run.stage(stage))).ok()?;
+    toml::from_str(&text).ok()
 }
 
 fn stage(name: &str, run: &RunDir) {
@@ -158,6 +204,43 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         Preset::Paper => 200,
     });
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let pretrained = full && pretrain_cfg.total_steps() > 0;
+    let first_start = !run.config().exists();
+    let copied = copied_stages(&run, pretrained)?;
+    let mut unrecorded = Vec::new();
+    let mut recorded = |stage: Stage| -> Option<toml::Table> {
+        if !copied.contains(&stage) {
+            return None;
+        }
+        let t = recorded_config(&run, stage);
+        if t.is_none() {
+            unrecorded.push(stage.name());
+        }
+        if first_start {
+            eprintln!(
+                "note: {} was finished before this run began: it is kept, and {}",
+                run.stage(stage).display(),
+                if t.is_some() {
+                    "config.toml records the config it was trained with (its own config.toml)"
+                } else {
+                    "it has no config.toml: the run's config.toml lists it as unrecorded"
+                }
+            );
+        }
+        t
+    };
+    let pretrain = match recorded(Stage::Pretrain) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&pretrain_cfg),
+    };
+    let sft = match recorded(Stage::Sft) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&sft_cfg),
+    };
+    let grpo = match recorded(Stage::Grpo) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&grpo_cfg),
+    };
     let cfg = RunConfig {
         system,
         system_file: loaded.file.as_ref().map(|f| f.path.as_str()),
@@ -166,9 +249,11 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         samples,
         seed: args.seed,
         eval_states,
-        pretrain: &pretrain_cfg,
-        sft: &sft_cfg,
-        grpo: &grpo_cfg,
+        copied: copied.iter().map(|s| s.name()).collect(),
+        unrecorded,
+        pretrain,
+        sft,
+        grpo,
     };
     // A run directory continues only the run it holds: other settings would mix two runs'
     // stages in one report.
@@ -196,7 +281,6 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     let device = Device::Cpu;
 
     let pretrain_dir = run.stage(Stage::Pretrain);
-    let pretrained = full && pretrain_cfg.total_steps() > 0;
     if pretrained && !stage_dir::finished(&pretrain_dir) {
         stage("pretrain", &run);
         let t = Instant::now();
@@ -320,4 +404,37 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     }
     println!("{}: report in {}", system, files.html.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A finished stage copied into a fresh run directory is recorded with its own config,
+    /// not the preset's; one without a config says so; later starts keep to the first.
+    #[test]
+    fn a_copied_stage_is_recorded_with_its_own_config() {
+        let root = std::env::temp_dir().join(format!("llmctrl-run-copied-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let run = RunDir::new(&root);
+        let sft = run.stage(Stage::Sft);
+        std::fs::create_dir_all(&sft).unwrap();
+        std::fs::write(stage_dir::report(&sft), "{}").unwrap();
+        std::fs::write(stage_dir::config(&sft), "steps = 7\nlr = 0.5\n").unwrap();
+        assert_eq!(copied_stages(&run, true).unwrap(), vec![Stage::Sft]);
+        let t = recorded_config(&run, Stage::Sft).unwrap();
+        assert_eq!(t["steps"].as_integer(), Some(7));
+        // The pretraining is not counted when the run does not pretrain.
+        let pre = run.stage(Stage::Pretrain);
+        std::fs::create_dir_all(&pre).unwrap();
+        std::fs::write(stage_dir::report(&pre), "{}").unwrap();
+        assert_eq!(copied_stages(&run, false).unwrap(), vec![Stage::Sft]);
+        assert!(recorded_config(&run, Stage::Pretrain).is_none());
+        // Once the run has a config.toml, its list decides, whatever is finished since.
+        std::fs::write(run.config(), "copied = [\"sft\"]\n").unwrap();
+        assert_eq!(copied_stages(&run, true).unwrap(), vec![Stage::Sft]);
+        std::fs::write(run.config(), "system = \"double_integrator\"\n").unwrap();
+        assert!(copied_stages(&run, true).unwrap().is_empty());
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }
