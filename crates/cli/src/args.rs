@@ -3,6 +3,7 @@
 //!
 //! - [`SystemArgs`]: `--system`, a built-in system or a system file.
 //! - [`ModelArgs`]: `--model` and `--adapter` of the commands that run one model.
+//! - [`DecodingArgs`]: how `eval` and `control` have a model answer.
 //! - [`StageArgs`]: the data, output, config and restart flags of `pretrain`, `sft` and `grpo`.
 
 use std::ffi::OsStr;
@@ -11,6 +12,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::builder::{PossibleValue, TypedValueParser};
 use llmctrl_control::system::System;
+use llmctrl_eval::{Decoding, ModelPolicy, PromptStyle};
 use llmctrl_tasks::{read_jsonl, Record};
 use llmctrl_train::config::Preset;
 use llmctrl_train::stage_dir::{self, Stage};
@@ -106,6 +108,62 @@ pub fn default_name(spec: &str, adapter: Option<&Path>) -> String {
         .map(|s| s.to_string_lossy().to_string())
         .filter(|s| !s.is_empty() && s != "." && s != "..")
         .unwrap_or_else(|| "model".into())
+}
+
+/// How a model answers a prompt in `eval` and `control`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DecodingArgs {
+    /// Sample the answers (temperature --temperature, min-p 0.1, seeded by --seed) instead of
+    /// decoding greedily.
+    #[arg(long)]
+    pub sample: bool,
+    /// Sampling temperature with --sample (> 0).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f64,
+    /// Seed of the sampler with --sample and of the random `tiny` weights (and, in `eval`, of
+    /// the sensor and process noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Most new tokens per answer.
+    #[arg(long, default_value_t = 768)]
+    pub max_tokens: usize,
+    /// Wrap prompts in the model's ChatML template (system and user turns) instead of plain
+    /// text; use it for chat models the run did not train.
+    #[arg(long)]
+    pub chat: bool,
+}
+
+impl DecodingArgs {
+    /// Refuses a temperature the sampler cannot use.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.sample && !(self.temperature > 0.0 && self.temperature.is_finite()) {
+            return Err(input_error(format!(
+                "--temperature {}: expected a number > 0",
+                self.temperature
+            )));
+        }
+        Ok(())
+    }
+
+    /// `policy` answering as these flags say.
+    pub fn apply(&self, policy: ModelPolicy) -> ModelPolicy {
+        let policy = policy
+            .with_max_new_tokens(self.max_tokens)
+            .with_prompt_style(if self.chat {
+                PromptStyle::Chat
+            } else {
+                PromptStyle::Plain
+            });
+        if !self.sample {
+            return policy;
+        }
+        policy.with_decoding(Decoding::Sampled {
+            temperature: self.temperature,
+            min_p: 0.1,
+            top_p: 1.0,
+            seed: self.seed,
+        })
+    }
 }
 
 /// The flags of a training stage run on its own (`pretrain`, `sft`, `grpo`).

@@ -1,9 +1,9 @@
 //! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
 //! gives the controls; both its controls and the expert's are simulated side by side.
 
-use llmctrl_eval::{decide, Decoding, ModelPolicy, Outcome, PromptStyle};
+use llmctrl_eval::{decide, ModelPolicy, Outcome};
 
-use crate::args::{ModelArgs, SystemArgs};
+use crate::args::{DecodingArgs, ModelArgs, SystemArgs};
 use crate::input::{input_error, parse_state};
 
 #[derive(clap::Args)]
@@ -15,22 +15,8 @@ pub struct Args {
     pub state: String,
     #[command(flatten)]
     pub model: ModelArgs,
-    /// Sample the answer (temperature --temperature, min-p 0.1, seeded by --seed) instead of
-    /// decoding greedily.
-    #[arg(long)]
-    pub sample: bool,
-    /// Sampling temperature with --sample (> 0).
-    #[arg(long, default_value_t = 1.0)]
-    pub temperature: f64,
-    /// Seed of the sampler with --sample (and of the random `tiny` weights).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Most new tokens of the answer.
-    #[arg(long, default_value_t = 768)]
-    pub max_tokens: usize,
-    /// Wrap the prompt in the model's ChatML template.
-    #[arg(long)]
-    pub chat: bool,
+    #[command(flatten)]
+    pub decoding: DecodingArgs,
     /// Put the safety shield between the model and the plant: the plan is simulated first
     /// and replaced by the expert's when it breaks a bound or costs more than
     /// --shield-cost-ratio × the expert's J. Prints which plan acted, and why.
@@ -95,31 +81,14 @@ fn print_outcome(who: &str, o: &Outcome) {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sys = args.system.system()?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
-    if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
-        return Err(input_error(format!(
-            "--temperature {}: expected a number > 0",
-            args.temperature
-        )));
-    }
+    args.decoding.check()?;
     if args.model.model == "tiny" {
         eprintln!("note: `--model tiny` has random weights: pass a trained model directory for a real decision");
     }
-    let p = args.model.load(&[], args.seed)?;
-    let mut policy = ModelPolicy::new("model", &args.model.model, p.model, p.tok)
-        .with_max_new_tokens(args.max_tokens)
-        .with_prompt_style(if args.chat {
-            PromptStyle::Chat
-        } else {
-            PromptStyle::Plain
-        });
-    if args.sample {
-        policy = policy.with_decoding(Decoding::Sampled {
-            temperature: args.temperature,
-            min_p: 0.1,
-            top_p: 1.0,
-            seed: args.seed,
-        });
-    }
+    let p = args.model.load(&[], args.decoding.seed)?;
+    let policy = args
+        .decoding
+        .apply(ModelPolicy::new("model", &args.model.model, p.model, p.tok));
     let rule = shield_rule(args.shield_cost_ratio)?;
     let d = decide(sys.as_ref(), &s0, &policy)?;
     let shielded = args.shield.then(|| {

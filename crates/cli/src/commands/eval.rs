@@ -4,12 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use llmctrl_eval::{
-    evaluate, write, Controller, ControllerSummary, Decoding, EvalOptions, ModelPolicy, PromptStyle,
-};
+use llmctrl_eval::{evaluate, write, Controller, ControllerSummary, EvalOptions, ModelPolicy};
 use llmctrl_tasks::read_jsonl;
 
-use crate::args::SystemArgs;
+use crate::args::{DecodingArgs, SystemArgs};
 use crate::input::input_error;
 
 #[derive(clap::Args)]
@@ -87,23 +85,8 @@ pub struct Args {
     /// Use only the first N eval states (all 200 by default).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Sample the models' answers (temperature --temperature, min-p 0.1, seeded by --seed)
-    /// instead of decoding greedily.
-    #[arg(long)]
-    pub sample: bool,
-    /// Sampling temperature with --sample (> 0).
-    #[arg(long, default_value_t = 1.0)]
-    pub temperature: f64,
-    /// Seed of the sampler with --sample.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Most new tokens per answer.
-    #[arg(long, default_value_t = 768)]
-    pub max_tokens: usize,
-    /// Wrap prompts in the model's ChatML template (system and user turns) instead of plain
-    /// text; use it for chat models the run did not train.
-    #[arg(long)]
-    pub chat: bool,
+    #[command(flatten)]
+    pub decoding: DecodingArgs,
     /// Prompts generated together.
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
@@ -229,17 +212,21 @@ fn ask_endpoint(
     let settings = Settings {
         base_url: base_url(url)?,
         model: args.served_model.clone().unwrap_or_default(),
-        api: if args.chat {
+        api: if args.decoding.chat {
             Api::Chat
         } else {
             Api::Completions
         },
-        max_tokens: args.max_tokens,
-        temperature: if args.sample { args.temperature } else { 0.0 },
+        max_tokens: args.decoding.max_tokens,
+        temperature: if args.decoding.sample {
+            args.decoding.temperature
+        } else {
+            0.0
+        },
         top_p: args.top_p,
         top_k: args.top_k,
         min_p: args.min_p,
-        seed: args.sample.then_some(args.seed),
+        seed: args.decoding.sample.then_some(args.decoding.seed),
         extra,
     };
     let transport = Transport {
@@ -294,12 +281,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.model.len()
         )));
     }
-    if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
-        return Err(input_error(format!(
-            "--temperature {}: expected a number > 0",
-            args.temperature
-        )));
-    }
+    args.decoding.check()?;
     let rule = super::control::shield_rule(args.shield_cost_ratio)?;
     if args.closed_loop == Some(0) {
         return Err(input_error("--closed-loop 0: replan every K >= 1 steps"));
@@ -346,7 +328,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         p.noise = llmctrl_eval::plant::Noise::fraction_of_range(
             sys.as_ref(),
             args.process_noise,
-            args.seed,
+            args.decoding.seed,
         );
         if args.perturb.is_none() {
             // A sweep over process noise alone plots against σ.
@@ -437,26 +419,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .get(i)
             .cloned()
             .unwrap_or_else(|| crate::args::default_name(spec, adapter.as_deref()));
-        let p = crate::model::load(spec, adapter.as_deref(), &corpus, args.seed)?;
+        let p = crate::model::load(spec, adapter.as_deref(), &corpus, args.decoding.seed)?;
         let source = match &adapter {
             Some(a) => format!("{spec} + adapter {}", a.display()),
             None => spec.clone(),
         };
-        let mut policy = ModelPolicy::new(&name, &source, p.model, p.tok)
-            .with_max_new_tokens(args.max_tokens)
-            .with_prompt_style(if args.chat {
-                PromptStyle::Chat
-            } else {
-                PromptStyle::Plain
-            });
-        if args.sample {
-            policy = policy.with_decoding(Decoding::Sampled {
-                temperature: args.temperature,
-                min_p: 0.1,
-                top_p: 1.0,
-                seed: args.seed,
-            });
-        }
+        let policy = args
+            .decoding
+            .apply(ModelPolicy::new(&name, &source, p.model, p.tok));
         controllers.push(Controller::model(policy));
     }
     let opts = EvalOptions {
@@ -470,7 +440,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .map(|every| llmctrl_eval::closed_loop::ClosedLoop {
                 every,
                 sensor_noise: args.sensor_noise,
-                seed: args.seed,
+                seed: args.decoding.seed,
             }),
     };
     let eval = match evaluate(sys.as_ref(), &records, &controllers, &opts) {

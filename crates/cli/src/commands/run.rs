@@ -25,7 +25,8 @@ pub struct Args {
     /// (docs/systems.md), or `all` for the four built-in systems (one run directory each).
     #[arg(long, default_value = "double_integrator", value_parser = SystemValue { all: true })]
     pub system: String,
-    /// smoke (seconds: a plumbing check), quick (the CPU default) or paper (the paper's steps).
+    /// smoke (seconds: a plumbing check), quick (the CPU default), long (about an hour per
+    /// system on a CPU) or paper (the paper's steps).
     #[arg(long, default_value = "quick")]
     pub preset: String,
     /// `tiny` (built in, trained from scratch), a HF directory or a .gguf file (LoRA).
@@ -128,6 +129,12 @@ fn stage(name: &str, run: &RunDir) {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let preset = parse_preset(&args.preset)?;
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(input_error(format!(
+            "--out {} is a file; `run` writes a directory (config.toml, data/, sft/, grpo/, eval/, report/, …)",
+            args.out.display()
+        )));
+    }
     let systems: Vec<LoadedSystem> = if args.system == "all" {
         llmctrl_control::systems::NAMES
             .iter()
