@@ -1,6 +1,7 @@
 //! The run report: `report/index.html` (self-contained, images by relative path) and
 //! `report/README.md`, from a run directory `runs/<name>/{config.toml, eval/, logs/}`. The plots
-//! are drawn into `report/plots/`.
+//! are drawn into `report/plots/`. The results come first — per system the summary table, its
+//! plots and sample answers, then the training curves — and the configuration last.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -10,12 +11,14 @@ use llmctrl_control::systems::{by_name, FileSystem};
 
 use crate::controller::ControllerKind;
 use crate::error::EvalError;
-use crate::evaluate::{Evaluation, StateResult};
+use crate::evaluate::Evaluation;
 use crate::logs::{read_grpo, read_sft};
 use crate::output::{read, write_atomic, SUMMARY_FILE, SYSTEM_FILE};
+use crate::per_state::StateResult;
 use crate::plots::{
     final_error_histogram, grpo_reward_curve, sft_loss_curve, trajectories, PlotFiles,
 };
+use crate::run_dir::RunDir;
 use crate::stats::Stats;
 use crate::summary::{ControllerSummary, Summary};
 
@@ -49,9 +52,10 @@ pub fn discover(run_dir: &Path) -> RunLayout {
         run_dir: run_dir.to_path_buf(),
         ..Default::default()
     };
-    let cfg = run_dir.join("config.toml");
+    let run = RunDir::new(run_dir);
+    let cfg = run.config();
     lay.config = cfg.is_file().then_some(cfg);
-    let eval = run_dir.join("eval");
+    let eval = run.eval();
     if eval.join(SUMMARY_FILE).is_file() {
         lay.evals.push(eval.clone());
     }
@@ -60,7 +64,7 @@ pub fn discover(run_dir: &Path) -> RunLayout {
             lay.evals.push(sub);
         }
     }
-    let logs = run_dir.join("logs");
+    let logs = run.logs();
     let mut files = Vec::new();
     for p in sorted_entries(&logs) {
         if p.is_dir() {
@@ -88,7 +92,8 @@ pub fn discover(run_dir: &Path) -> RunLayout {
 
 /// A label for a log file: its stem, with the subdirectory for per-system logs.
 fn log_label(run_dir: &Path, p: &Path) -> String {
-    let rel = p.strip_prefix(run_dir.join("logs")).unwrap_or(p);
+    let logs = RunDir::new(run_dir).logs();
+    let rel = p.strip_prefix(&logs).unwrap_or(p);
     rel.with_extension("")
         .to_string_lossy()
         .replace(['/', '\\'], "_")
@@ -184,12 +189,13 @@ fn system_of(name: &str, eval_dir: &Path, run_dir: &Path) -> Option<Box<dyn Syst
 /// Reads the run in `run_dir` and writes `report/index.html`, `report/README.md` and
 /// `report/plots/`.
 pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
+    let run = RunDir::new(run_dir);
     let lay = discover(run_dir);
     if lay.evals.is_empty() {
         return Err(EvalError::Missing(format!(
             "{}: no eval/summary.json (nor eval/<system>/summary.json); run `llmctrl eval --out {}` first",
             run_dir.display(),
-            run_dir.join("eval").display()
+            run.eval().display()
         )));
     }
     let evals = lay
@@ -203,8 +209,8 @@ pub fn write_report(run_dir: &Path) -> Result<ReportFiles, EvalError> {
             })
         })
         .collect::<Result<Vec<_>, EvalError>>()?;
-    let report_dir = run_dir.join("report");
-    let plots = write_plots(&lay, &evals, &report_dir.join("plots"))?;
+    let report_dir = run.report();
+    let plots = write_plots(&lay, &evals, &run.plots())?;
     let config = match &lay.config {
         Some(p) => Some(std::fs::read_to_string(p).map_err(|e| EvalError::io(p, e))?),
         None => None,
@@ -449,13 +455,6 @@ impl Document<'_> {
             esc(&self.run_name),
             esc(&self.run_name)
         );
-        h.push_str("<h2>Configuration</h2>\n");
-        match &self.config {
-            Some(c) => {
-                let _ = writeln!(h, "<pre>{}</pre>", esc(c));
-            }
-            None => h.push_str("<p>No <code>config.toml</code> in the run directory.</p>\n"),
-        }
         for se in self.evals {
             let s = &se.eval.summary;
             let _ = writeln!(
@@ -509,6 +508,14 @@ impl Document<'_> {
                 figure_html(&mut h, p);
             }
         }
+        // The results come first; the settings that made them close the report.
+        h.push_str("<h2>Configuration</h2>\n");
+        match &self.config {
+            Some(c) => {
+                let _ = writeln!(h, "<pre>{}</pre>", esc(c));
+            }
+            None => h.push_str("<p>No <code>config.toml</code> in the run directory.</p>\n"),
+        }
         h.push_str("</body>\n</html>\n");
         h
     }
@@ -516,13 +523,6 @@ impl Document<'_> {
     fn markdown(&self) -> String {
         let mut m = String::new();
         let _ = writeln!(m, "# llmctrl run `{}`\n", self.run_name);
-        m.push_str("## Configuration\n\n");
-        match &self.config {
-            Some(c) => {
-                let _ = writeln!(m, "```toml\n{}\n```\n", c.trim_end());
-            }
-            None => m.push_str("No `config.toml` in the run directory.\n\n"),
-        }
         for se in self.evals {
             let s = &se.eval.summary;
             let _ = writeln!(
@@ -556,6 +556,13 @@ impl Document<'_> {
             for p in training {
                 figure_md(&mut m, p);
             }
+        }
+        m.push_str("## Configuration\n\n");
+        match &self.config {
+            Some(c) => {
+                let _ = writeln!(m, "```toml\n{}\n```\n", c.trim_end());
+            }
+            None => m.push_str("No `config.toml` in the run directory.\n\n"),
         }
         m
     }

@@ -1,43 +1,22 @@
 //! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
 //! gives the controls; both its controls and the expert's are simulated side by side.
 
-use std::path::{Path, PathBuf};
+use llmctrl_eval::{decide, ModelPolicy, Outcome};
 
-use anyhow::Context;
-use llmctrl_eval::{decide, load_model, Decoding, ModelPolicy, Outcome, PromptStyle};
-
-use crate::input::{input_error, parse_state, parse_system};
+use crate::args::{DecodingArgs, ModelArgs, SystemArgs};
+use crate::input::{input_error, parse_state};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
-    /// such as examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// The initial state, comma-separated (e.g. `0.5,-0.3`).
     #[arg(long, allow_hyphen_values = true)]
     pub state: String,
-    /// The model: a trained model directory (e.g. runs/x/grpo), any HF model directory, a
-    /// .gguf file, or `tiny` (random weights: noise, for trying the command).
-    #[arg(long)]
-    pub model: String,
-    /// A PEFT LoRA adapter directory to apply on the model.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
-    /// Sample the answer (temperature --temperature, min-p 0.1, seeded by --seed) instead of
-    /// decoding greedily.
-    #[arg(long)]
-    pub sample: bool,
-    #[arg(long, default_value_t = 1.0)]
-    pub temperature: f64,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Most new tokens of the answer.
-    #[arg(long, default_value_t = 768)]
-    pub max_tokens: usize,
-    /// Wrap the prompt in the model's ChatML template.
-    #[arg(long)]
-    pub chat: bool,
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[command(flatten)]
+    pub decoding: DecodingArgs,
     /// Put the safety shield between the model and the plant: the plan is simulated first
     /// and replaced by the expert's when it breaks a bound or costs more than
     /// --shield-cost-ratio × the expert's J. Prints which plan acted, and why.
@@ -100,48 +79,16 @@ fn print_outcome(who: &str, o: &Outcome) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sys = parse_system(&args.system)?;
+    let sys = args.system.system()?;
     let s0 = parse_state(sys.as_ref(), &args.state)?;
-    if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
-        return Err(input_error(format!(
-            "--temperature {}: expected a number > 0",
-            args.temperature
-        )));
-    }
-    if args.model != "tiny" && !Path::new(&args.model).exists() {
-        return Err(input_error(format!(
-            "--model {}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)",
-            args.model
-        )));
-    }
-    if let Some(a) = &args.adapter {
-        if !a.join("adapter_config.json").is_file() {
-            return Err(input_error(format!(
-                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                a.display()
-            )));
-        }
-    }
-    if args.model == "tiny" {
+    args.decoding.check()?;
+    if args.model.model == "tiny" {
         eprintln!("note: `--model tiny` has random weights: pass a trained model directory for a real decision");
     }
-    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), &[], args.seed)
-        .with_context(|| format!("loading --model {}", args.model))?;
-    let mut policy = ModelPolicy::new("model", &args.model, model, tok)
-        .with_max_new_tokens(args.max_tokens)
-        .with_prompt_style(if args.chat {
-            PromptStyle::Chat
-        } else {
-            PromptStyle::Plain
-        });
-    if args.sample {
-        policy = policy.with_decoding(Decoding::Sampled {
-            temperature: args.temperature,
-            min_p: 0.1,
-            top_p: 1.0,
-            seed: args.seed,
-        });
-    }
+    let p = args.model.load(&[], args.decoding.seed)?;
+    let policy = args
+        .decoding
+        .apply(ModelPolicy::new("model", &args.model.model, p.model, p.tok));
     let rule = shield_rule(args.shield_cost_ratio)?;
     let d = decide(sys.as_ref(), &s0, &policy)?;
     let shielded = args.shield.then(|| {

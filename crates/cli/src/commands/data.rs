@@ -5,14 +5,13 @@ use std::time::Instant;
 
 use llmctrl_tasks::{GenerateOptions, Task};
 
-use crate::input::{input_error, parse_system};
+use crate::args::SystemArgs;
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A built-in system name (see `llmctrl systems`) or a system file such as
-    /// examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// Number of records; 90 % go to train.jsonl, 10 % to eval.jsonl.
     #[arg(long, default_value_t = 2000)]
     samples: usize,
@@ -46,15 +45,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.samples
         )));
     }
-    let task = Task::from_system(parse_system(&args.system)?);
+    let task = Task::from_system(args.system.system()?);
     if args.out.exists() && !args.out.is_dir() {
         return Err(input_error(format!(
             "--out {} is a file; `data` writes a directory (train.jsonl and eval.jsonl)",
             args.out.display()
         )));
     }
-    let train = args.out.join("train.jsonl");
-    let eval = args.out.join("eval.jsonl");
+    let train = args.out.join(llmctrl_tasks::dataset::TRAIN_FILE);
+    let eval = args.out.join(llmctrl_tasks::dataset::EVAL_FILE);
     if !args.force && (train.exists() || eval.exists()) {
         return Err(input_error(format!(
             "--out {} already holds a dataset: pass --force to replace it, or choose another --out",

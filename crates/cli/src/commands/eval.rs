@@ -4,20 +4,16 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use llmctrl_eval::{
-    evaluate, load_model, write, Controller, ControllerSummary, Decoding, EvalOptions, ModelPolicy,
-    PromptStyle,
-};
+use llmctrl_eval::{evaluate, write, Controller, ControllerSummary, EvalOptions, ModelPolicy};
 use llmctrl_tasks::read_jsonl;
 
-use crate::input::{input_error, load_system};
+use crate::args::{DecodingArgs, SystemArgs};
+use crate::input::input_error;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The system: double_integrator, van_der_pol, orbit_raising, detumbling, or a system file
-    /// such as examples/systems/pendulum.toml (docs/systems.md).
-    #[arg(long)]
-    pub system: String,
+    #[command(flatten)]
+    pub system: SystemArgs,
     /// The dataset directory written by `llmctrl data` (its eval.jsonl is used), or an
     /// eval.jsonl file.
     #[arg(long)]
@@ -89,23 +85,8 @@ pub struct Args {
     /// Use only the first N eval states (all 200 by default).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Sample the models' answers (temperature --temperature, min-p 0.1, seeded by --seed)
-    /// instead of decoding greedily.
-    #[arg(long)]
-    pub sample: bool,
-    /// Sampling temperature with --sample (> 0).
-    #[arg(long, default_value_t = 1.0)]
-    pub temperature: f64,
-    /// Seed of the sampler with --sample.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Most new tokens per answer.
-    #[arg(long, default_value_t = 768)]
-    pub max_tokens: usize,
-    /// Wrap prompts in the model's ChatML template (system and user turns) instead of plain
-    /// text; use it for chat models the run did not train.
-    #[arg(long)]
-    pub chat: bool,
+    #[command(flatten)]
+    pub decoding: DecodingArgs,
     /// Prompts generated together.
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
@@ -148,18 +129,9 @@ pub struct Args {
     pub json: bool,
 }
 
-/// The default row name of a model: its adapter's or its own directory name.
-fn default_name(spec: &str, adapter: Option<&Path>) -> String {
-    let from = adapter.unwrap_or_else(|| Path::new(spec));
-    from.file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .filter(|s| !s.is_empty() && s != "." && s != "..")
-        .unwrap_or_else(|| "model".into())
-}
-
 fn eval_file(data: &Path) -> PathBuf {
     if data.is_dir() {
-        data.join("eval.jsonl")
+        data.join(llmctrl_tasks::dataset::EVAL_FILE)
     } else {
         data.to_path_buf()
     }
@@ -240,17 +212,21 @@ fn ask_endpoint(
     let settings = Settings {
         base_url: base_url(url)?,
         model: args.served_model.clone().unwrap_or_default(),
-        api: if args.chat {
+        api: if args.decoding.chat {
             Api::Chat
         } else {
             Api::Completions
         },
-        max_tokens: args.max_tokens,
-        temperature: if args.sample { args.temperature } else { 0.0 },
+        max_tokens: args.decoding.max_tokens,
+        temperature: if args.decoding.sample {
+            args.decoding.temperature
+        } else {
+            0.0
+        },
         top_p: args.top_p,
         top_k: args.top_k,
         min_p: args.min_p,
-        seed: args.sample.then_some(args.seed),
+        seed: args.decoding.sample.then_some(args.decoding.seed),
         extra,
     };
     let transport = Transport {
@@ -289,7 +265,7 @@ fn ask_endpoint(
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let loaded = load_system(&args.system)?;
+    let loaded = args.system.load()?;
     let sys = loaded.sys;
     if !args.adapter.is_empty() && args.adapter.len() != args.model.len() {
         return Err(input_error(format!(
@@ -305,12 +281,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.model.len()
         )));
     }
-    if args.sample && !(args.temperature > 0.0 && args.temperature.is_finite()) {
-        return Err(input_error(format!(
-            "--temperature {}: expected a number > 0",
-            args.temperature
-        )));
-    }
+    args.decoding.check()?;
     let rule = super::control::shield_rule(args.shield_cost_ratio)?;
     if args.closed_loop == Some(0) {
         return Err(input_error("--closed-loop 0: replan every K >= 1 steps"));
@@ -357,7 +328,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         p.noise = llmctrl_eval::plant::Noise::fraction_of_range(
             sys.as_ref(),
             args.process_noise,
-            args.seed,
+            args.decoding.seed,
         );
         if args.perturb.is_none() {
             // A sweep over process noise alone plots against σ.
@@ -412,7 +383,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Err(input_error(format!(
             "--data {}: no eval.jsonl there (write one with `llmctrl data --system {} --out DIR`)",
             args.data.display(),
-            args.system
+            args.system.system
         )));
     }
     let records = read_jsonl(&path).map_err(|e| input_error(e.to_string()))?;
@@ -443,45 +414,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .get(i)
             .filter(|a| a.as_str() != "-")
             .map(PathBuf::from);
-        if spec != "tiny" && !Path::new(spec).exists() {
-            return Err(input_error(format!(
-                "--model {spec}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
-            )));
-        }
-        if let Some(a) = &adapter {
-            if !a.join("adapter_config.json").is_file() {
-                return Err(input_error(format!(
-                    "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                    a.display()
-                )));
-            }
-        }
         let name = args
             .name
             .get(i)
             .cloned()
-            .unwrap_or_else(|| default_name(spec, adapter.as_deref()));
-        let (model, tok) = load_model(spec, adapter.as_deref(), &corpus, args.seed)
-            .with_context(|| format!("loading --model {spec}"))?;
+            .unwrap_or_else(|| crate::args::default_name(spec, adapter.as_deref()));
+        let p = crate::model::load(spec, adapter.as_deref(), &corpus, args.decoding.seed)?;
         let source = match &adapter {
             Some(a) => format!("{spec} + adapter {}", a.display()),
             None => spec.clone(),
         };
-        let mut policy = ModelPolicy::new(&name, &source, model, tok)
-            .with_max_new_tokens(args.max_tokens)
-            .with_prompt_style(if args.chat {
-                PromptStyle::Chat
-            } else {
-                PromptStyle::Plain
-            });
-        if args.sample {
-            policy = policy.with_decoding(Decoding::Sampled {
-                temperature: args.temperature,
-                min_p: 0.1,
-                top_p: 1.0,
-                seed: args.seed,
-            });
-        }
+        let policy = args
+            .decoding
+            .apply(ModelPolicy::new(&name, &source, p.model, p.tok));
         controllers.push(Controller::model(policy));
     }
     let opts = EvalOptions {
@@ -495,7 +440,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .map(|every| llmctrl_eval::closed_loop::ClosedLoop {
                 every,
                 sensor_noise: args.sensor_noise,
-                seed: args.seed,
+                seed: args.decoding.seed,
             }),
     };
     let eval = match evaluate(sys.as_ref(), &records, &controllers, &opts) {

@@ -1,29 +1,19 @@
 //! `llmctrl generate`: sample a completion from a model (built-in `tiny`, a HF directory or a
 //! GGUF file), optionally with a PEFT LoRA adapter.
 
+use crate::args::ModelArgs;
 use crate::input::InputError;
-use anyhow::Context;
-use llmctrl_lm::candle_core::Device;
 use llmctrl_lm::generation::{generate, SamplingConfig};
-use llmctrl_lm::tiny::{tiny_model, TinySpec};
-use llmctrl_lm::tokenizer::{train_bpe, TAG_TOKENS};
-use llmctrl_lm::weights::load_path;
+use llmctrl_lm::tokenizer::TAG_TOKENS;
 use llmctrl_lm::{Model, Tokenizer};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(clap::Args)]
 #[command(group(clap::ArgGroup::new("input").required(true).args(["prompt", "prompt_file"])))]
 pub struct Args {
-    /// The model: `tiny` (the built-in architecture, randomly initialised: its output is noise
-    /// until trained), the directory of a trained tiny model or any HF model directory
-    /// (config.json, *.safetensors, tokenizer.json), or a .gguf file (llama architecture).
-    #[arg(long)]
-    pub model: String,
-    /// A LoRA adapter directory in the PEFT layout (adapter_config.json,
-    /// adapter_model.safetensors) to apply on top of the model.
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// The prompt text.
     #[arg(long)]
     pub prompt: Option<String>,
@@ -63,9 +53,10 @@ pub struct Args {
 }
 
 /// A fixed corpus for the tokenizer of an untrained `tiny`: the protocol's shape (tags, digits,
-/// signs, units) so the random model at least speaks in the right alphabet.
+/// signs, units) so the random model at least speaks in the right alphabet (the loader adds
+/// every printable character).
 fn tiny_corpus() -> Vec<String> {
-    let mut c: Vec<String> = (0..64)
+    (0..64)
         .map(|i| {
             let x = (i as f64 * 0.37).sin();
             let v = (i as f64 * 0.61).cos();
@@ -74,53 +65,16 @@ fn tiny_corpus() -> Vec<String> {
                 TAG_TOKENS[0], TAG_TOKENS[1], TAG_TOKENS[2], -x, -v, x * v, TAG_TOKENS[3]
             )
         })
-        .collect();
-    c.push((32u8..127).map(char::from).collect());
-    c
+        .collect()
 }
 
-/// Resolve `--model` (and `--adapter`) to a model and its tokenizer.
-pub fn load_model(
-    spec: &str,
-    adapter: Option<&Path>,
-    seed: u64,
-) -> anyhow::Result<(Model, Tokenizer)> {
-    let dev = Device::Cpu;
-    let (mut model, tok) = if spec == "tiny" {
-        eprintln!(
-            "note: `--model tiny` is the built-in architecture with random weights (seed {seed}); \
-             pass the directory of a trained tiny model for meaningful output"
-        );
-        let s = TinySpec::default();
-        let tok = train_bpe(&tiny_corpus(), s.vocab_size).context("training the tiny tokenizer")?;
-        let model = tiny_model(&s, &tok, seed, &dev)?;
-        (model, tok)
-    } else {
-        let p = Path::new(spec);
-        if !p.exists() {
-            return Err(anyhow::Error::new(InputError(format!(
-                "--model {spec}: no such file or directory (expected `tiny`, a HF model directory or a .gguf file)"
-            ))));
-        }
-        load_path(p, &dev).map_err(|e| match e {
-            llmctrl_lm::LmError::Config(_) | llmctrl_lm::LmError::Io { .. } => {
-                anyhow::Error::new(InputError(format!("--model {spec}: {e}")))
-            }
-            e => anyhow::Error::new(e).context(format!("loading --model {spec}")),
-        })?
-    };
-    if let Some(dir) = adapter {
-        if !dir.join("adapter_config.json").exists() {
-            return Err(anyhow::Error::new(InputError(format!(
-                "--adapter {}: no adapter_config.json there (expected a PEFT LoRA directory)",
-                dir.display()
-            ))));
-        }
-        model
-            .load_lora(dir)
-            .with_context(|| format!("loading --adapter {}", dir.display()))?;
+/// `--model` (and `--adapter`), the untrained `tiny`'s tokenizer trained on [`tiny_corpus`].
+pub fn load_model(model: &ModelArgs, seed: u64) -> anyhow::Result<(Model, Tokenizer)> {
+    if model.model == "tiny" {
+        crate::model::note_random_tiny(seed);
     }
-    Ok((model, tok))
+    let p = model.load(&tiny_corpus(), seed)?;
+    Ok((p.model, p.tok))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -149,7 +103,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             )))
         }
     };
-    let (model, tok) = load_model(&args.model, args.adapter.as_deref(), args.seed)?;
+    let (model, tok) = load_model(&args.model, args.seed)?;
     if args.chat {
         prompt = tok.chat_prompt(None, &prompt).ok_or_else(|| {
             anyhow::Error::new(InputError(
@@ -191,7 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let text = tok.decode(&c.tokens)?;
     if args.json {
         let v = serde_json::json!({
-            "model": args.model,
+            "model": args.model.model,
             "prompt_tokens": ids.len(),
             "text": text,
             "tokens": c.tokens,

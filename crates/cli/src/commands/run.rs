@@ -6,25 +6,27 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use llmctrl_eval::{Controller, EvalOptions, ModelPolicy};
+use llmctrl_eval::{Controller, EvalOptions, ModelPolicy, RunDir, Stage};
 use llmctrl_lm::candle_core::Device;
 use llmctrl_tasks::{GenerateOptions, Task};
 use llmctrl_train::config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
-use llmctrl_train::Policy;
+use llmctrl_train::{stage_dir, Policy};
 use serde::Serialize;
 
 use super::grpo::grpo_stage;
 use super::pretrain::pretrain_stage;
-use super::sft::{layered, parse_preset, read_data, sft_stage};
+use super::sft::sft_stage;
+use crate::args::{layered, parse_preset, read_data, SystemValue};
 use crate::input::{input_error, load_system, LoadedSystem, SystemFile};
 
 #[derive(clap::Args)]
 pub struct Args {
     /// A built-in system name, a system file such as examples/systems/pendulum.toml
     /// (docs/systems.md), or `all` for the four built-in systems (one run directory each).
-    #[arg(long, default_value = "double_integrator")]
+    #[arg(long, default_value = "double_integrator", value_parser = SystemValue { all: true })]
     pub system: String,
-    /// smoke (seconds: a plumbing check), quick (the CPU default) or paper (the paper's steps).
+    /// smoke (seconds: a plumbing check), quick (the CPU default), long (about an hour per
+    /// system on a CPU) or paper (the paper's steps).
     #[arg(long, default_value = "quick")]
     pub preset: String,
     /// `tiny` (built in, trained from scratch), a HF directory or a .gguf file (LoRA).
@@ -48,11 +50,23 @@ pub struct Args {
     /// TOML overrides for the GRPO stage.
     #[arg(long)]
     pub grpo_config: Option<PathBuf>,
+    /// Seed of every stage: the dataset, the model's initial weights, the sampling and the
+    /// data order (each stage's `seed`; the same seed makes the same run).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Run GRPO even when SFT missed the format gate (implied by the smoke preset).
     #[arg(long)]
     pub ignore_gate: bool,
+}
+
+/// The config a run records for one stage: the one it asked for, or, for a stage whose
+/// directory was finished before the run began (copied in from another run), the stage's own
+/// `config.toml`, as it wrote it.
+#[derive(Serialize)]
+#[serde(untagged)]
+enum StageConfig<'a, T> {
+    Requested(&'a T),
+    Recorded(toml::Table),
 }
 
 /// Everything a run was made with, written to `config.toml`.
@@ -68,17 +82,59 @@ struct RunConfig<'a> {
     samples: usize,
     seed: u64,
     eval_states: usize,
-    pretrain: &'a PretrainConfig,
-    sft: &'a SftConfig,
-    grpo: &'a GrpoConfig,
+    /// Stages whose directory was already finished when the run began (copied in): the run
+    /// did not train them, and records the config in their own `config.toml`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    copied: Vec<&'static str>,
+    /// Of the copied stages, those without a readable `config.toml`: the config recorded for
+    /// them is the one this run asked for, not the one that trained them.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    unrecorded: Vec<&'static str>,
+    pretrain: StageConfig<'a, PretrainConfig>,
+    sft: StageConfig<'a, SftConfig>,
+    grpo: StageConfig<'a, GrpoConfig>,
 }
 
-fn stage(name: &str, run_dir: &Path) {
-    eprintln!("== {name} ({})", run_dir.display());
+/// The stages of `run` that were finished before the run began: on its first start, every
+/// finished stage it would train; later, the ones its `config.toml` lists as copied.
+fn copied_stages(run: &RunDir, pretrained: bool) -> anyhow::Result<Vec<Stage>> {
+    let path = run.config();
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(Stage::ALL
+            .into_iter()
+            .filter(|s| *s != Stage::Pretrain || pretrained)
+            .filter(|s| stage_dir::finished(&run.stage(*s)))
+            .collect());
+    };
+    let saved: toml::Table =
+        toml::from_str(&text).map_err(|e| input_error(format!("{}: {e}", path.display())))?;
+    Ok(saved
+        .get("copied")
+        .and_then(|v| v.as_array())
+        .into_iter()
+        .flatten()
+        .filter_map(|v| v.as_str().and_then(Stage::from_name))
+        .collect())
+}
+
+/// The config `stage` recorded in its own directory, when it has a readable one.
+fn recorded_config(run: &RunDir, stage: Stage) -> Option<toml::Table> {
+    let text = std::fs::read_to_string(stage_dir::config(&run.stage(stage))).ok()?;
+    toml::from_str(&text).ok()
+}
+
+fn stage(name: &str, run: &RunDir) {
+    eprintln!("== {name} ({})", run.root().display());
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let preset = parse_preset(&args.preset)?;
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(input_error(format!(
+            "--out {} is a file; `run` writes a directory (config.toml, data/, sft/, grpo/, eval/, report/, …)",
+            args.out.display()
+        )));
+    }
     let systems: Vec<LoadedSystem> = if args.system == "all" {
         llmctrl_control::systems::NAMES
             .iter()
@@ -103,13 +159,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// Refuses to continue a run of a system file whose text has changed since the run began
 /// (its data and models are of the old system), then keeps the text as `DIR/system.toml`.
-fn keep_system_file(file: &SystemFile, dir: &Path) -> anyhow::Result<()> {
-    let copy = dir.join(llmctrl_eval::output::SYSTEM_FILE);
+fn keep_system_file(file: &SystemFile, run: &RunDir) -> anyhow::Result<()> {
+    let copy = run.system_file();
     if let Ok(old) = std::fs::read_to_string(&copy) {
         if old != file.text {
             return Err(input_error(format!(
                 "{} was started with another version of {} (its copy is {}): restore the file, or start over in another --out",
-                dir.display(),
+                run.root().display(),
                 file.path,
                 copy.display()
             )));
@@ -121,6 +177,7 @@ fn keep_system_file(file: &SystemFile, dir: &Path) -> anyhow::Result<()> {
 }
 
 fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> anyhow::Result<()> {
+    let run = RunDir::new(dir);
     let system = loaded.sys.name();
     let task = Task::from_system(loaded.sys);
     let full = args.model == "tiny";
@@ -154,6 +211,43 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         Preset::Paper => 200,
     });
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let pretrained = full && pretrain_cfg.total_steps() > 0;
+    let first_start = !run.config().exists();
+    let copied = copied_stages(&run, pretrained)?;
+    let mut unrecorded = Vec::new();
+    let mut recorded = |stage: Stage| -> Option<toml::Table> {
+        if !copied.contains(&stage) {
+            return None;
+        }
+        let t = recorded_config(&run, stage);
+        if t.is_none() {
+            unrecorded.push(stage.name());
+        }
+        if first_start {
+            eprintln!(
+                "note: {} was finished before this run began: it is kept, and {}",
+                run.stage(stage).display(),
+                if t.is_some() {
+                    "config.toml records the config it was trained with (its own config.toml)"
+                } else {
+                    "it has no config.toml: the run's config.toml lists it as unrecorded"
+                }
+            );
+        }
+        t
+    };
+    let pretrain = match recorded(Stage::Pretrain) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&pretrain_cfg),
+    };
+    let sft = match recorded(Stage::Sft) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&sft_cfg),
+    };
+    let grpo = match recorded(Stage::Grpo) {
+        Some(t) => StageConfig::Recorded(t),
+        None => StageConfig::Requested(&grpo_cfg),
+    };
     let cfg = RunConfig {
         system,
         system_file: loaded.file.as_ref().map(|f| f.path.as_str()),
@@ -162,25 +256,24 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         samples,
         seed: args.seed,
         eval_states,
-        pretrain: &pretrain_cfg,
-        sft: &sft_cfg,
-        grpo: &grpo_cfg,
+        copied: copied.iter().map(|s| s.name()).collect(),
+        unrecorded,
+        pretrain,
+        sft,
+        grpo,
     };
     // A run directory continues only the run it holds: other settings would mix two runs'
     // stages in one report.
-    super::guard::same_config(&dir.join("config.toml"), &cfg)?;
+    super::guard::same_config(&run.config(), &cfg)?;
     if let Some(file) = &loaded.file {
-        keep_system_file(file, dir)?;
+        keep_system_file(file, &run)?;
     }
-    llmctrl_train::checkpoint::write_atomic(
-        &dir.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
+    llmctrl_train::checkpoint::write_atomic(&run.config(), toml::to_string(&cfg)?.as_bytes())?;
     let mut times: Vec<(&str, f64)> = Vec::new();
 
-    let data_dir = dir.join("data");
-    if !data_dir.join("eval.jsonl").exists() {
-        stage("data", dir);
+    let data_dir = run.data();
+    if !data_dir.join(llmctrl_tasks::dataset::EVAL_FILE).exists() {
+        stage("data", &run);
         let t = Instant::now();
         let data = task.generate(&GenerateOptions {
             samples,
@@ -193,21 +286,19 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     }
     let (train, eval) = read_data(&data_dir, system)?;
     let device = Device::Cpu;
-    let logs = dir.join("logs");
 
-    let pretrain_dir = dir.join("pretrain");
-    let pretrained = full && pretrain_cfg.total_steps() > 0;
-    if pretrained && !pretrain_dir.join("report.json").exists() {
-        stage("pretrain", dir);
+    let pretrain_dir = run.stage(Stage::Pretrain);
+    if pretrained && !stage_dir::finished(&pretrain_dir) {
+        stage("pretrain", &run);
         let t = Instant::now();
-        let resume = pretrain_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&pretrain_dir).exists();
         let r = pretrain_stage(
             &task,
             &train,
             &eval,
             &pretrain_cfg,
             &pretrain_dir,
-            logs.join("pretrain.jsonl"),
+            run.log(Stage::Pretrain),
             resume,
             true,
         )?;
@@ -223,13 +314,13 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         );
         times.push(("pretrain", t.elapsed().as_secs_f64()));
     }
-    let init = pretrained.then(|| pretrain_dir.join("model"));
+    let init = pretrained.then(|| pretrain_dir.join(stage_dir::MODEL_DIR));
 
-    let sft_dir = dir.join("sft");
-    if !sft_dir.join("report.json").exists() {
-        stage("sft", dir);
+    let sft_dir = run.stage(Stage::Sft);
+    if !stage_dir::finished(&sft_dir) {
+        stage("sft", &run);
         let t = Instant::now();
-        let resume = sft_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&sft_dir).exists();
         let r = sft_stage(
             &task,
             &args.model,
@@ -238,7 +329,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
             &eval,
             &sft_cfg,
             &sft_dir,
-            logs.join("sft.jsonl"),
+            run.log(Stage::Sft),
             resume,
             true,
         )?;
@@ -257,11 +348,11 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     }
     let base = (!full).then_some(args.model.as_str());
 
-    let grpo_dir = dir.join("grpo");
-    if !grpo_dir.join("report.json").exists() {
-        stage("grpo", dir);
+    let grpo_dir = run.stage(Stage::Grpo);
+    if !stage_dir::finished(&grpo_dir) {
+        stage("grpo", &run);
         let t = Instant::now();
-        let resume = grpo_dir.join("checkpoint").exists();
+        let resume = stage_dir::checkpoint(&grpo_dir).exists();
         // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
         let ignore_gate = args.ignore_gate || preset == Preset::Smoke;
         let r = grpo_stage(
@@ -272,7 +363,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
             &eval,
             &grpo_cfg,
             &grpo_dir,
-            logs.join("grpo.jsonl"),
+            run.log(Stage::Grpo),
             resume,
             ignore_gate,
             true,
@@ -284,16 +375,17 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         times.push(("grpo", t.elapsed().as_secs_f64()));
     }
 
-    let eval_dir = dir.join("eval");
-    if !eval_dir.join("summary.json").exists() {
-        stage("eval", dir);
+    let eval_dir = run.eval();
+    if !eval_dir.join(llmctrl_eval::output::SUMMARY_FILE).exists() {
+        stage("eval", &run);
         let t = Instant::now();
         let mut controllers = vec![Controller::Expert, Controller::Zero];
-        for (name, stage_dir) in [("sft", &sft_dir), ("grpo", &grpo_dir)] {
-            let p = Policy::load_trained(stage_dir, base, &device)?;
-            let source = stage_dir.display().to_string();
+        for trained in [Stage::Sft, Stage::Grpo] {
+            let trained_dir = run.stage(trained);
+            let p = Policy::load_trained(&trained_dir, base, &device)?;
+            let source = trained_dir.display().to_string();
             controllers.push(Controller::model(
-                ModelPolicy::new(name, &source, p.model, p.tok)
+                ModelPolicy::new(trained.name(), &source, p.model, p.tok)
                     .with_max_new_tokens(sft_cfg.eval_max_new_tokens),
             ));
         }
@@ -312,11 +404,44 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         llmctrl_eval::write(&evaluation, &eval_dir)?;
         times.push(("eval", t.elapsed().as_secs_f64()));
     }
-    stage("report", dir);
+    stage("report", &run);
     let files = llmctrl_eval::write_report(dir)?;
     for (s, secs) in &times {
         eprintln!("time {s}: {secs:.1} s");
     }
     println!("{}: report in {}", system, files.html.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A finished stage copied into a fresh run directory is recorded with its own config,
+    /// not the preset's; one without a config says so; later starts keep to the first.
+    #[test]
+    fn a_copied_stage_is_recorded_with_its_own_config() {
+        let root = std::env::temp_dir().join(format!("llmctrl-run-copied-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let run = RunDir::new(&root);
+        let sft = run.stage(Stage::Sft);
+        std::fs::create_dir_all(&sft).unwrap();
+        std::fs::write(stage_dir::report(&sft), "{}").unwrap();
+        std::fs::write(stage_dir::config(&sft), "steps = 7\nlr = 0.5\n").unwrap();
+        assert_eq!(copied_stages(&run, true).unwrap(), vec![Stage::Sft]);
+        let t = recorded_config(&run, Stage::Sft).unwrap();
+        assert_eq!(t["steps"].as_integer(), Some(7));
+        // The pretraining is not counted when the run does not pretrain.
+        let pre = run.stage(Stage::Pretrain);
+        std::fs::create_dir_all(&pre).unwrap();
+        std::fs::write(stage_dir::report(&pre), "{}").unwrap();
+        assert_eq!(copied_stages(&run, false).unwrap(), vec![Stage::Sft]);
+        assert!(recorded_config(&run, Stage::Pretrain).is_none());
+        // Once the run has a config.toml, its list decides, whatever is finished since.
+        std::fs::write(run.config(), "copied = [\"sft\"]\n").unwrap();
+        assert_eq!(copied_stages(&run, true).unwrap(), vec![Stage::Sft]);
+        std::fs::write(run.config(), "system = \"double_integrator\"\n").unwrap();
+        assert!(copied_stages(&run, true).unwrap().is_empty());
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }
