@@ -30,6 +30,7 @@ pub mod error;
 pub mod evaluate;
 pub mod logs;
 pub mod openrlhf;
+pub mod outcome;
 pub mod output;
 pub mod per_state;
 pub mod plant;

@@ -101,10 +101,6 @@ fn state_of(sys: &dyn System, arg: &StateArg) -> Result<Vec<f64>, InputError> {
     arg.resolve(sys)
 }
 
-fn rows(flat: &[f64], width: usize) -> Vec<Vec<f64>> {
-    flat.chunks(width.max(1)).map(<[f64]>::to_vec).collect()
-}
-
 /// What `llmctrl simulate --json` and `llmctrl expert --json` print.
 fn outcome(
     sys: &dyn System,
@@ -113,25 +109,7 @@ fn outcome(
     metrics: &Metrics,
     expert: Option<&Solution>,
 ) -> Value {
-    let mut obj = json!({
-        "system": sys.name(),
-        "controls": rows(&traj.controls, traj.control_dim),
-        "states": rows(&traj.states, traj.state_dim),
-        "times": traj.times,
-        "target": target,
-        "cost": metrics.cost,
-        "final_error": metrics.final_error,
-        "effort": metrics.effort,
-        "smoothness": metrics.smoothness,
-        "convergence": metrics.convergence,
-        "violations": metrics.violations,
-    });
-    if let Some(sol) = expert {
-        obj["method"] = json!(sol.method.name());
-        obj["sqp_iterations"] = json!(sol.sqp_iterations);
-        obj["pmp_residual"] = json!(sol.pmp_residual);
-    }
-    obj
+    llmctrl_eval::outcome::outcome_json(sys, traj, target, metrics, expert)
 }
 
 /// One row of `llmctrl systems --json`.
@@ -307,7 +285,7 @@ fn parse(
         let task = Task::from_system(load(&system)?.sys);
         let d = task.decode(&text);
         Ok(json!({
-            "controls": rows(&d.controls, task.system().control_dim()),
+            "controls": llmctrl_eval::outcome::rows(&d.controls, task.system().control_dim()),
             "defects": d.defects,
             "fallback": d.fallback,
             "format_ok": d.format_ok(),

@@ -4,11 +4,6 @@ use llmctrl_control::cost::Metrics;
 use llmctrl_control::experts::Solution;
 use llmctrl_control::rollout::Trajectory;
 use llmctrl_control::system::System;
-use serde_json::json;
-
-fn rows(flat: &[f64], width: usize) -> Vec<Vec<f64>> {
-    flat.chunks(width).map(|c| c.to_vec()).collect()
-}
 
 pub fn print_outcome(
     sys: &dyn System,
@@ -19,24 +14,7 @@ pub fn print_outcome(
     as_json: bool,
 ) {
     if as_json {
-        let mut obj = json!({
-            "system": sys.name(),
-            "controls": rows(&traj.controls, traj.control_dim),
-            "states": rows(&traj.states, traj.state_dim),
-            "times": traj.times,
-            "target": target,
-            "cost": metrics.cost,
-            "final_error": metrics.final_error,
-            "effort": metrics.effort,
-            "smoothness": metrics.smoothness,
-            "convergence": metrics.convergence,
-            "violations": metrics.violations,
-        });
-        if let Some(sol) = expert {
-            obj["method"] = json!(sol.method.name());
-            obj["sqp_iterations"] = json!(sol.sqp_iterations);
-            obj["pmp_residual"] = json!(sol.pmp_residual);
-        }
+        let obj = llmctrl_eval::outcome::outcome_json(sys, traj, target, metrics, expert);
         println!("{obj}");
         return;
     }
