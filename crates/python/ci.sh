@@ -17,8 +17,11 @@ rm -rf "$venv"
 python3 -m venv "$venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check "maturin>=1.9.4,<2" pytest
 
-# The binary the tests compare with, from the same profile.
-cargo build -q -p llmctrl-cli --profile "$profile"
+# The binary the tests compare with, from the same profile. With the python crate beside it,
+# cargo resolves features as `cargo test --workspace` does (pyo3's macros turn on a feature of
+# syn that every derive macro then sees), so after `cargo test` nothing is rebuilt; `-p
+# llmctrl-cli` alone would rebuild every crate that uses a derive macro.
+cargo build -q -p llmctrl-cli -p llmctrl-python --profile "$profile"
 bin_dir=$([ "$profile" = dev ] && echo debug || echo "$profile")
 export LLMCTRL_BIN="$CARGO_TARGET_DIR/$bin_dir/llmctrl"
 

@@ -10,7 +10,7 @@
 //!   where `Isa::detect` is AVX-512, else the `gemm` crate, which picks its own SIMD).
 //!
 //! `LLMCTRL_ISA=portable cargo test -p llmctrl-lm` runs the whole suite on the reference
-//! kernels.
+//! kernels (CI runs it as `scripts/lm_tests_portable.sh`, on the workspace's test binaries).
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
