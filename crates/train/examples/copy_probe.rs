@@ -16,8 +16,10 @@
 
 use candle_core::Device;
 use llmctrl_lm::TinySpec;
+use llmctrl_train::example::{Example, Role};
+use llmctrl_train::nll::completion_nll_grads;
+use llmctrl_train::packing::pack;
 use llmctrl_train::policy::Policy;
-use llmctrl_train::sft::{completion_nll_grads, pack, Example, Role};
 use llmctrl_train::step::{clip_and_step, mix_seed, optimizer};
 
 struct Args {

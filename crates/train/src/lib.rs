@@ -5,16 +5,21 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod corpus;
+pub mod example;
 pub mod grpo;
 pub mod grpo_loss;
 pub mod interrupt;
 pub mod logs;
+pub mod nll;
+pub mod packing;
 pub mod policy;
 pub mod pretrain;
 pub mod schedule;
 pub mod sft;
 pub mod stage_dir;
 pub mod step;
+pub mod value_weights;
 
 pub use config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
 pub use grpo::{run_grpo, GrpoPaths, GrpoReport};
