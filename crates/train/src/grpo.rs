@@ -4,6 +4,9 @@
 //! cache shared by the group), decode and simulate each, score it with the task reward under
 //! the curriculum weights of this step, form group-relative advantages, and minimise the
 //! clipped surrogate plus β·KL(k3) against the frozen SFT policy, μ passes per batch.
+//!
+//! Long because it is one training step and its loop (sample, score, advantages, μ passes,
+//! log, checkpoint); the objective itself is `grpo_loss`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
