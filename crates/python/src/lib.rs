@@ -5,6 +5,9 @@
 //! (`control`, `tasks`, `eval`) and returns what the command's `--json` prints, as plain
 //! dicts and lists. Every rule (what a state is, how an answer is decoded and scored) lives in
 //! those crates. Every fault, a panic included, is a `ValueError` with the command's message.
+//!
+//! Long because it is the whole native module: each `#[pyfunction]` is a few lines of
+//! argument reading around one crate call, sharing the GIL-release and fault helpers above them.
 
 mod convert;
 

@@ -15,6 +15,9 @@
 //! refusal is a JSON error object. What it can still do: hold workers with many requests that
 //! trickle in just within the read timeout each; there is no per-client limit, so keep the
 //! servers on a private network.
+//!
+//! Long because it is one connection life cycle (accept, queue, read under one deadline,
+//! dispatch, write, keep-alive, drain on stop), whose limits only read right side by side.
 
 use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};

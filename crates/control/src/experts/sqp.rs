@@ -10,6 +10,9 @@
 //! The Hessian is the exact Hessian of the quadratic cost (Gauss–Newton: constraint curvature
 //! dropped) or a damped BFGS approximation of the Lagrangian's (Powell 1978) for objectives
 //! without curvature of their own, such as the final radius of orbit raising.
+//!
+//! Long because it is one numeric solver (condensing, QP, merit line search, Hessian update)
+//! whose steps share the same iterate and only check out read together.
 
 use nalgebra::{DMatrix, DVector};
 

@@ -7,6 +7,9 @@
 //! instruction writes its output register directly. `p*q + c`, `p*q - c` and `c - p*q` are one
 //! instruction each (rounded twice, as written: never a fused multiply-add, so a file
 //! reproduces Rust code that writes the same formula bit for bit).
+//!
+//! Long because the compiler, the instruction set and its two interpreters (f64 and dual)
+//! must change together, instruction by instruction; most of the rest is its tests.
 
 use std::ops::Range;
 

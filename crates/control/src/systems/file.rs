@@ -5,6 +5,9 @@
 //!
 //! The dynamics are compiled once into an [`expr::Program`](crate::expr::Program); the
 //! Jacobians come from its forward-mode automatic differentiation, not from differences.
+//!
+//! Long because it is one loader: the file's schema, every check on it (each naming its line
+//! and column) and the [`System`] it builds read as one path from the TOML text to a system.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
