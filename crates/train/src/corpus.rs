@@ -35,8 +35,10 @@ pub struct CorpusForm {
     pub reasoning_every: usize,
     /// Share of the others with no prompt (`PretrainConfig::bare_share`).
     pub bare_share: f64,
-    /// With a sensitivity per control value ([`crate::value_weights::sensitivity_profile`]), the control digits are
-    /// weighted by what an error in each costs at the end of the horizon ([`crate::value_weights::value_scales`]).
+    /// With a sensitivity per control value
+    /// ([`sensitivity_profile`](crate::value_weights::sensitivity_profile)), the control digits
+    /// are weighted by what an error in each costs at the end of the horizon
+    /// ([`value_scales`](crate::value_weights::value_scales)).
     pub value_profile: Option<Vec<f64>>,
     pub seed: u64,
 }
