@@ -1,7 +1,8 @@
 //! Pretraining of the built-in model on the compact corpus (`llmctrl_tasks::corpus`): the
-//! next-token loss on the expert's controls after each plan line, with the SFT loop's
-//! optimizer, schedule, checkpoints and resume. It gives the model trained from scratch what
-//! a pretrained base model brings to its SFT: numbers, and the map from a start to controls.
+//! next-token loss on the expert's controls after each plan line, in the loop SFT runs too
+//! (`nll`: optimizer, schedule, checkpoints and resume), on the corpus as `corpus` tokenises
+//! it. It gives the model trained from scratch what a pretrained base model brings to its
+//! SFT: numbers, and the map from a start to controls.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
