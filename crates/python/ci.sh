@@ -18,9 +18,10 @@ python3 -m venv "$venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check "maturin>=1.9.4,<2" pytest
 
 # The binary the tests compare with, from the same profile. With the python crate beside it,
-# cargo resolves features as `cargo test --workspace` does (pyo3's macros turn on a feature of
-# syn that every derive macro then sees), so after `cargo test` nothing is rebuilt; `-p
-# llmctrl-cli` alone would rebuild every crate that uses a derive macro.
+# cargo resolves features as for maturin's build below (pyo3's macros turn on a feature of syn
+# that every derive macro then sees), so the two share one build; `-p llmctrl-cli` alone
+# would compile every crate that uses a derive macro twice. (The dev profile is still not the
+# test profile of `cargo test`, so this builds the dependencies once more.)
 cargo build -q -p llmctrl-cli -p llmctrl-python --profile "$profile"
 bin_dir=$([ "$profile" = dev ] && echo debug || echo "$profile")
 export LLMCTRL_BIN="$CARGO_TARGET_DIR/$bin_dir/llmctrl"
