@@ -18,7 +18,7 @@ use llmctrl_train::config::Preset;
 use llmctrl_train::stage_dir::{self, Stage};
 use llmctrl_train::Policy;
 
-use crate::commands::guard;
+use crate::guard;
 use crate::input::{input_error, load_system, LoadedSystem};
 
 /// The value of a `--system` flag: any text, checked when the command loads it (a built-in

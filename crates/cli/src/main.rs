@@ -4,6 +4,7 @@ mod args;
 mod commands;
 mod endpoint;
 mod exit;
+mod guard;
 mod input;
 mod model;
 mod server;

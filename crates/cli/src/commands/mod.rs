@@ -6,7 +6,6 @@ pub mod eval;
 pub mod expert;
 pub mod generate;
 pub mod grpo;
-pub mod guard;
 mod outcome;
 pub mod parse;
 pub mod pretrain;

@@ -264,7 +264,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     };
     // A run directory continues only the run it holds: other settings would mix two runs'
     // stages in one report.
-    super::guard::same_config(&run.config(), &cfg)?;
+    crate::guard::same_config(&run.config(), &cfg)?;
     if let Some(file) = &loaded.file {
         keep_system_file(file, &run)?;
     }
