@@ -3,7 +3,6 @@
 //! chat template when the checkpoint has one.
 
 use crate::error::{LmError, Result};
-use crate::model::config::Config;
 use std::path::Path;
 use tokenizers::models::bpe::{BpeTrainerBuilder, BPE};
 use tokenizers::models::TrainerWrapper;
@@ -64,9 +63,9 @@ impl Tokenizer {
         Ok(Self::new(inner))
     }
 
-    /// `tokenizer.json` of a HF directory; EOS/BOS from `config.json` and
-    /// `tokenizer_config.json`, which also gives the chat template.
-    pub fn from_hf_dir(dir: &Path, cfg: &Config) -> Result<Self> {
+    /// `tokenizer.json` of a HF directory; EOS/BOS from `tokenizer_config.json`, which also
+    /// gives the chat template, and `config_eos`, the EOS ids of `config.json`.
+    pub fn from_hf_dir(dir: &Path, config_eos: &[u32]) -> Result<Self> {
         let mut tok = Self::from_file(&dir.join("tokenizer.json"))?;
         let tc = dir.join("tokenizer_config.json");
         if let Ok(text) = std::fs::read_to_string(&tc) {
@@ -95,7 +94,7 @@ impl Tokenizer {
                 tok.pad_id = Some(p);
             }
         }
-        for e in cfg.eos_ids() {
+        for &e in config_eos {
             if !tok.eos_ids.contains(&e) {
                 tok.eos_ids.push(e);
             }

@@ -2,7 +2,6 @@
 //! zero, so training starts from the base model exactly. Adapters are saved and loaded in the
 //! PEFT layout (`peft`) so Python PEFT reads them and back.
 
-pub use super::peft::{peft_name, PeftAdapterConfig};
 use crate::error::{LmError, Result};
 use crate::model::Model;
 use candle_core::{DType, Device, Tensor, Var};
@@ -163,17 +162,5 @@ impl Model {
             }
         }
         Ok(())
-    }
-
-    /// The adapter tensors under their PEFT names.
-    pub fn lora_tensors(&self) -> Vec<(String, Var)> {
-        let mut out = Vec::new();
-        for (name, lin) in self.linears() {
-            if let Some(l) = &lin.lora {
-                out.push((peft_name(&name, 'A'), l.a.clone()));
-                out.push((peft_name(&name, 'B'), l.b.clone()));
-            }
-        }
-        out
     }
 }

@@ -43,6 +43,18 @@ pub fn peft_name(module: &str, which: char) -> String {
 }
 
 impl Model {
+    /// The adapter tensors under their PEFT names.
+    pub fn lora_tensors(&self) -> Vec<(String, Var)> {
+        let mut out = Vec::new();
+        for (name, lin) in self.linears() {
+            if let Some(l) = &lin.lora {
+                out.push((peft_name(&name, 'A'), l.a.clone()));
+                out.push((peft_name(&name, 'B'), l.b.clone()));
+            }
+        }
+        out
+    }
+
     /// Write `adapter_config.json` and `adapter_model.safetensors` in the PEFT layout.
     pub fn save_lora(&self, dir: &Path, base_model_name_or_path: Option<&str>) -> Result<()> {
         let cfg = self

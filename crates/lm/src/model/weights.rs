@@ -72,7 +72,7 @@ pub fn load_hf_model(dir: &Path, device: &Device) -> Result<Model> {
 /// Load a HF directory's model and its `tokenizer.json`.
 pub fn load_hf(dir: &Path, device: &Device) -> Result<(Model, Tokenizer)> {
     let model = load_hf_model(dir, device)?;
-    let tok = Tokenizer::from_hf_dir(dir, &model.cfg)?;
+    let tok = Tokenizer::from_hf_dir(dir, &model.cfg.eos_ids())?;
     Ok((model, tok))
 }
 
