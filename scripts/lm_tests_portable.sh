@@ -11,7 +11,7 @@
 # if the binaries are missing, `cargo test --no-run` builds them with the workspace's features)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-mapfile -t bins < <(cargo test --workspace --no-run --message-format=json 2>/dev/null | python3 -c '
+mapfile -t bins < <(cargo test --workspace --no-run --message-format=json | python3 -c '
 import json, sys
 for line in sys.stdin:
     try:

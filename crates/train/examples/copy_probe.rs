@@ -20,7 +20,7 @@ use llmctrl_train::example::{Example, Role};
 use llmctrl_train::nll::completion_nll_grads;
 use llmctrl_train::packing::pack;
 use llmctrl_train::policy::Policy;
-use llmctrl_train::step::{clip_and_step, mix_seed, optimizer};
+use llmctrl_train::step::{clip_and_step, mix_seed, optimizer, unit_draw};
 
 struct Args {
     steps: usize,
@@ -66,14 +66,9 @@ fn parse_args() -> Args {
     a
 }
 
-/// A uniform draw in [0, 1) from the stream.
-fn unit(seed: u64, i: u64, stream: u64) -> f64 {
-    (mix_seed(seed, i, stream) >> 11) as f64 / (1u64 << 53) as f64
-}
-
 fn value(seed: u64, i: u64, stream: u64) -> String {
     // Controls of the double integrator: |u| mostly below 1, three decimals.
-    let x = (unit(seed, i, stream) * 2.0 - 1.0) * 1.2;
+    let x = (unit_draw(seed, i, stream) * 2.0 - 1.0) * 1.2;
     format!("{x:.3}")
 }
 
@@ -91,7 +86,7 @@ fn example_text(seed: u64, i: u64, max_lines: usize, indexed: bool) -> (String, 
             vals.join(", ")
         }
     };
-    let lines = (unit(seed, i, 1) * (max_lines + 1) as f64) as usize;
+    let lines = (unit_draw(seed, i, 1) * (max_lines + 1) as f64) as usize;
     let mut head = format!("<REASONING>\nInputs: {}\n", list(&values));
     const WORDS: [&str; 8] = [
         "The state moves toward the target",

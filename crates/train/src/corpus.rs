@@ -6,7 +6,7 @@ use llmctrl_tasks::CompactExample;
 
 use crate::example::{segment_ids, Example, Role};
 use crate::policy::Policy;
-use crate::step::{mix_seed, TrainError};
+use crate::step::{mix_seed, unit_draw, TrainError};
 use crate::value_weights::segment_scales;
 
 /// Where the scored part of a compact answer starts: after the plan line's first word. The
@@ -79,7 +79,7 @@ pub fn tokenize_corpus(
         .enumerate()
         .map(|(i, c)| {
             let long = form.reasoning_every > 0 && i % form.reasoning_every == 0;
-            let draw = (mix_seed(form.seed, i as u64, 13) >> 11) as f64 / (1u64 << 53) as f64;
+            let draw = unit_draw(form.seed, i as u64, 13);
             let bare = !long && draw < form.bare_share;
             let prompt = if form.user_only && !long && i % 2 == 1 {
                 &c.user_prompt

@@ -212,6 +212,11 @@ pub fn mix_seed(seed: u64, step: u64, stream: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A uniform draw in [0, 1) from [`mix_seed`]'s stream: its top 53 bits as an f64.
+pub fn unit_draw(seed: u64, step: u64, stream: u64) -> f64 {
+    (mix_seed(seed, step, stream) >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// A seeded Fisher–Yates permutation of 0..n.
 pub fn permutation(n: usize, seed: u64) -> Vec<usize> {
     let mut p: Vec<usize> = (0..n).collect();
@@ -248,6 +253,18 @@ pub fn progress_bar(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unit_draws_lie_in_the_unit_interval_and_spread_over_it() {
+        let draws: Vec<f64> = (0..4000).map(|i| unit_draw(3, i, 5)).collect();
+        assert!(draws.iter().all(|&u| (0.0..1.0).contains(&u)));
+        // Each tenth of [0, 1) holds about 400 of 4000 uniform draws.
+        for k in 0..10 {
+            let lo = k as f64 / 10.0;
+            let n = draws.iter().filter(|&&u| u >= lo && u < lo + 0.1).count();
+            assert!((300..500).contains(&n), "tenth {k} holds {n} draws");
+        }
+    }
 
     #[test]
     fn permutations_are_permutations_and_seeds_differ() {
