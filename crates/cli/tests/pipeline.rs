@@ -63,6 +63,76 @@ fn smoke_run_writes_every_output() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `run --system all --joint`: the four runs, then one model on their data together,
+/// evaluated on each system's own eval states and compared with each system's own model.
+#[test]
+fn joint_run_trains_one_model_and_compares_it_with_each_systems_own() {
+    let dir = tmp("joint");
+    let out = dir.join("all");
+    let args = |c: &mut Command| {
+        c.args([
+            "run",
+            "--system",
+            "all",
+            "--joint",
+            "--preset",
+            "smoke",
+            "--eval-states",
+            "2",
+            "--out",
+        ])
+        .arg(&out);
+    };
+    let mut c = bin();
+    args(&mut c);
+    let printed = ok(&mut c);
+    let joint = out.join("joint");
+    let systems = [
+        "double_integrator",
+        "van_der_pol",
+        "orbit_raising",
+        "detumbling",
+    ];
+    let table = std::fs::read_to_string(joint.join("comparison.md")).unwrap();
+    for s in systems {
+        let summary =
+            llmctrl_eval::output::read_summary(&joint.join("eval").join(s).join("summary.json"))
+                .unwrap();
+        assert_eq!(summary.system, s);
+        assert_eq!(summary.states, 2);
+        for want in ["expert", "zero", "joint_sft", "joint_grpo"] {
+            assert!(summary.controller(want).is_some(), "{s} lacks {want}");
+        }
+        for model in ["own sft", "own grpo", "joint sft", "joint grpo"] {
+            assert!(
+                table.contains(&format!("| {s} | {model} |")),
+                "{s} {model} missing from\n{table}"
+            );
+        }
+    }
+    assert!(printed.contains("| system | model |"), "{printed}");
+    // One tokenizer: trained on every system's demonstrations, it holds each system's words
+    // as tokens, which the double integrator's own does not.
+    let vocab = |run: &Path| {
+        std::fs::read_to_string(run.join("sft").join("model").join("tokenizer.json")).unwrap()
+    };
+    let (joint_vocab, di_vocab) = (vocab(&joint), vocab(&out.join("double_integrator")));
+    for word in ["\"Ġspacecraft\"", "\"Ġorbit\"", "\"Ġoscillator\""] {
+        assert!(joint_vocab.contains(word), "joint tokenizer lacks {word}");
+        assert!(
+            !di_vocab.contains(word),
+            "the double integrator's has {word}"
+        );
+    }
+    // A second run finds every stage done.
+    let t = Instant::now();
+    let mut c = bin();
+    args(&mut c);
+    ok(&mut c);
+    assert!(t.elapsed() < Duration::from_secs(60), "stages were redone");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 fn manifest_step(dir: &Path) -> Option<u64> {
     let text = std::fs::read_to_string(dir.join("checkpoint").join("manifest.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
@@ -222,7 +292,7 @@ fn a_corrupt_checkpoint_is_refused_with_a_clear_message() {
 
 #[test]
 fn bad_input_exits_2_with_one_line_naming_the_fault() {
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (
             &["expert", "--system", "pendulum", "--state", "1,2"],
             "unknown system 'pendulum'",
@@ -258,6 +328,17 @@ fn bad_input_exits_2_with_one_line_naming_the_fault() {
                 "/tmp/x",
             ],
             "unknown preset",
+        ),
+        (
+            &[
+                "run",
+                "--system",
+                "van_der_pol",
+                "--joint",
+                "--out",
+                "/tmp/x",
+            ],
+            "--joint trains one model for all four systems: it needs --system all",
         ),
     ];
     for (args, needle) in cases {

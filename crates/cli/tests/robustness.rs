@@ -150,3 +150,69 @@ fn report_eval_draws_the_degradation_plots() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `control --closed-loop K`: at K = N the loop is the one decision of `control` (the same
+/// prompt, answer and controls), at K = 5 it replans at steps 0 and 5 and the expert's loop
+/// on the nominal model is its open-loop plan's cost; behind the shield every replan has a
+/// decision; a K outside 1..=N exits 2 naming the range.
+#[test]
+fn control_replans_in_a_closed_loop_from_the_command_line() {
+    let control = |extra: &[&str]| {
+        let mut c = bin();
+        c.args([
+            "control",
+            "--json",
+            "--system",
+            "double_integrator",
+            "--state",
+            "0.5,-0.2",
+            "--model",
+            "tiny",
+            "--max-tokens",
+            "24",
+        ])
+        .args(extra);
+        c
+    };
+    let one = ok(&mut control(&[]));
+    let whole = ok(&mut control(&["--closed-loop", "10"]));
+    let controls: Vec<f64> = one["model"]["controls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    let looped: Vec<f64> = whole["model"]["controls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(controls, looped);
+    assert_eq!(whole["model"]["replans"].as_array().unwrap().len(), 1);
+    let five = ok(&mut control(&["--closed-loop", "5", "--shield"]));
+    let replans = five["model"]["replans"].as_array().unwrap();
+    let steps: Vec<u64> = replans
+        .iter()
+        .map(|r| r["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [0, 5]);
+    assert!(replans.iter().all(|r| r["shield"]["acting"].is_string()));
+    let j = |v: &serde_json::Value| v["expert"]["metrics"]["cost"].as_f64().unwrap();
+    // The principle of optimality: the re-solved expert on the nominal model keeps its plan.
+    assert!(
+        (j(&five) - j(&whole)).abs() <= 1e-6 * j(&whole),
+        "{} vs {}",
+        j(&five),
+        j(&whole)
+    );
+    for k in ["0", "11"] {
+        let out = run(&mut control(&["--closed-loop", k]));
+        assert_eq!(out.status.code(), Some(2));
+        assert!(
+            stderr(&out).contains("expected a number of steps from 1 to 10"),
+            "{}",
+            stderr(&out)
+        );
+    }
+}

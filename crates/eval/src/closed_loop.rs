@@ -9,6 +9,11 @@
 //!
 //! With K = N, a noise-free sensor and the nominal plant, the loop is the open loop exactly
 //! (tested).
+//!
+//! Behind the safety shield, every replan is judged before it acts: the model's plan for the
+//! rest of the horizon, simulated on the nominal model from the measured state, against the
+//! expert re-solved there. Judging the executed sequence once would fall back to the expert's
+//! *open-loop* plan, which off-nominal is the plan the loop exists to correct.
 
 use llmctrl_control::cost::CostWeights;
 use llmctrl_control::experts;
@@ -23,8 +28,9 @@ use serde::{Deserialize, Serialize};
 use crate::answers::answer_prompts;
 use crate::controller::Controller;
 use crate::error::EvalError;
-use crate::per_state::Answer;
+use crate::per_state::{Answer, ShieldNote};
 use crate::plant::Plant;
+use crate::shield::{Acting, ShieldRule};
 
 /// How the loop runs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -43,19 +49,76 @@ fn shortened(sys: &dyn System, start: usize, steps: usize) -> Result<Box<dyn Sys
         .map_err(|e| EvalError::Missing(format!("closed loop: {e}")))
 }
 
-/// One state's planned controls and the answer of its first plan (model rows).
-pub type Plan = (Vec<f64>, Option<Answer>);
+/// Where one loop starts and what it steers to.
+#[derive(Debug, Clone, Copy)]
+pub struct Start<'a> {
+    pub state: &'a [f64],
+    pub target: &'a [f64],
+}
 
-/// The planned controls (row-major N × m) of `controller` in the loop, from every record's
-/// start, with the answer of its first (full-horizon) plan for model rows and the count of
-/// replans. `plant: None` is the nominal model with an ideal actuator.
+impl<'a> From<&'a Record> for Start<'a> {
+    fn from(r: &'a Record) -> Self {
+        Self {
+            state: &r.initial_state,
+            target: &r.target,
+        }
+    }
+}
+
+/// One replan of one loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replan {
+    /// The step it replans at.
+    pub step: usize,
+    /// The state as the sensor reported it.
+    pub measured: Vec<f64>,
+    /// The controller's plan for the rest of the horizon (before the shield).
+    pub proposed: Vec<f64>,
+    /// The model's answer (model rows).
+    pub answer: Option<Answer>,
+    /// Behind the shield: whose plan acted, and why the model's was replaced.
+    pub shield: Option<ShieldNote>,
+}
+
+/// One state's executed controls in the loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// Row-major N × m: the first K controls of each replan.
+    pub controls: Vec<f64>,
+    /// The answer of the first (full-horizon) plan, for model rows.
+    pub answer: Option<Answer>,
+    /// Behind the shield: whether it replaced any replan, and at which steps and why.
+    pub shield: Option<ShieldNote>,
+    /// Every replan, in order.
+    pub replans: Vec<Replan>,
+}
+
+/// The expert's plan for `short` from `s` (the rest of the horizon): a cold solve, else a
+/// re-solve from the rest of the previous plan (MPC's warm start), else that rest; at the
+/// first plan, zero control.
+fn expert_plan(short: &dyn System, s: &[f64], tail: Option<&Vec<f64>>) -> Vec<f64> {
+    // With one step left, orbit raising's two circularity conditions cannot be met by one
+    // angle, so the warm start can fail too.
+    match (llmctrl_tasks::strategy::expert(short, s), tail) {
+        (Ok(sol), _) => sol.controls,
+        (Err(_), Some(t)) => experts::solve_from(short, s, t, &CostWeights::for_system(short))
+            .map(|sol| sol.controls)
+            .unwrap_or_else(|_| t.clone()),
+        (Err(_), None) => zero_control(short),
+    }
+}
+
+/// The executed controls of `controller` in the loop, from every start (see [`Plan`]). With `shield`, each replan of a model is judged before it acts and replaced by
+/// the expert's from the same measured state when the rule rejects it. `plant: None` is the
+/// nominal model with an ideal actuator.
 #[allow(clippy::too_many_arguments)]
 pub fn plans(
     nominal: &dyn System,
     plant: Option<&Plant>,
-    records: &[Record],
+    starts: &[Start],
     controller: &Controller,
     lp: &ClosedLoop,
+    shield: Option<&ShieldRule>,
     batch_size: usize,
     progress: bool,
 ) -> Result<Vec<Plan>, EvalError> {
@@ -74,48 +137,32 @@ pub fn plans(
         Some(p) => p.system(),
         None => shortened(nominal, 0, n)?,
     };
-    let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); records.len()];
-    let mut first: Vec<Option<Answer>> = vec![None; records.len()];
+    let mut planned: Vec<Vec<f64>> = vec![Vec::with_capacity(n * m); starts.len()];
+    let mut log: Vec<Vec<Replan>> = vec![Vec::new(); starts.len()];
     // What is left of each state's last plan after the steps that acted (None at the start).
-    let mut tails: Vec<Option<Vec<f64>>> = vec![None; records.len()];
+    let mut tails: Vec<Option<Vec<f64>>> = vec![None; starts.len()];
+    let shielded = shield.is_some() && matches!(controller, Controller::Model(_));
     let mut k = 0;
     while k < n {
         let short = shortened(nominal, k, n - k)?;
         // Where each start stands after the controls so far, measured through the sensor.
-        let measured: Vec<Vec<f64>> = records
+        let measured: Vec<Vec<f64>> = starts
             .iter()
             .zip(&planned)
             .enumerate()
-            .map(|(i, (rec, u))| {
-                let s = state_after(plant_sys.as_ref(), plant, &rec.initial_state, u, i, k)?;
+            .map(|(i, (st, u))| {
+                let s = state_after(plant_sys.as_ref(), plant, st.state, u, i, k)?;
                 Ok(measure(nominal, &s, lp, i, k))
             })
             .collect::<Result<_, EvalError>>()?;
-        let plans: Vec<Plan> = match controller {
-            Controller::Zero => (0..records.len())
+        let proposed: Vec<(Vec<f64>, Option<Answer>)> = match controller {
+            Controller::Zero => (0..starts.len())
                 .map(|_| (zero_control(short.as_ref()), None))
                 .collect(),
             Controller::Expert => measured
                 .iter()
                 .zip(&tails)
-                .map(|(s, tail)| {
-                    // From a state where the cold solve fails, the expert re-solves from the
-                    // rest of its previous plan (MPC's warm start), and keeps that rest when
-                    // this fails too (with one step left, orbit raising's two circularity
-                    // conditions cannot be met by one angle); at the first plan it holds zero
-                    // control.
-                    let short = short.as_ref();
-                    let u = match (llmctrl_tasks::strategy::expert(short, s), tail) {
-                        (Ok(sol), _) => sol.controls,
-                        (Err(_), Some(t)) => {
-                            experts::solve_from(short, s, t, &CostWeights::for_system(short))
-                                .map(|sol| sol.controls)
-                                .unwrap_or_else(|_| t.clone())
-                        }
-                        (Err(_), None) => zero_control(short),
-                    };
-                    (u, None)
-                })
+                .map(|(s, tail)| (expert_plan(short.as_ref(), s, tail.as_ref()), None))
                 .collect(),
             Controller::Completions(c) => {
                 return Err(EvalError::Missing(format!(
@@ -126,8 +173,8 @@ pub fn plans(
             Controller::Model(p) => {
                 let prompts: Vec<llmctrl_tasks::prompt::Prompt> = measured
                     .iter()
-                    .zip(records)
-                    .map(|(s, r)| llmctrl_tasks::prompt::encode(short.as_ref(), s, &r.target))
+                    .zip(starts)
+                    .map(|(s, st)| llmctrl_tasks::prompt::encode(short.as_ref(), s, st.target))
                     .collect::<Result<_, _>>()
                     .map_err(|e| EvalError::Missing(e.to_string()))?;
                 let pairs: Vec<(&str, &str)> = prompts
@@ -141,16 +188,85 @@ pub fn plans(
             }
         };
         let take = every.min(n - k);
-        for (i, (u, a)) in plans.into_iter().enumerate() {
-            planned[i].extend_from_slice(&u[..take * m]);
-            tails[i] = (take < n - k).then(|| u[take * m..].to_vec());
-            if k == 0 {
-                first[i] = a;
-            }
+        for (i, (u, answer)) in proposed.into_iter().enumerate() {
+            // Behind the shield, the plan is judged from the measured state on the nominal
+            // model, against the expert re-solved there.
+            let (acting, note) = match shield.filter(|_| shielded) {
+                Some(rule) => {
+                    let fallback = expert_plan(short.as_ref(), &measured[i], tails[i].as_ref());
+                    let d = crate::shield::shield(
+                        short.as_ref(),
+                        &measured[i],
+                        starts[i].target,
+                        &u,
+                        &fallback,
+                        rule,
+                    );
+                    let note = ShieldNote {
+                        acting: d.acting,
+                        reason: d.reason,
+                    };
+                    (d.controls, Some(note))
+                }
+                None => (u.clone(), None),
+            };
+            planned[i].extend_from_slice(&acting[..take * m]);
+            tails[i] = (take < n - k).then(|| acting[take * m..].to_vec());
+            log[i].push(Replan {
+                step: k,
+                measured: measured[i].clone(),
+                proposed: u,
+                answer,
+                shield: note,
+            });
         }
         k += take;
     }
-    Ok(planned.into_iter().zip(first).collect())
+    Ok(planned
+        .into_iter()
+        .zip(log)
+        .map(|(controls, replans)| Plan {
+            controls,
+            answer: replans.first().and_then(|r| r.answer.clone()),
+            shield: shielded.then(|| summary_note(&replans)),
+            replans,
+        })
+        .collect())
+}
+
+/// The shield's note for a whole loop: the fallback acted if it replaced any replan.
+fn summary_note(replans: &[Replan]) -> ShieldNote {
+    let replaced: Vec<&Replan> = replans
+        .iter()
+        .filter(|r| {
+            r.shield
+                .as_ref()
+                .is_some_and(|s| s.acting == Acting::Fallback)
+        })
+        .collect();
+    match replaced.first() {
+        None => ShieldNote {
+            acting: Acting::Model,
+            reason: None,
+        },
+        Some(first) => ShieldNote {
+            acting: Acting::Fallback,
+            reason: Some(format!(
+                "replaced at step{} {}: first {}",
+                if replaced.len() > 1 { "s" } else { "" },
+                replaced
+                    .iter()
+                    .map(|r| r.step.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                first
+                    .shield
+                    .as_ref()
+                    .and_then(|s| s.reason.as_deref())
+                    .unwrap_or("rejected")
+            )),
+        },
+    }
 }
 
 /// The plant's state after the first `k` planned steps `u` (actuated) from `s0`; `plant:

@@ -223,16 +223,26 @@ pub fn evaluate(
         })
         .collect();
     let zero = zero_control(system);
+    let starts: Vec<crate::closed_loop::Start> = records.iter().map(Into::into).collect();
     let mut results = Vec::with_capacity(records.len() * controllers.len());
     for c in controllers {
         let mut rows: Vec<StateResult> = if let Some(lp) = &opts.closed_loop {
             let p = opts.plant.as_ref();
-            crate::closed_loop::plans(system, p, records, c, lp, opts.batch_size, opts.progress)?
-                .into_par_iter()
-                .zip(records.par_iter())
-                .enumerate()
-                .map(|(i, ((u, a), rec))| simulate(system, plant, rec, i, c, &u, a))
-                .collect()
+            crate::closed_loop::plans(
+                system,
+                p,
+                &starts,
+                c,
+                lp,
+                None,
+                opts.batch_size,
+                opts.progress,
+            )?
+            .into_par_iter()
+            .zip(records.par_iter())
+            .enumerate()
+            .map(|(i, (plan, rec))| simulate(system, plant, rec, i, c, &plan.controls, plan.answer))
+            .collect()
         } else {
             match c {
                 Controller::Expert => records
@@ -274,9 +284,31 @@ pub fn evaluate(
             }
         };
         // The same answers behind the shield: simulated first, replaced by the expert's plan
-        // when they break a bound or cost too much.
-        let shielded: Vec<StateResult> = match (c.kind(), &opts.shield) {
-            (ControllerKind::Model, Some(rule)) => rows
+        // when they break a bound or cost too much. In the closed loop each replan is judged
+        // before it acts, so the loop runs again: the states it replans from are the
+        // shielded trajectory's.
+        let shielded: Vec<StateResult> = match (c.kind(), &opts.shield, &opts.closed_loop) {
+            (ControllerKind::Model, Some(rule), Some(lp)) => crate::closed_loop::plans(
+                system,
+                opts.plant.as_ref(),
+                &starts,
+                c,
+                lp,
+                Some(rule),
+                opts.batch_size,
+                opts.progress,
+            )?
+            .into_par_iter()
+            .zip(records.par_iter())
+            .enumerate()
+            .map(|(i, (plan, rec))| {
+                let mut out = simulate(system, plant, rec, i, c, &plan.controls, plan.answer);
+                out.controller = shielded_name(c.name());
+                out.shield = plan.shield;
+                out
+            })
+            .collect(),
+            (ControllerKind::Model, Some(rule), None) => rows
                 .par_iter()
                 .zip(records.par_iter())
                 .map(|(r, rec)| {

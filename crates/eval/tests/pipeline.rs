@@ -390,6 +390,78 @@ fn the_closed_loop_with_k_equal_n_is_the_open_loop_and_replanning_helps_off_nomi
     }
 }
 
+/// Behind the shield in the closed loop each replan is judged before it acts. With a rule that
+/// rejects any plan costing more than the expert's own, every replan of an untrained model
+/// (zero control: its answers do not parse) is replaced, so the shielded loop is the expert's
+/// closed loop exactly, off nominal too, and the note names both replans. Judged once as a
+/// whole, the sequence would have been the expert's open-loop plan, which a weak actuator
+/// leaves far from the target.
+#[test]
+fn the_shield_judges_every_replan_of_the_closed_loop() {
+    use llmctrl_eval::closed_loop::ClosedLoop;
+    use llmctrl_eval::plant::Plant;
+    use llmctrl_eval::shield::{Acting, ShieldRule};
+    let recs = records("double_integrator", 3);
+    let corpus: Vec<String> = recs.iter().map(|r| r.prompt.clone()).collect();
+    let p = llmctrl_train::policy::load_policy("tiny", None, &corpus, 0, &Device::Cpu).unwrap();
+    let policy =
+        ModelPolicy::new("tiny", "tiny (untrained)", p.model, p.tok).with_max_new_tokens(6);
+    let sys = by_name("double_integrator").unwrap();
+    let run = |every: Option<usize>, controllers: &[Controller]| {
+        let opts = EvalOptions {
+            plant: Some(Plant::from_toml("double_integrator", "[actuator]\ngain = 0.7\n").unwrap()),
+            closed_loop: every.map(|k| ClosedLoop {
+                every: k,
+                sensor_noise: 0.0,
+                seed: 0,
+            }),
+            shield: Some(ShieldRule {
+                max_cost_ratio: Some(1.0),
+            }),
+            batch_size: 2,
+            progress: false,
+            limit: None,
+        };
+        evaluate(sys.as_ref(), &recs, controllers, &opts).unwrap()
+    };
+    let closed = run(Some(5), &[Controller::Expert, Controller::model(policy)]);
+    let rows = |e: &Evaluation, name: &str| -> Vec<llmctrl_eval::StateResult> {
+        e.results
+            .iter()
+            .filter(|r| r.controller == name)
+            .cloned()
+            .collect()
+    };
+    let (expert, shielded) = (rows(&closed, "expert"), rows(&closed, "tiny+shield"));
+    assert_eq!(shielded.len(), 3);
+    for (x, s) in expert.iter().zip(&shielded) {
+        assert_eq!(x.controls, s.controls, "state {}", x.index);
+        let note = s.shield.as_ref().unwrap();
+        assert_eq!(note.acting, Acting::Fallback);
+        let why = note.reason.as_deref().unwrap();
+        assert!(
+            why.starts_with("replaced at steps 0, 5: first J ="),
+            "{why}"
+        );
+        assert!(s.metrics.as_ref().unwrap().constraints_satisfied);
+    }
+    let fe = |rs: &[llmctrl_eval::StateResult]| -> f64 {
+        rs.iter()
+            .map(|r| r.metrics.as_ref().unwrap().final_error)
+            .sum::<f64>()
+            / rs.len() as f64
+    };
+    // The expert's open-loop plan on the weak actuator: what a shield judging the whole
+    // sequence would have fallen back to.
+    let open = run(None, &[Controller::Expert]);
+    assert!(
+        fe(&shielded) < 0.5 * fe(&rows(&open, "expert")),
+        "shielded loop {} vs the expert's open loop {}",
+        fe(&shielded),
+        fe(&rows(&open, "expert"))
+    );
+}
+
 /// Degradation plots: evaluations at three actuator gains (sizes 0, 0.1, 0.3), open loop and
 /// replanning every 5 steps, give one figure with a curve per controller and loop; the
 /// expert's open-loop error grows with the size; every bad input is an error naming it.

@@ -38,6 +38,8 @@ use llmctrl_control::rollout::Simulator;
 /// One solved start in the compact form.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CompactExample {
+    /// The system solved (`Task::name`): a joint run's corpus holds several.
+    pub system: &'static str,
     pub initial_state: Vec<f64>,
     /// The prompt of the start, system and user, as in a demonstration (not in the loss).
     pub prompt: String,
@@ -177,6 +179,7 @@ pub fn compact_example(
             }
         };
         return Ok(CompactExample {
+            system: task.name(),
             initial_state: s0,
             prompt: prompt.text(),
             user_prompt: prompt.user,

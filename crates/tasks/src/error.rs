@@ -30,6 +30,12 @@ pub enum TaskError {
         attempts: usize,
         why: String,
     },
+    #[error("an example of {system:?} in a run of {expected}")]
+    ForeignSystem { system: String, expected: String },
+    #[error("a joint run needs at least one system")]
+    NoSystems,
+    #[error("{0} is named twice in a joint run")]
+    DuplicateSystem(String),
     #[error("{path}: {why}")]
     Io { path: String, why: String },
     #[error("{path}, line {line}: {why}")]

@@ -7,6 +7,7 @@
 //! - [`reward`]: the reward components, the curriculum and the per-component breakdown.
 //! - [`dataset`]: verified JSONL demonstration datasets.
 //! - [`corpus`]: the compact pretraining corpus of expert solutions.
+//! - [`task_set`]: the tasks one model trains on (one system, or several jointly).
 //! - [`input`]: a system name or file, a state, controls and settings as a user gives them,
 //!   checked with the messages every front end shares.
 
@@ -23,6 +24,7 @@ pub mod reasoning;
 pub mod reward;
 pub mod strategy;
 pub mod task;
+pub mod task_set;
 
 pub use corpus::{CompactExample, CorpusOptions};
 pub use dataset::{read_jsonl, Annotations, Dataset, GenerateOptions, Record};
@@ -32,3 +34,4 @@ pub use prompt::Prompt;
 pub use reward::{Curriculum, Reference, RewardBreakdown, RewardConfig, Weights};
 pub use strategy::{Strategy, Variant};
 pub use task::Task;
+pub use task_set::{JointTasks, Tasks};

@@ -7,7 +7,7 @@ use llmctrl_tasks::CompactExample;
 use crate::example::{segment_ids, Example, Role};
 use crate::policy::Policy;
 use crate::step::{mix_seed, unit_draw, TrainError};
-use crate::value_weights::segment_scales;
+use crate::value_weights::{profile_of, segment_scales, ValueProfiles};
 
 /// Where the scored part of a compact answer starts: after the plan line's first word. The
 /// `<REASONING>` tag and `Plan:` go with the prompt, so the corpus never teaches that a
@@ -39,7 +39,8 @@ pub struct CorpusForm {
     /// ([`sensitivity_profile`](crate::value_weights::sensitivity_profile)), the control digits
     /// are weighted by what an error in each costs at the end of the horizon
     /// ([`value_scales`](crate::value_weights::value_scales)).
-    pub value_profile: Option<Vec<f64>>,
+    /// One profile per system (`value_weights::sensitivity_profiles`).
+    pub value_profiles: Option<ValueProfiles>,
     pub seed: u64,
 }
 
@@ -51,7 +52,7 @@ impl CorpusForm {
             user_only: false,
             reasoning_every: 0,
             bare_share: 0.0,
-            value_profile: None,
+            value_profiles: None,
             seed,
         }
     }
@@ -131,8 +132,12 @@ pub fn tokenize_corpus(
             }
             match segment_ids(policy, &text, &ranges)? {
                 Some(segments) => {
-                    let scales = match &form.value_profile {
-                        Some(profile) => Some(segment_scales(policy, &segments, profile)?),
+                    let scales = match &form.value_profiles {
+                        Some(profiles) => Some(segment_scales(
+                            policy,
+                            &segments,
+                            profile_of(profiles, c.system)?,
+                        )?),
                         None => None,
                     };
                     let e = Example::from_segments(ids, segments, policy.eos());

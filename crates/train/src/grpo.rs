@@ -15,7 +15,7 @@ use std::time::Instant;
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use llmctrl_lm::{Completion, Model, PackedBatch, SamplingConfig, Tape};
-use llmctrl_tasks::{Record, Reference, RewardBreakdown, Task};
+use llmctrl_tasks::{Record, Reference, RewardBreakdown, Task, Tasks};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Position};
@@ -281,17 +281,24 @@ pub struct GrpoReport {
     pub policy_dir: PathBuf,
 }
 
+/// The task of `record` in `tasks`.
+fn task_of<'a>(tasks: &'a dyn Tasks, record: &Record) -> Result<&'a Task, TrainError> {
+    tasks
+        .task_of(&record.system)
+        .map_err(|e| TrainError::Invalid(format!("record {}: {e}", record.id)))
+}
+
 /// Mean reward, final error and format compliance of `policy` on `states` with fixed seeds.
 pub fn eval_reward(
     policy: &Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     states: &[Record],
     cfg: &GrpoConfig,
 ) -> Result<(f64, f64, f64), TrainError> {
     let (mut r, mut e, mut f, mut n, mut ne) = (0.0, 0.0, 0.0, 0usize, 0usize);
     for (i, rec) in states.iter().enumerate() {
         let sampling = sampling_config(cfg, mix_seed(cfg.seed, i as u64, 99));
-        let problem = GroupProblem::of_record(task, rec);
+        let problem = GroupProblem::of_record(task_of(tasks, rec)?, rec);
         let (group, _, _, _) = sample_group(
             policy,
             &problem,
@@ -344,7 +351,7 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 pub fn run_grpo(
     policy: &mut Policy,
     reference: &Model,
-    task: &Task,
+    tasks: &dyn Tasks,
     train: &[Record],
     eval: &[Record],
     cfg: &GrpoConfig,
@@ -372,12 +379,19 @@ pub fn run_grpo(
     };
     let eval_states = &eval[..cfg.eval_states.min(eval.len())];
     // The rest of the problem at each replan j of the closed loop (index j; None elsewhere).
-    let rests: Vec<Option<Task>> = match cfg.closed_loop_every {
-        0 => Vec::new(),
-        k => (0..task.system().steps())
+    // One system's: a joint run's systems have their own horizons.
+    let rests: Vec<Option<Task>> = match (cfg.closed_loop_every, tasks.all().as_slice()) {
+        (0, _) => Vec::new(),
+        (k, [task]) => (0..task.system().steps())
             .map(|j| (j > 0 && j % k == 0).then(|| task.remaining(j)).transpose())
             .collect::<Result<_, _>>()
             .map_err(|e| TrainError::Invalid(format!("closed loop: {e}")))?,
+        (_, several) => {
+            return Err(TrainError::Invalid(format!(
+                "closed_loop_every is for one system's GRPO; this run has {}",
+                several.len()
+            )))
+        }
     };
     let mut start_step = 0;
     let mut keep_lines = None;
@@ -397,7 +411,7 @@ pub fn run_grpo(
     }
     let before = match before {
         Some(b) => b,
-        None => eval_reward(policy, task, eval_states, cfg)?,
+        None => eval_reward(policy, tasks, eval_states, cfg)?,
     };
     let mut extra = BTreeMap::new();
     extra.insert("eval_reward_before".to_string(), before.0);
@@ -419,6 +433,7 @@ pub fn run_grpo(
             let pick =
                 (mix_seed(cfg.seed, step as u64, 10 + s as u64) % train.len() as u64) as usize;
             let sampling = sampling_config(cfg, mix_seed(cfg.seed, step as u64, 20 + s as u64));
+            let task = task_of(tasks, &train[pick])?;
             let problem = if cfg.closed_loop_every > 0 {
                 let (p, j) = closed_loop_problem(policy, task, &rests, &train[pick], cfg, step, s)?;
                 replan_steps.push(j);
@@ -588,7 +603,7 @@ pub fn run_grpo(
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let after = eval_reward(policy, task, eval_states, cfg)?;
+    let after = eval_reward(policy, tasks, eval_states, cfg)?;
     let policy_dir = policy.save(&paths.out)?;
     let report = GrpoReport {
         steps: cfg.steps,

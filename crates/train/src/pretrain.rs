@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use llmctrl_lm::SamplingConfig;
-use llmctrl_tasks::{CompactExample, Task};
+use llmctrl_tasks::{CompactExample, Task, Tasks};
 use serde::{Deserialize, Serialize};
 
 use crate::config::PretrainConfig;
@@ -18,7 +18,7 @@ use crate::logs::{JsonlLog, PretrainEvalLine, PretrainLine};
 use crate::nll::{checkpoint_at, eval_loss, nll_loop, resume_at, NllLoop};
 use crate::policy::Policy;
 use crate::step::{optimizer, progress_bar, TrainError};
-use crate::value_weights::sensitivity_profile;
+use crate::value_weights::sensitivity_profiles;
 
 /// What an evaluation on held-out corpus examples measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -74,7 +74,7 @@ fn final_error(task: &Task, s0: &[f64], controls: &[f64], target: &[f64]) -> f64
 /// Greedy answers to held-out corpus prompts: parse rate, control error and final error.
 fn eval_answers(
     policy: &Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     corpus: &[CompactExample],
 ) -> Result<AnswerScores, TrainError> {
     if corpus.is_empty() {
@@ -85,12 +85,12 @@ fn eval_answers(
             zero_final_error_mean: f64::NAN,
         });
     }
-    let sys = task.system();
-    let values = sys.steps() * sys.control_dim();
+    let values = |task: &Task| task.system().steps() * task.system().control_dim();
+    let most = tasks.all().into_iter().map(values).max().unwrap_or(0);
     let cfg = SamplingConfig {
         greedy: true,
         // Up to 8 tokens a value ("-1.234, "), the plan line and the tags.
-        max_new_tokens: 8 * values + 96,
+        max_new_tokens: 8 * most + 96,
         ..SamplingConfig::default()
     };
     let prompts: Vec<Vec<u32>> = corpus
@@ -109,8 +109,11 @@ fn eval_answers(
         .collect::<Result<_, _>>()?;
     let answers = llmctrl_lm::generate(&policy.model, &prompts, &cfg, Some(&policy.tok))?;
     let (mut parsed, mut err_sum, mut fe_sum, mut zero_sum) = (0usize, 0.0, 0.0, 0.0);
-    let zero = llmctrl_tasks::decoder::zero_control(sys);
     for (c, a) in corpus.iter().zip(&answers) {
+        let task = tasks
+            .task_of(c.system)
+            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        let zero = llmctrl_tasks::decoder::zero_control(task.system());
         let text = policy
             .tok
             .decode(&a.tokens)
@@ -124,7 +127,7 @@ fn eval_answers(
                 .zip(&c.controls)
                 .map(|(a, b)| (a - b).abs())
                 .sum::<f64>()
-                / values as f64;
+                / values(task) as f64;
             fe_sum += final_error(task, &c.initial_state, &decoded.controls, &c.target);
             zero_sum += final_error(task, &c.initial_state, &zero, &c.target);
         }
@@ -146,7 +149,7 @@ fn eval_answers(
 
 fn evaluate(
     policy: &Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     eval_examples: &[Example],
     eval: &[CompactExample],
     cfg: &PretrainConfig,
@@ -154,7 +157,7 @@ fn evaluate(
 ) -> Result<PretrainEval, TrainError> {
     let n = cfg.eval_samples.min(eval.len());
     let loss = eval_loss(policy, &eval_examples[..n], cfg.batch_size)?;
-    let a = eval_answers(policy, task, &eval[..n])?;
+    let a = eval_answers(policy, tasks, &eval[..n])?;
     Ok(PretrainEval {
         step,
         loss,
@@ -182,7 +185,7 @@ fn eval_line(e: &PretrainEval) -> PretrainLine {
 #[allow(clippy::too_many_arguments)]
 pub fn run_pretrain(
     policy: &mut Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     train: &[CompactExample],
     eval: &[CompactExample],
     cfg: &PretrainConfig,
@@ -193,13 +196,11 @@ pub fn run_pretrain(
     crate::config::validate_pretrain(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let value_profile = if cfg.value_weights {
+    let value_profiles = if cfg.value_weights {
         let starts = train
             .iter()
-            .map(|c| (c.initial_state.as_slice(), c.controls.clone()));
-        Some(sensitivity_profile(task, starts).ok_or_else(|| {
-            TrainError::Invalid("value_weights: no rollout of the corpus succeeded".into())
-        })?)
+            .map(|c| (c.system, c.initial_state.as_slice(), c.controls.clone()));
+        Some(sensitivity_profiles(tasks, starts)?)
     } else {
         None
     };
@@ -208,7 +209,7 @@ pub fn run_pretrain(
         user_only: true,
         reasoning_every: cfg.reasoning_every,
         bare_share: cfg.bare_share,
-        value_profile,
+        value_profiles,
         seed: cfg.seed,
     };
     let examples = tokenize_corpus(policy, train, &form)?;
@@ -267,7 +268,7 @@ pub fn run_pretrain(
     };
     // Both phases evaluate the same held-out examples into the same log.
     let mut eval_at = |policy: &Policy, done: usize, log: &mut JsonlLog| {
-        let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+        let e = evaluate(policy, tasks, &eval_examples, eval, cfg, done)?;
         log.write(&eval_line(&e))?;
         Ok(())
     };
@@ -307,7 +308,7 @@ pub fn run_pretrain(
             &mut eval_at,
         )?;
     }
-    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, total)?;
+    let final_eval = evaluate(policy, tasks, &eval_examples, eval, cfg, total)?;
     log.write(&eval_line(&final_eval))?;
     checkpoint_at(policy, &opt, &paths.checkpoint(), total, cfg.seed, &log)?;
     let policy_dir = policy.save(&paths.out)?;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use llmctrl_lm::SamplingConfig;
-use llmctrl_tasks::{Record, Task};
+use llmctrl_tasks::{Record, Tasks};
 use serde::{Deserialize, Serialize};
 
 use crate::config::SftConfig;
@@ -16,7 +16,7 @@ use crate::logs::{JsonlLog, SftEvalLine, SftLine};
 use crate::nll::{checkpoint_at, eval_loss, nll_loop, resume_at, NllLoop};
 use crate::policy::Policy;
 use crate::step::{optimizer, progress_bar, TrainError};
-use crate::value_weights::{segment_scales, sensitivity_profile};
+use crate::value_weights::{profile_of, segment_scales, sensitivity_profiles, ValueProfiles};
 
 /// Tokenises `records` as prompt ids then completion ids then EOS; records longer than
 /// `max_len` are left out and returned by index so the caller can report them.
@@ -28,24 +28,26 @@ pub fn tokenize(
     tokenize_weighted(policy, records, max_len, None)
 }
 
-/// [`tokenize`] with the control digits weighted by `value_profile`
-/// ([`crate::value_weights::value_scales`]).
+/// [`tokenize`] with the control digits weighted by each record's system's profile in
+/// `value_profiles` ([`crate::value_weights::value_scales`]).
 pub fn tokenize_weighted(
     policy: &Policy,
     records: &[Record],
     max_len: usize,
-    value_profile: Option<&[f64]>,
+    value_profiles: Option<&ValueProfiles>,
 ) -> Result<(Vec<Example>, Vec<usize>), TrainError> {
     let mut out = Vec::with_capacity(records.len());
     let mut skipped = Vec::new();
     for (i, r) in records.iter().enumerate() {
         let p = policy.prompt_ids(&r.prompt)?;
         let segments = completion_segments(policy, &r.completion)?;
-        let scales = match value_profile {
+        let scales = match value_profiles {
             // Only a completion cut into its answer pieces ends with the control values.
-            Some(profile) if segments.len() > 1 => {
-                Some(segment_scales(policy, &segments, profile)?)
-            }
+            Some(profiles) if segments.len() > 1 => Some(segment_scales(
+                policy,
+                &segments,
+                profile_of(profiles, &r.system)?,
+            )?),
             _ => None,
         };
         let mut e = Example::from_segments(p, segments, policy.eos());
@@ -104,7 +106,7 @@ pub struct SftReport {
 /// Greedy answers for `records`: format compliance, parse success and control quality.
 pub fn eval_answers(
     policy: &Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     records: &[Record],
     max_new_tokens: usize,
 ) -> Result<(f64, f64, f64, f64), TrainError> {
@@ -127,6 +129,9 @@ pub fn eval_answers(
             .tok
             .decode(&c.tokens)
             .map_err(|e| TrainError::Policy(e.into()))?;
+        let task = tasks
+            .task_of(&r.system)
+            .map_err(|e| TrainError::Invalid(e.to_string()))?;
         let decoded = task.decode(&text);
         if decoded.format_ok() {
             ok += 1;
@@ -158,7 +163,7 @@ pub fn eval_answers(
 
 fn evaluate(
     policy: &Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     eval_examples: &[Example],
     eval: &[Record],
     cfg: &SftConfig,
@@ -168,7 +173,7 @@ fn evaluate(
     let loss = eval_loss(policy, &eval_examples[..n_loss], cfg.batch_size)?;
     let n_gen = cfg.eval_generate_samples.min(eval.len());
     let (format_compliance, parse_success, final_error_mean, cost_ratio_mean) =
-        eval_answers(policy, task, &eval[..n_gen], cfg.eval_max_new_tokens)?;
+        eval_answers(policy, tasks, &eval[..n_gen], cfg.eval_max_new_tokens)?;
     Ok(SftEval {
         step,
         loss,
@@ -187,7 +192,7 @@ pub type SftPaths = crate::stage_dir::StagePaths;
 #[allow(clippy::too_many_arguments)]
 pub fn run_sft(
     policy: &mut Policy,
-    task: &Task,
+    tasks: &dyn Tasks,
     train: &[Record],
     eval: &[Record],
     replay: &[llmctrl_tasks::CompactExample],
@@ -199,21 +204,20 @@ pub fn run_sft(
     crate::config::validate_sft(cfg)?;
     crate::interrupt::install();
     let started = Instant::now();
-    let value_profile = if cfg.value_weights {
+    let value_profiles = if cfg.value_weights {
         let starts = train.iter().map(|r| {
             (
+                r.system.as_str(),
                 r.initial_state.as_slice(),
                 r.expert_controls.iter().flatten().copied().collect(),
             )
         });
-        Some(sensitivity_profile(task, starts).ok_or_else(|| {
-            TrainError::Invalid("value_weights: no rollout of the data succeeded".into())
-        })?)
+        Some(sensitivity_profiles(tasks, starts)?)
     } else {
         None
     };
     let (examples, skipped) =
-        tokenize_weighted(policy, train, cfg.max_seq_len, value_profile.as_deref())?;
+        tokenize_weighted(policy, train, cfg.max_seq_len, value_profiles.as_ref())?;
     if !skipped.is_empty() {
         eprintln!(
             "sft: {} of {} training records are longer than max_seq_len = {} tokens and are skipped",
@@ -233,7 +237,7 @@ pub fn run_sft(
         replay,
         &CorpusForm {
             reasoning_every: cfg.replay_reasoning_every,
-            value_profile: value_profile.clone(),
+            value_profiles: value_profiles.clone(),
             ..CorpusForm::plain(CorpusUse::Replay, cfg.seed)
         },
     )?;
@@ -282,13 +286,13 @@ pub fn run_sft(
         start_step,
         bar.as_ref(),
         |policy, done, log| {
-            let e = evaluate(policy, task, &eval_examples, eval, cfg, done)?;
+            let e = evaluate(policy, tasks, &eval_examples, eval, cfg, done)?;
             log.write(&eval_line(&e))?;
             last_eval = Some(e);
             Ok(())
         },
     )?;
-    let final_eval = evaluate(policy, task, &eval_examples, eval, cfg, cfg.steps)?;
+    let final_eval = evaluate(policy, tasks, &eval_examples, eval, cfg, cfg.steps)?;
     log.write(&eval_line(&final_eval))?;
     checkpoint_at(policy, &opt, &paths.checkpoint(), cfg.steps, cfg.seed, &log)?;
     let policy_dir = policy.save(&paths.out)?;

@@ -1,7 +1,9 @@
 //! Value weights: a factor on each control digit's loss, from what an error in that digit
 //! costs at the end of the horizon (the control's sensitivity times the digit's place value).
 
-use llmctrl_tasks::Task;
+use std::collections::BTreeMap;
+
+use llmctrl_tasks::{Task, Tasks};
 
 use crate::example::Segments;
 use crate::policy::Policy;
@@ -27,6 +29,47 @@ pub fn sensitivity_profile<'a>(
         }
     }
     mean.iter().all(|m| m.is_finite()).then_some(mean)
+}
+
+/// A sensitivity profile per system (its name as in a record's `system`): a joint run's
+/// systems have their own horizons and control sizes.
+pub type ValueProfiles = BTreeMap<String, Vec<f64>>;
+
+/// [`sensitivity_profile`] of each system in `starts` (system, start, expert controls), from
+/// the first 32 starts of each. Names the system whose rollouts all failed.
+pub fn sensitivity_profiles<'a>(
+    tasks: &dyn Tasks,
+    starts: impl IntoIterator<Item = (&'a str, &'a [f64], Vec<f64>)>,
+) -> Result<ValueProfiles, TrainError> {
+    let mut by_system: BTreeMap<&str, Vec<(&[f64], Vec<f64>)>> = BTreeMap::new();
+    for (system, s0, u) in starts {
+        let rows = by_system.entry(system).or_default();
+        if rows.len() < 32 {
+            rows.push((s0, u));
+        }
+    }
+    by_system
+        .into_iter()
+        .map(|(system, rows)| {
+            let task = tasks
+                .task_of(system)
+                .map_err(|e| TrainError::Invalid(e.to_string()))?;
+            let profile = sensitivity_profile(task, rows).ok_or_else(|| {
+                TrainError::Invalid(format!(
+                    "value_weights: no rollout of the {system} data succeeded"
+                ))
+            })?;
+            Ok((system.to_string(), profile))
+        })
+        .collect()
+}
+
+/// The profile of `system` in `profiles` (an error when it has none).
+pub fn profile_of<'a>(profiles: &'a ValueProfiles, system: &str) -> Result<&'a [f64], TrainError> {
+    profiles
+        .get(system)
+        .map(Vec::as_slice)
+        .ok_or_else(|| TrainError::Invalid(format!("value_weights: no profile for {system}")))
 }
 
 /// The scales of a tokenised example's completion (one per token, EOS included): the value

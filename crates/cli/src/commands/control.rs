@@ -1,7 +1,15 @@
 //! `llmctrl control`: one decision — the model reads the prompt of a state, explains itself and
-//! gives the controls; both its controls and the expert's are simulated side by side.
+//! gives the controls; both its controls and the expert's are simulated side by side. With
+//! `--closed-loop K` the model replans from the reached state every K steps, and the expert is
+//! re-solved at the same replans.
 
-use llmctrl_eval::{decide, ModelPolicy, Outcome};
+use llmctrl_control::cost::{evaluate, CostWeights, Metrics};
+use llmctrl_control::rollout::Simulator;
+use llmctrl_control::system::System;
+use llmctrl_eval::closed_loop::{plans, ClosedLoop, Plan, Start};
+use llmctrl_eval::shield::{Acting, ShieldRule};
+use llmctrl_eval::{decide, Controller, ModelPolicy, Outcome};
+use serde_json::json;
 
 use crate::args::{DecodingArgs, ModelArgs, SystemArgs};
 use crate::input::{input_error, parse_state};
@@ -25,6 +33,11 @@ pub struct Args {
     /// The shield's cost threshold, a multiple of the expert's J (`inf`: bounds only).
     #[arg(long, default_value_t = 10.0)]
     pub shield_cost_ratio: f64,
+    /// Replan from the reached state every K steps (1: MPC-like) on the nominal model; each
+    /// replan's prompt states the remaining time and steps. The expert is re-solved at the
+    /// same replans; with --shield each replan is judged before it acts.
+    #[arg(long)]
+    pub closed_loop: Option<usize>,
     /// Print one JSON object (prompt, answer, both outcomes).
     #[arg(long)]
     pub json: bool,
@@ -90,6 +103,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .decoding
         .apply(ModelPolicy::new("model", &args.model.model, p.model, p.tok));
     let rule = shield_rule(args.shield_cost_ratio)?;
+    if let Some(every) = args.closed_loop {
+        return closed_loop(&args, sys.as_ref(), &s0, policy, &rule, every);
+    }
     let d = decide(sys.as_ref(), &s0, &policy)?;
     let shielded = args.shield.then(|| {
         let plan: Vec<f64> = d
@@ -173,5 +189,143 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ),
         }
     }
+    Ok(())
+}
+
+/// The executed controls of one loop, simulated on the nominal model.
+fn loop_metrics(
+    sys: &dyn System,
+    s0: &[f64],
+    target: &[f64],
+    plan: &Plan,
+) -> anyhow::Result<Metrics> {
+    let traj = Simulator::default()
+        .rollout(sys, s0, &plan.controls)
+        .map_err(|e| anyhow::anyhow!("simulating the closed loop: {e}"))?;
+    Ok(evaluate(sys, &traj, target, &CostWeights::for_system(sys)))
+}
+
+fn rounded(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{x:.3}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// `--closed-loop K`: the model and the expert each replan every K steps from one start.
+fn closed_loop(
+    args: &Args,
+    sys: &dyn System,
+    s0: &[f64],
+    policy: ModelPolicy,
+    rule: &ShieldRule,
+    every: usize,
+) -> anyhow::Result<()> {
+    if every == 0 || every > sys.steps() {
+        return Err(input_error(format!(
+            "--closed-loop {every}: expected a number of steps from 1 to {} (the horizon; {} is the open loop)",
+            sys.steps(),
+            sys.steps()
+        )));
+    }
+    let target = llmctrl_tasks::strategy::expert(sys, s0)
+        .map_err(|e| input_error(e.to_string()))?
+        .target;
+    let lp = ClosedLoop {
+        every,
+        sensor_noise: 0.0,
+        seed: 0,
+    };
+    let start = [Start {
+        state: s0,
+        target: &target,
+    }];
+    let shield = args.shield.then_some(rule);
+    let one = |c: &Controller, shield: Option<&ShieldRule>| -> anyhow::Result<Plan> {
+        plans(sys, None, &start, c, &lp, shield, 1, false)?
+            .pop()
+            .ok_or_else(|| anyhow::anyhow!("the closed loop planned nothing"))
+    };
+    let model = one(&Controller::model(policy), shield)?;
+    let expert = one(&Controller::Expert, None)?;
+    let (mm, me) = (
+        loop_metrics(sys, s0, &target, &model)?,
+        loop_metrics(sys, s0, &target, &expert)?,
+    );
+    if args.json {
+        let replans: Vec<_> = model
+            .replans
+            .iter()
+            .map(|r| {
+                json!({
+                    "step": r.step,
+                    "measured": r.measured,
+                    "proposed": r.proposed,
+                    "answer": r.answer,
+                    "shield": r.shield,
+                })
+            })
+            .collect();
+        let v = json!({
+            "system": sys.name(),
+            "initial_state": s0,
+            "target": target,
+            "closed_loop": every,
+            "model": {"controls": model.controls, "replans": replans, "metrics": mm, "shield": model.shield},
+            "expert": {"controls": expert.controls, "metrics": me},
+            "cost_ratio": mm.cost / me.cost.max(1e-12),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let m = sys.control_dim();
+    println!(
+        "{}: s0 = {s0:?}, target = {target:?}, replanning every {every} step(s)",
+        sys.name()
+    );
+    for r in &model.replans {
+        let take = every.min(sys.steps() - r.step);
+        println!();
+        println!("replan at step {} from ({}):", r.step, rounded(&r.measured));
+        if let Some(a) = &r.answer {
+            let reasoning = a.reasoning.as_deref().unwrap_or("(no <REASONING> section)");
+            let first = reasoning.trim().lines().next().unwrap_or("");
+            println!(
+                "  reasoning   {first}{}",
+                if a.format_ok { "" } else { "  [format broken]" }
+            );
+        }
+        println!("  proposed    {}", rounded(&r.proposed[..take * m]));
+        if let Some(sh) = &r.shield {
+            match sh.acting {
+                Acting::Model => println!("  shield      the model's plan acts"),
+                Acting::Fallback => println!(
+                    "  shield      the expert's plan acts instead: {}",
+                    sh.reason.as_deref().unwrap_or("")
+                ),
+            }
+        }
+    }
+    println!();
+    let model_label = if args.shield {
+        "model behind the shield"
+    } else {
+        "model"
+    };
+    for (who, plan, met) in [(model_label, &model, &mm), ("expert", &expert, &me)] {
+        println!("{who} (closed loop):");
+        println!("  controls    {}", rounded(&plan.controls));
+        println!(
+            "  J = {:.5}   final error = {:.3e}   {}",
+            met.cost,
+            met.final_error,
+            if met.satisfies_constraints() {
+                "all bounds hold".to_string()
+            } else {
+                format!("{} bound violation(s)", met.violations.len())
+            }
+        );
+    }
+    println!("J_model / J_expert = {:.3}", mm.cost / me.cost.max(1e-12));
     Ok(())
 }

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
-use llmctrl_tasks::{Record, Task};
+use llmctrl_tasks::{Record, Task, Tasks};
 use llmctrl_train::config::{self, GrpoConfig};
 use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_grpo, GrpoPaths, GrpoReport, Policy};
@@ -33,7 +33,7 @@ pub struct Args {
 /// `ignore_gate`) improved into `out`, with the SFT policy as the frozen reference.
 #[allow(clippy::too_many_arguments)]
 pub fn grpo_stage(
-    task: &Task,
+    tasks: &dyn Tasks,
     model: &str,
     sft_dir: &Path,
     train: &[Record],
@@ -79,7 +79,7 @@ pub fn grpo_stage(
     Ok(run_grpo(
         &mut policy,
         &reference,
-        task,
+        tasks,
         train,
         eval,
         cfg,

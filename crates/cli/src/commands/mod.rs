@@ -6,6 +6,7 @@ pub mod eval;
 pub mod expert;
 pub mod generate;
 pub mod grpo;
+pub mod joint;
 mod outcome;
 pub mod parse;
 pub mod pretrain;

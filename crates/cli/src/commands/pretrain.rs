@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
-use llmctrl_tasks::{corpus, CorpusOptions, Record, Task};
+use llmctrl_tasks::task_set::shuffled_union;
+use llmctrl_tasks::{corpus, CorpusOptions, Record, Task, Tasks};
 use llmctrl_train::config::{self, PretrainConfig};
 use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_pretrain, Policy, PretrainPaths, PretrainReport};
@@ -28,10 +29,11 @@ pub struct Args {
 const HELD_OUT: usize = 256;
 
 /// The pretraining stage: a fresh `tiny` (tokenizer from the demonstrations), the compact
-/// corpus (eval states excluded), and the run into `out`.
+/// corpus (eval states excluded), and the run into `out`. A joint run's corpus is an equal
+/// share of `cfg.samples` from each system, in a seeded order; each system holds out its share.
 #[allow(clippy::too_many_arguments)]
 pub fn pretrain_stage(
-    task: &Task,
+    tasks: &dyn Tasks,
     train: &[Record],
     eval: &[Record],
     cfg: &PretrainConfig,
@@ -51,18 +53,39 @@ pub fn pretrain_stage(
         "tiny", None, &cfg.model, train, out, cfg.seed, resume, &device,
     )?;
     policy.prepare_training(None, cfg.seed)?;
-    let exclude: Vec<Vec<f64>> = eval.iter().map(|r| r.initial_state.clone()).collect();
     let t = std::time::Instant::now();
-    let (mut examples, failed) = corpus::generate(
-        task,
-        &CorpusOptions {
-            samples: cfg.samples + HELD_OUT,
-            seed: cfg.seed,
-            progress,
-            ..CorpusOptions::default()
-        },
-        &exclude,
-    )?;
+    let all = tasks.all();
+    let n = all.len();
+    let (mut train_lists, mut held_lists, mut failed) = (Vec::new(), Vec::new(), 0);
+    for task in &all {
+        let exclude: Vec<Vec<f64>> = eval
+            .iter()
+            .filter(|r| r.system == task.name())
+            .map(|r| r.initial_state.clone())
+            .collect();
+        let (mut examples, f) = corpus::generate(
+            task,
+            &CorpusOptions {
+                samples: (cfg.samples + HELD_OUT).div_ceil(n),
+                seed: cfg.seed,
+                progress,
+                ..CorpusOptions::default()
+            },
+            &exclude,
+        )?;
+        failed += f;
+        let held = (HELD_OUT / n).min(examples.len() / 2);
+        held_lists.push(examples.split_off(examples.len() - held));
+        train_lists.push(examples);
+    }
+    let (examples, held) = match n {
+        1 => (train_lists.concat(), held_lists.concat()),
+        // The held-out checks read the first examples: one of each system in turn.
+        _ => (
+            shuffled_union(train_lists, cfg.seed),
+            llmctrl_tasks::task_set::interleave(held_lists),
+        ),
+    };
     if progress {
         eprintln!(
             "pretrain: {} solved starts in {:.1} s{}",
@@ -75,18 +98,13 @@ pub fn pretrain_stage(
             }
         );
     }
-    let held = examples.split_off(
-        examples
-            .len()
-            .saturating_sub(HELD_OUT.min(examples.len() / 2)),
-    );
     let paths = PretrainPaths {
         out: out.to_path_buf(),
         log,
     };
     Ok(run_pretrain(
         &mut policy,
-        task,
+        tasks,
         &examples,
         &held,
         cfg,

@@ -57,6 +57,20 @@ pub struct Args {
     /// Run GRPO even when SFT missed the format gate (implied by the smoke preset).
     #[arg(long)]
     pub ignore_gate: bool,
+    /// With `--system all`: after the four runs, train one model on their data together
+    /// (`OUT/joint`), evaluate it on each system's eval states and compare it with each
+    /// system's own model (`OUT/joint/comparison.md`).
+    #[arg(long)]
+    pub joint: bool,
+}
+
+/// Eval-split states evaluated per controller.
+fn eval_states(args: &Args, preset: Preset) -> usize {
+    args.eval_states.unwrap_or(match preset {
+        Preset::Smoke => 4,
+        Preset::Quick | Preset::Long => 100,
+        Preset::Paper => 200,
+    })
 }
 
 /// The config a run records for one stage: the one it asked for, or, for a stage whose
@@ -135,6 +149,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.out.display()
         )));
     }
+    if args.joint && args.system != "all" {
+        return Err(input_error(format!(
+            "--joint trains one model for all four systems: it needs --system all (got --system {})",
+            args.system
+        )));
+    }
     let systems: Vec<LoadedSystem> = if args.system == "all" {
         llmctrl_control::systems::NAMES
             .iter()
@@ -153,6 +173,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         run_one(&args, preset, loaded, &dir)
             .with_context(|| format!("run of {name} in {}", dir.display()))?;
+    }
+    if args.joint {
+        let dir = args.out.join(super::joint::JOINT_DIR);
+        super::joint::run_joint(
+            &args,
+            preset,
+            &llmctrl_control::systems::NAMES,
+            eval_states(&args, preset),
+        )
+        .with_context(|| format!("joint run in {}", dir.display()))?;
     }
     Ok(())
 }
@@ -205,11 +235,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
     let samples = args
         .samples
         .unwrap_or(if preset == Preset::Smoke { 40 } else { 2000 });
-    let eval_states = args.eval_states.unwrap_or(match preset {
-        Preset::Smoke => 4,
-        Preset::Quick | Preset::Long => 100,
-        Preset::Paper => 200,
-    });
+    let eval_states = eval_states(args, preset);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let pretrained = full && pretrain_cfg.total_steps() > 0;
     let first_start = !run.config().exists();

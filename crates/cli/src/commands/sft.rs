@@ -4,7 +4,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use llmctrl_lm::candle_core::Device;
-use llmctrl_tasks::{Record, Task};
+use llmctrl_tasks::task_set::shuffled_union;
+use llmctrl_tasks::{Record, Task, Tasks};
 use llmctrl_train::config::{self, SftConfig};
 use llmctrl_train::policy::load_policy;
 use llmctrl_train::stage_dir::Stage;
@@ -77,7 +78,7 @@ pub fn base_policy(
 /// The SFT stage: the base policy, prepared for training, fine-tuned into `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn sft_stage(
-    task: &Task,
+    tasks: &dyn Tasks,
     model: &str,
     init: Option<&Path>,
     train: &[Record],
@@ -109,10 +110,10 @@ pub fn sft_stage(
         out: out.to_path_buf(),
         log,
     };
-    let replay = replay_corpus(task, model, eval, cfg, progress)?;
+    let replay = replay_corpus(tasks, model, eval, cfg, progress)?;
     Ok(run_sft(
         &mut policy,
-        task,
+        tasks,
         train,
         eval,
         &replay,
@@ -125,8 +126,9 @@ pub fn sft_stage(
 
 /// The compact examples SFT replays (`cfg.replay` per micro-batch): the first of the
 /// pretraining corpus of the same seed, eval states excluded; none for a pretrained model.
+/// A joint run replays an equal share of each system's, in a seeded order.
 fn replay_corpus(
-    task: &Task,
+    tasks: &dyn Tasks,
     model: &str,
     eval: &[Record],
     cfg: &SftConfig,
@@ -135,19 +137,31 @@ fn replay_corpus(
     if cfg.replay == 0 || model != "tiny" {
         return Ok(Vec::new());
     }
-    let exclude: Vec<Vec<f64>> = eval.iter().map(|r| r.initial_state.clone()).collect();
     let wanted = (cfg.replay * cfg.grad_accumulation * cfg.steps).clamp(1, 4096);
-    let (examples, _) = llmctrl_tasks::corpus::generate(
-        task,
-        &llmctrl_tasks::CorpusOptions {
-            samples: wanted,
-            seed: cfg.seed,
-            progress,
-            ..llmctrl_tasks::CorpusOptions::default()
-        },
-        &exclude,
-    )?;
-    Ok(examples)
+    let all = tasks.all();
+    let mut lists = Vec::with_capacity(all.len());
+    for task in &all {
+        let exclude: Vec<Vec<f64>> = eval
+            .iter()
+            .filter(|r| r.system == task.name())
+            .map(|r| r.initial_state.clone())
+            .collect();
+        let (examples, _) = llmctrl_tasks::corpus::generate(
+            task,
+            &llmctrl_tasks::CorpusOptions {
+                samples: wanted.div_ceil(all.len()),
+                seed: cfg.seed,
+                progress,
+                ..llmctrl_tasks::CorpusOptions::default()
+            },
+            &exclude,
+        )?;
+        lists.push(examples);
+    }
+    Ok(match lists.len() {
+        1 => lists.pop().unwrap_or_default(),
+        _ => shuffled_union(lists, cfg.seed),
+    })
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
