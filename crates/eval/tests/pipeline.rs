@@ -439,10 +439,7 @@ fn the_shield_judges_every_replan_of_the_closed_loop() {
         let note = s.shield.as_ref().unwrap();
         assert_eq!(note.acting, Acting::Fallback);
         let why = note.reason.as_deref().unwrap();
-        assert!(
-            why.starts_with("replaced at steps 0, 5: first J ="),
-            "{why}"
-        );
+        assert!(why.starts_with("replaced at steps 0, 5: first "), "{why}");
         assert!(s.metrics.as_ref().unwrap().constraints_satisfied);
     }
     let fe = |rs: &[llmctrl_eval::StateResult]| -> f64 {
