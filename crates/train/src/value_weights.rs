@@ -41,7 +41,9 @@ pub fn sensitivity_profiles<'a>(
     tasks: &dyn Tasks,
     starts: impl IntoIterator<Item = (&'a str, &'a [f64], Vec<f64>)>,
 ) -> Result<ValueProfiles, TrainError> {
-    let mut by_system: BTreeMap<&str, Vec<(&[f64], Vec<f64>)>> = BTreeMap::new();
+    // A start and the expert's controls from it.
+    type Solved<'s> = (&'s [f64], Vec<f64>);
+    let mut by_system: BTreeMap<&str, Vec<Solved>> = BTreeMap::new();
     for (system, s0, u) in starts {
         let rows = by_system.entry(system).or_default();
         if rows.len() < 32 {
