@@ -22,7 +22,7 @@ use super::grpo::grpo_stage;
 use super::pretrain::pretrain_stage;
 use super::run::Args;
 use super::sft::sft_stage;
-use crate::args::{layered, read_data};
+use crate::args::read_data;
 use crate::input::input_error;
 
 /// The subdirectory of `--out` the joint model's run lives in.
@@ -76,32 +76,7 @@ pub fn run_joint(
         .collect();
     let eval: Vec<Record> = interleave(evals);
     let train: Vec<Record> = shuffled_union(trains, args.seed);
-    let cfg = |name: &str| -> anyhow::Result<(PretrainConfig, SftConfig, GrpoConfig)> {
-        Ok((
-            layered(
-                PretrainConfig {
-                    seed: args.seed,
-                    ..PretrainConfig::preset(preset, name, full)
-                },
-                args.pretrain_config.as_deref(),
-            )?,
-            layered(
-                SftConfig {
-                    seed: args.seed,
-                    ..SftConfig::preset(preset, name, full)
-                },
-                args.sft_config.as_deref(),
-            )?,
-            layered(
-                GrpoConfig {
-                    seed: args.seed,
-                    ..GrpoConfig::preset(preset, name, full)
-                },
-                args.grpo_config.as_deref(),
-            )?,
-        ))
-    };
-    let (pretrain_cfg, sft_cfg, grpo_cfg) = cfg(JOINT_PRESET)?;
+    let (pretrain_cfg, sft_cfg, grpo_cfg) = super::run::stage_configs(args, preset, JOINT_PRESET)?;
     if grpo_cfg.closed_loop_every > 0 {
         return Err(input_error(
             "--grpo-config: closed_loop_every is for one system's GRPO; the joint run's systems have their own horizons",

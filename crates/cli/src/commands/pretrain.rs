@@ -11,7 +11,7 @@ use llmctrl_train::config::{self, PretrainConfig};
 use llmctrl_train::stage_dir::Stage;
 use llmctrl_train::{run_pretrain, Policy, PretrainPaths, PretrainReport};
 
-use super::sft::base_policy;
+use super::sft::{base_policy, eval_starts};
 use crate::args::{StageArgs, SystemArgs};
 use crate::input::input_error;
 
@@ -58,11 +58,7 @@ pub fn pretrain_stage(
     let n = all.len();
     let (mut train_lists, mut held_lists, mut failed) = (Vec::new(), Vec::new(), 0);
     for task in &all {
-        let exclude: Vec<Vec<f64>> = eval
-            .iter()
-            .filter(|r| r.system == task.name())
-            .map(|r| r.initial_state.clone())
-            .collect();
+        let exclude = eval_starts(eval, task);
         let (mut examples, f) = corpus::generate(
             task,
             &CorpusOptions {

@@ -206,32 +206,45 @@ fn keep_system_file(file: &SystemFile, run: &RunDir) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The three stage configs of a run: the preset for `name` (a system, or the joint run's
+/// name), the run's seed, and the `--*-config` overlays.
+pub fn stage_configs(
+    args: &Args,
+    preset: Preset,
+    name: &str,
+) -> anyhow::Result<(PretrainConfig, SftConfig, GrpoConfig)> {
+    let full = args.model == "tiny";
+    Ok((
+        layered(
+            PretrainConfig {
+                seed: args.seed,
+                ..PretrainConfig::preset(preset, name, full)
+            },
+            args.pretrain_config.as_deref(),
+        )?,
+        layered(
+            SftConfig {
+                seed: args.seed,
+                ..SftConfig::preset(preset, name, full)
+            },
+            args.sft_config.as_deref(),
+        )?,
+        layered(
+            GrpoConfig {
+                seed: args.seed,
+                ..GrpoConfig::preset(preset, name, full)
+            },
+            args.grpo_config.as_deref(),
+        )?,
+    ))
+}
+
 fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> anyhow::Result<()> {
     let run = RunDir::new(dir);
     let system = loaded.sys.name();
     let task = Task::from_system(loaded.sys);
     let full = args.model == "tiny";
-    let pretrain_cfg: PretrainConfig = layered(
-        PretrainConfig {
-            seed: args.seed,
-            ..PretrainConfig::preset(preset, system, full)
-        },
-        args.pretrain_config.as_deref(),
-    )?;
-    let sft_cfg: SftConfig = layered(
-        SftConfig {
-            seed: args.seed,
-            ..SftConfig::preset(preset, system, full)
-        },
-        args.sft_config.as_deref(),
-    )?;
-    let grpo_cfg: GrpoConfig = layered(
-        GrpoConfig {
-            seed: args.seed,
-            ..GrpoConfig::preset(preset, system, full)
-        },
-        args.grpo_config.as_deref(),
-    )?;
+    let (pretrain_cfg, sft_cfg, grpo_cfg) = stage_configs(args, preset, system)?;
     let samples = args
         .samples
         .unwrap_or(if preset == Preset::Smoke { 40 } else { 2000 });

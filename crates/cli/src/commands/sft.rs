@@ -124,6 +124,14 @@ pub fn sft_stage(
     )?)
 }
 
+/// The starts of `task`'s records in `eval`: what a corpus of that system must leave out.
+pub fn eval_starts(eval: &[Record], task: &Task) -> Vec<Vec<f64>> {
+    eval.iter()
+        .filter(|r| r.system == task.name())
+        .map(|r| r.initial_state.clone())
+        .collect()
+}
+
 /// The compact examples SFT replays (`cfg.replay` per micro-batch): the first of the
 /// pretraining corpus of the same seed, eval states excluded; none for a pretrained model.
 /// A joint run replays an equal share of each system's, in a seeded order.
@@ -141,11 +149,7 @@ fn replay_corpus(
     let all = tasks.all();
     let mut lists = Vec::with_capacity(all.len());
     for task in &all {
-        let exclude: Vec<Vec<f64>> = eval
-            .iter()
-            .filter(|r| r.system == task.name())
-            .map(|r| r.initial_state.clone())
-            .collect();
+        let exclude = eval_starts(eval, task);
         let (examples, _) = llmctrl_tasks::corpus::generate(
             task,
             &llmctrl_tasks::CorpusOptions {
