@@ -25,44 +25,13 @@ fn fails(cmd: &mut Command, code: i32, needle: &str) -> String {
 }
 
 fn data_dir(root: &Path) -> PathBuf {
-    let data = root.join("data");
-    let out = run(bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "20",
-            "--json",
-            "--out",
-        ])
-        .arg(&data));
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    data
+    common::data_dir(root, 20)
 }
 
 /// A small HF directory of the built-in model, with its tokenizer.
 fn model_dir(root: &Path, name: &str) -> PathBuf {
-    let dir = root.join(name);
-    let corpus = ["Control a double integrator. <CONTROLS> 0.1, 0.2 </CONTROLS>"; 4];
-    let spec = llmctrl_lm::TinySpec {
-        vocab_size: 300,
-        hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 1,
-        num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        max_position_embeddings: 64,
-    };
-    let (model, tok) =
-        llmctrl_lm::build_tiny(&corpus, &spec, 0, &llmctrl_lm::candle_core::Device::Cpu).unwrap();
-    llmctrl_lm::save_pretrained(&model, &tok, &dir).unwrap();
-    dir
+    let text = "Control a double integrator. <CONTROLS> 0.1, 0.2 </CONTROLS>";
+    common::tiny_model_dir(root, name, text, 64)
 }
 
 /// Defect 1: a model whose weights are not finite made sampling panic and `score` print NaN.

@@ -7,19 +7,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{bin, tmp};
-
-fn ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("llmctrl runs");
-    assert!(
-        out.status.success(),
-        "{:?} failed:\n{}\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
+use common::{bin, ok, tmp};
 
 #[test]
 fn smoke_run_writes_every_output() {

@@ -17,9 +17,7 @@ fn stderr(out: &Output) -> String {
 }
 
 fn ok(cmd: &mut Command) -> serde_json::Value {
-    let out = run(cmd);
-    assert!(out.status.success(), "{cmd:?}: {}", stderr(&out));
-    serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null)
+    serde_json::from_str(&common::ok(cmd)).unwrap_or(serde_json::Value::Null)
 }
 
 fn eval(data: &Path, out: &Path, extra: &[&str]) -> Command {

@@ -18,25 +18,8 @@ use common::{bin, tmp};
 
 /// A small HF directory of the built-in model, with a context long enough for eval prompts.
 fn model_dir(root: &Path) -> PathBuf {
-    let dir = root.join("policy");
-    let corpus = [
-        "Control a double integrator. <REASONING> push back </REASONING> <CONTROLS> 0.1, 0.2 </CONTROLS>";
-        4
-    ];
-    let spec = llmctrl_lm::TinySpec {
-        vocab_size: 300,
-        hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 1,
-        num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        max_position_embeddings: 4096,
-    };
-    let (model, tok) =
-        llmctrl_lm::build_tiny(&corpus, &spec, 0, &llmctrl_lm::candle_core::Device::Cpu).unwrap();
-    llmctrl_lm::save_pretrained(&model, &tok, &dir).unwrap();
-    dir
+    let text = "Control a double integrator. <REASONING> push back </REASONING> <CONTROLS> 0.1, 0.2 </CONTROLS>";
+    common::tiny_model_dir(root, "policy", text, 4096)
 }
 
 /// `llmctrl serve` of `model` as `policy`, on a free port.
@@ -279,26 +262,7 @@ fn sigterm_lets_a_running_stream_finish_then_stops() {
 }
 
 fn data_dir(root: &Path) -> PathBuf {
-    let data = root.join("data");
-    let out = bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "50",
-            "--json",
-            "--out",
-        ])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    data
+    common::data_dir(root, 50)
 }
 
 fn per_state(dir: &Path, controller: &str) -> Vec<Value> {

@@ -6,24 +6,12 @@ use std::process::{Command, Output};
 
 mod common;
 
-use common::{bin, tmp};
+use common::{bin, ok, tmp};
 
 fn example(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../examples/systems")
         .join(name)
-}
-
-fn ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("llmctrl runs");
-    assert!(
-        out.status.success(),
-        "{:?} failed:\n{}\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
 }
 
 fn json(cmd: &mut Command) -> serde_json::Value {

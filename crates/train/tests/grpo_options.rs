@@ -3,43 +3,20 @@
 
 use std::path::Path;
 
-use llmctrl_lm::candle_core::Device;
-use llmctrl_lm::{SamplingConfig, TinySpec};
-use llmctrl_tasks::{GenerateOptions, Record, Task};
+use llmctrl_lm::SamplingConfig;
+use llmctrl_tasks::{Record, Task};
 use llmctrl_train::config::GrpoConfig;
 use llmctrl_train::grpo::{closed_loop_problem, run_grpo, sample_group, GroupProblem, GrpoPaths};
 use llmctrl_train::{Policy, Preset};
 
-fn spec() -> TinySpec {
-    TinySpec {
-        vocab_size: 300,
-        hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 1,
-        num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        max_position_embeddings: 1024,
-    }
-}
+mod common;
 
 fn data(task: &Task) -> (Vec<Record>, Vec<Record>) {
-    let d = task
-        .generate(&GenerateOptions {
-            samples: 20,
-            seed: 3,
-            ..GenerateOptions::default()
-        })
-        .unwrap();
-    (d.train, d.eval)
+    common::data(task, 20, 3)
 }
 
 fn policy(records: &[Record]) -> Policy {
-    let corpus: Vec<String> = records
-        .iter()
-        .map(|r| format!("{}\n{}", r.prompt, r.completion))
-        .collect();
-    Policy::tiny_with(&corpus, &spec(), 0, &Device::Cpu).unwrap()
+    common::policy(records, 1024)
 }
 
 fn small(cfg: GrpoConfig) -> GrpoConfig {

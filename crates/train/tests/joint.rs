@@ -2,27 +2,14 @@
 //! look each record's task up by its `system`, so a joint record is tokenised, scored and
 //! trained on exactly as in its own system's run.
 
-use llmctrl_lm::candle_core::Device;
-use llmctrl_lm::TinySpec;
-use llmctrl_tasks::{GenerateOptions, JointTasks, Record, Task, Tasks};
+use llmctrl_tasks::{JointTasks, Record, Task, Tasks};
 use llmctrl_train::config::{GrpoConfig, SftConfig};
 use llmctrl_train::grpo::{eval_reward, run_grpo, GrpoPaths};
 use llmctrl_train::sft::{eval_answers, tokenize_weighted};
 use llmctrl_train::value_weights::sensitivity_profiles;
 use llmctrl_train::{Policy, Preset};
 
-fn spec() -> TinySpec {
-    TinySpec {
-        vocab_size: 300,
-        hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 1,
-        num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        max_position_embeddings: 2048,
-    }
-}
+mod common;
 
 const SYSTEMS: [&str; 2] = ["double_integrator", "detumbling"];
 
@@ -31,23 +18,11 @@ fn joint() -> JointTasks {
 }
 
 fn data(system: &str) -> (Vec<Record>, Vec<Record>) {
-    let d = Task::new(system)
-        .unwrap()
-        .generate(&GenerateOptions {
-            samples: 12,
-            seed: 5,
-            ..GenerateOptions::default()
-        })
-        .unwrap();
-    (d.train, d.eval)
+    common::data(&Task::new(system).unwrap(), 12, 5)
 }
 
 fn policy(records: &[Record]) -> Policy {
-    let corpus: Vec<String> = records
-        .iter()
-        .flat_map(|r| [r.prompt.clone(), r.completion.clone()])
-        .collect();
-    Policy::tiny_with(&corpus, &spec(), 0, &Device::Cpu).unwrap()
+    common::policy(records, 2048)
 }
 
 fn profiles_of(

@@ -10,18 +10,14 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use llmctrl_eval::summary::{ControllerSummary, Summary};
-use llmctrl_eval::{Controller, EvalOptions, ModelPolicy, RunDir, Stage};
-use llmctrl_lm::candle_core::Device;
+use llmctrl_eval::{EvalOptions, RunDir, Stage};
 use llmctrl_tasks::task_set::{interleave, shuffled_union};
 use llmctrl_tasks::{JointTasks, Record, Task, Tasks};
 use llmctrl_train::config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
-use llmctrl_train::{stage_dir, Policy};
 use serde::Serialize;
 
-use super::grpo::grpo_stage;
-use super::pretrain::pretrain_stage;
 use super::run::Args;
-use super::sft::sft_stage;
+use super::stages::{banner, train_stages, trained_controllers, Training};
 use crate::args::read_data;
 use crate::input::input_error;
 
@@ -98,101 +94,30 @@ pub fn run_joint(
     crate::guard::same_config(&run.config(), &config)?;
     llmctrl_train::checkpoint::write_atomic(&run.config(), toml::to_string(&config)?.as_bytes())?;
 
-    let pretrained = full && pretrain_cfg.total_steps() > 0;
-    let pretrain_dir = run.stage(Stage::Pretrain);
-    if pretrained && !stage_dir::finished(&pretrain_dir) {
-        banner("pretrain", &run);
-        let resume = stage_dir::checkpoint(&pretrain_dir).exists();
-        let r = pretrain_stage(
-            &tasks,
-            &train,
-            &eval,
-            &pretrain_cfg,
-            &pretrain_dir,
-            run.log(Stage::Pretrain),
-            resume,
-            true,
-        )?;
-        eprintln!(
-            "pretrain (joint): {} steps on {} solved starts, control error {:.4}, final error {:.4} (zero control {:.4})",
-            r.steps, r.corpus, r.eval.control_mae, r.eval.final_error_mean, r.eval.zero_final_error_mean
-        );
-    }
-    let init = pretrained.then(|| pretrain_dir.join(stage_dir::MODEL_DIR));
-    let sft_dir = run.stage(Stage::Sft);
-    if !stage_dir::finished(&sft_dir) {
-        banner("sft", &run);
-        let resume = stage_dir::checkpoint(&sft_dir).exists();
-        let r = sft_stage(
-            &tasks,
-            &args.model,
-            init.as_deref(),
-            &train,
-            &eval,
-            &sft_cfg,
-            &sft_dir,
-            run.log(Stage::Sft),
-            resume,
-            true,
-        )?;
-        eprintln!(
-            "sft (joint): format compliance {:.1} % (gate {})",
-            100.0 * r.eval.as_ref().map_or(f64::NAN, |e| e.format_compliance),
-            if r.gate_passed {
-                "passed"
-            } else {
-                "not passed"
-            }
-        );
-    }
-    let grpo_dir = run.stage(Stage::Grpo);
-    if !stage_dir::finished(&grpo_dir) {
-        banner("grpo", &run);
-        let resume = stage_dir::checkpoint(&grpo_dir).exists();
-        let r = grpo_stage(
-            &tasks,
-            &args.model,
-            &sft_dir,
-            &train,
-            &eval,
-            &grpo_cfg,
-            &grpo_dir,
-            run.log(Stage::Grpo),
-            resume,
-            args.ignore_gate || preset == Preset::Smoke,
-            true,
-        )?;
-        eprintln!(
-            "grpo (joint): eval reward {:.4} -> {:.4}, format {:.1} % -> {:.1} %",
-            r.eval_reward_before,
-            r.eval_reward_after,
-            100.0 * r.eval_format_before,
-            100.0 * r.eval_format_after
-        );
-    }
+    train_stages(
+        &Training {
+            tasks: &tasks,
+            model: &args.model,
+            pretrained: full && pretrain_cfg.total_steps() > 0,
+            train: &train,
+            eval: &eval,
+            pretrain: &pretrain_cfg,
+            sft: &sft_cfg,
+            grpo: &grpo_cfg,
+            ignore_gate: args.ignore_gate || preset == Preset::Smoke,
+            label: JOINT_DIR,
+        },
+        &run,
+    )?;
 
     let base = (!full).then_some(args.model.as_str());
-    let device = Device::Cpu;
     for (task, states) in tasks.all().into_iter().zip(&per_system_eval) {
         let eval_dir = run.eval().join(task.name());
         if eval_dir.join(llmctrl_eval::output::SUMMARY_FILE).exists() {
             continue;
         }
-        banner(&format!("eval {}", task.name()), &run);
-        let mut controllers = vec![Controller::Expert, Controller::Zero];
-        for trained in [Stage::Sft, Stage::Grpo] {
-            let trained_dir = run.stage(trained);
-            let p = Policy::load_trained(&trained_dir, base, &device)?;
-            controllers.push(Controller::model(
-                ModelPolicy::new(
-                    &format!("joint_{}", trained.name()),
-                    &trained_dir.display().to_string(),
-                    p.model,
-                    p.tok,
-                )
-                .with_max_new_tokens(sft_cfg.eval_max_new_tokens),
-            ));
-        }
+        banner(JOINT_DIR, &format!("eval {}", task.name()), &run);
+        let controllers = trained_controllers(&run, base, "joint_", sft_cfg.eval_max_new_tokens)?;
         let evaluation = llmctrl_eval::evaluate(
             task.system(),
             states,
@@ -216,10 +141,6 @@ pub fn run_joint(
         dir.join("comparison.md").display()
     );
     Ok(())
-}
-
-fn banner(what: &str, run: &RunDir) {
-    eprintln!("== joint {what} ({})", run.root().display());
 }
 
 /// The wall time of the stages of the run in `dir`, in minutes (from their reports).

@@ -19,4 +19,5 @@ pub mod serve;
 pub mod serve_reward;
 pub mod sft;
 pub mod simulate;
+mod stages;
 pub mod systems;

@@ -6,16 +6,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use llmctrl_eval::{Controller, EvalOptions, ModelPolicy, RunDir, Stage};
-use llmctrl_lm::candle_core::Device;
+use llmctrl_eval::{EvalOptions, RunDir, Stage};
 use llmctrl_tasks::{GenerateOptions, Task};
 use llmctrl_train::config::{GrpoConfig, Preset, PretrainConfig, SftConfig};
-use llmctrl_train::{stage_dir, Policy};
+use llmctrl_train::stage_dir;
 use serde::Serialize;
 
-use super::grpo::grpo_stage;
-use super::pretrain::pretrain_stage;
-use super::sft::sft_stage;
+use super::stages::{banner, train_stages, trained_controllers, Training};
 use crate::args::{layered, parse_preset, read_data, SystemValue};
 use crate::input::{input_error, load_system, LoadedSystem, SystemFile};
 
@@ -135,10 +132,6 @@ fn copied_stages(run: &RunDir, pretrained: bool) -> anyhow::Result<Vec<Stage>> {
 fn recorded_config(run: &RunDir, stage: Stage) -> Option<toml::Table> {
     let text = std::fs::read_to_string(stage_dir::config(&run.stage(stage))).ok()?;
     toml::from_str(&text).ok()
-}
-
-fn stage(name: &str, run: &RunDir) {
-    eprintln!("== {name} ({})", run.root().display());
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -312,7 +305,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
 
     let data_dir = run.data();
     if !data_dir.join(llmctrl_tasks::dataset::EVAL_FILE).exists() {
-        stage("data", &run);
+        banner("", "data", &run);
         let t = Instant::now();
         let data = task.generate(&GenerateOptions {
             samples,
@@ -324,110 +317,29 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         times.push(("data", t.elapsed().as_secs_f64()));
     }
     let (train, eval) = read_data(&data_dir, system)?;
-    let device = Device::Cpu;
-
-    let pretrain_dir = run.stage(Stage::Pretrain);
-    if pretrained && !stage_dir::finished(&pretrain_dir) {
-        stage("pretrain", &run);
-        let t = Instant::now();
-        let resume = stage_dir::checkpoint(&pretrain_dir).exists();
-        let r = pretrain_stage(
-            &task,
-            &train,
-            &eval,
-            &pretrain_cfg,
-            &pretrain_dir,
-            run.log(Stage::Pretrain),
-            resume,
-            true,
-        )?;
-        eprintln!(
-            "pretrain: {} steps on {} solved starts, eval loss {:.4}, control error {:.4}, final error {:.4} (zero control {:.4}; parse {:.1} %)",
-            r.steps,
-            r.corpus,
-            r.eval.loss,
-            r.eval.control_mae,
-            r.eval.final_error_mean,
-            r.eval.zero_final_error_mean,
-            100.0 * r.eval.parse_success
-        );
-        times.push(("pretrain", t.elapsed().as_secs_f64()));
-    }
-    let init = pretrained.then(|| pretrain_dir.join(stage_dir::MODEL_DIR));
-
-    let sft_dir = run.stage(Stage::Sft);
-    if !stage_dir::finished(&sft_dir) {
-        stage("sft", &run);
-        let t = Instant::now();
-        let resume = stage_dir::checkpoint(&sft_dir).exists();
-        let r = sft_stage(
-            &task,
-            &args.model,
-            init.as_deref(),
-            &train,
-            &eval,
-            &sft_cfg,
-            &sft_dir,
-            run.log(Stage::Sft),
-            resume,
-            true,
-        )?;
-        let e = r.eval.as_ref();
-        eprintln!(
-            "sft: format compliance {:.1} % (gate {}), eval loss {:.4}",
-            100.0 * e.map_or(f64::NAN, |e| e.format_compliance),
-            if r.gate_passed {
-                "passed"
-            } else {
-                "not passed"
-            },
-            e.map_or(f64::NAN, |e| e.loss)
-        );
-        times.push(("sft", t.elapsed().as_secs_f64()));
-    }
+    times.extend(train_stages(
+        &Training {
+            tasks: &task,
+            model: &args.model,
+            pretrained,
+            train: &train,
+            eval: &eval,
+            pretrain: &pretrain_cfg,
+            sft: &sft_cfg,
+            grpo: &grpo_cfg,
+            // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
+            ignore_gate: args.ignore_gate || preset == Preset::Smoke,
+            label: "",
+        },
+        &run,
+    )?);
     let base = (!full).then_some(args.model.as_str());
-
-    let grpo_dir = run.stage(Stage::Grpo);
-    if !stage_dir::finished(&grpo_dir) {
-        stage("grpo", &run);
-        let t = Instant::now();
-        let resume = stage_dir::checkpoint(&grpo_dir).exists();
-        // The smoke preset is a plumbing check: its few SFT steps cannot reach the gate.
-        let ignore_gate = args.ignore_gate || preset == Preset::Smoke;
-        let r = grpo_stage(
-            &task,
-            &args.model,
-            &sft_dir,
-            &train,
-            &eval,
-            &grpo_cfg,
-            &grpo_dir,
-            run.log(Stage::Grpo),
-            resume,
-            ignore_gate,
-            true,
-        )?;
-        eprintln!(
-            "grpo: eval reward {:.4} -> {:.4}, final error {:.4} -> {:.4}, format {:.1} % -> {:.1} %",
-            r.eval_reward_before, r.eval_reward_after, r.eval_final_error_before, r.eval_final_error_after, 100.0 * r.eval_format_before, 100.0 * r.eval_format_after
-        );
-        times.push(("grpo", t.elapsed().as_secs_f64()));
-    }
 
     let eval_dir = run.eval();
     if !eval_dir.join(llmctrl_eval::output::SUMMARY_FILE).exists() {
-        stage("eval", &run);
+        banner("", "eval", &run);
         let t = Instant::now();
-        let mut controllers = vec![Controller::Expert, Controller::Zero];
-        for trained in [Stage::Sft, Stage::Grpo] {
-            let trained_dir = run.stage(trained);
-            let p = Policy::load_trained(&trained_dir, base, &device)?;
-            let source = trained_dir.display().to_string();
-            controllers.push(Controller::model(
-                ModelPolicy::new(trained.name(), &source, p.model, p.tok)
-                    .with_max_new_tokens(sft_cfg.eval_max_new_tokens),
-            ));
-        }
+        let controllers = trained_controllers(&run, base, "", sft_cfg.eval_max_new_tokens)?;
         let evaluation = llmctrl_eval::evaluate(
             task.system(),
             &eval,
@@ -443,7 +355,7 @@ fn run_one(args: &Args, preset: Preset, loaded: LoadedSystem, dir: &Path) -> any
         llmctrl_eval::write(&evaluation, &eval_dir)?;
         times.push(("eval", t.elapsed().as_secs_f64()));
     }
-    stage("report", &run);
+    banner("", "report", &run);
     let files = llmctrl_eval::write_report(dir)?;
     for (s, secs) in &times {
         eprintln!("time {s}: {secs:.1} s");
