@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{bin, tmp};
+use common::{bin, smoke_sft, tmp};
 
 fn run(cmd: &mut Command) -> Output {
     cmd.stdin(Stdio::null()).output().expect("llmctrl runs")
@@ -24,8 +24,21 @@ fn fails(cmd: &mut Command, code: i32, needle: &str) -> String {
     err
 }
 
+/// `llmctrl data` on the double integrator with `samples` (the caller adds `--out`).
+fn data_cmd(samples: &str) -> Command {
+    let mut c = bin();
+    c.args([
+        "data",
+        "--system",
+        "double_integrator",
+        "--samples",
+        samples,
+    ]);
+    c
+}
+
 fn data_dir(root: &Path) -> PathBuf {
-    common::data_dir(root, 20)
+    common::dataset(root, "double_integrator", 20)
 }
 
 /// A small HF directory of the built-in model, with its tokenizer.
@@ -166,64 +179,28 @@ fn sft_never_writes_over_a_finished_run_unasked() {
 fn data_refuses_absurd_counts_files_and_existing_datasets() {
     let root = tmp("data");
     fails(
-        bin()
-            .args([
-                "data",
-                "--system",
-                "double_integrator",
-                "--samples",
-                "18446744073709551615",
-                "--out",
-            ])
+        data_cmd("18446744073709551615")
+            .arg("--out")
             .arg(root.join("d")),
         2,
         "--samples",
     );
     let file = root.join("file");
     std::fs::write(&file, "x").unwrap();
-    fails(
-        bin()
-            .args([
-                "data",
-                "--system",
-                "double_integrator",
-                "--samples",
-                "4",
-                "--out",
-            ])
-            .arg(&file),
-        2,
-        "is a file",
-    );
+    fails(data_cmd("4").arg("--out").arg(&file), 2, "is a file");
     let data = data_dir(&root);
     let train = std::fs::read(data.join("train.jsonl")).unwrap();
     fails(
-        bin()
-            .args([
-                "data",
-                "--system",
-                "double_integrator",
-                "--samples",
-                "4",
-                "--out",
-            ])
-            .arg(&data),
+        data_cmd("4").arg("--out").arg(&data),
         2,
         "already holds a dataset",
     );
     assert_eq!(std::fs::read(data.join("train.jsonl")).unwrap(), train);
     // With --force it is replaced whole, and no temporary file is left.
-    let out = run(bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "4",
-            "--force",
-            "--json",
-            "--out",
-        ])
+    let out = run(data_cmd("4")
+        .arg("--force")
+        .arg("--json")
+        .arg("--out")
         .arg(&data));
     assert!(out.status.success());
     let names: Vec<String> = std::fs::read_dir(&data)
@@ -366,19 +343,7 @@ fn an_interrupt_exits_130_with_a_checkpoint() {
     let out = root.join("sft");
     let cfg = root.join("long.toml");
     std::fs::write(&cfg, "steps = 100000\neval_every = 0\n").unwrap();
-    let mut child = bin()
-        .args([
-            "sft",
-            "--system",
-            "double_integrator",
-            "--preset",
-            "smoke",
-            "--json",
-            "--data",
-        ])
-        .arg(&data)
-        .arg("--out")
-        .arg(&out)
+    let mut child = smoke_sft(&data, &out)
         .arg("--config")
         .arg(&cfg)
         .stdout(Stdio::null())

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{bin, ok, tmp};
+use common::{bin, dataset, ok, smoke_sft, tmp};
 
 #[test]
 fn smoke_run_writes_every_output() {
@@ -130,31 +130,9 @@ fn manifest_step(dir: &Path) -> Option<u64> {
 #[test]
 fn grpo_resumed_after_sigkill_matches_an_uninterrupted_run() {
     let dir = tmp("resume");
-    let data = dir.join("data");
+    let data = dataset(&dir, "double_integrator", 24);
     let sft = dir.join("sft");
-    ok(bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "24",
-            "--out",
-        ])
-        .arg(&data));
-    ok(bin()
-        .args([
-            "sft",
-            "--system",
-            "double_integrator",
-            "--preset",
-            "smoke",
-            "--json",
-            "--data",
-        ])
-        .arg(&data)
-        .arg("--out")
-        .arg(&sft));
+    ok(&mut smoke_sft(&data, &sft));
     let cfg = dir.join("grpo.toml");
     std::fs::write(&cfg, "steps = 8\ncheckpoint_every = 1\n").unwrap();
     let grpo = |out: &Path| {
@@ -229,31 +207,9 @@ fn grpo_resumed_after_sigkill_matches_an_uninterrupted_run() {
 #[test]
 fn a_corrupt_checkpoint_is_refused_with_a_clear_message() {
     let dir = tmp("corrupt");
-    let data = dir.join("data");
+    let data = dataset(&dir, "double_integrator", 12);
     let sft = dir.join("sft");
-    ok(bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "12",
-            "--out",
-        ])
-        .arg(&data));
-    ok(bin()
-        .args([
-            "sft",
-            "--system",
-            "double_integrator",
-            "--preset",
-            "smoke",
-            "--json",
-            "--data",
-        ])
-        .arg(&data)
-        .arg("--out")
-        .arg(&sft));
+    ok(&mut smoke_sft(&data, &sft));
     let ckpt = sft.join("checkpoint").join("trainable.safetensors");
     let bytes = std::fs::read(&ckpt).unwrap();
     std::fs::write(&ckpt, &bytes[..bytes.len() / 3]).unwrap();
@@ -360,17 +316,7 @@ fn bad_input_exits_2_with_one_line_naming_the_fault() {
 #[test]
 fn a_map_phase_trains_bare_examples_before_the_mix() {
     let dir = tmp("map-phase");
-    let data = dir.join("data");
-    ok(bin()
-        .args([
-            "data",
-            "--system",
-            "double_integrator",
-            "--samples",
-            "40",
-            "--out",
-        ])
-        .arg(&data));
+    let data = dataset(&dir, "double_integrator", 40);
     let cfg = dir.join("pre.toml");
     // Every mix example carries the user prompt, so it is longer than any bare one.
     std::fs::write(

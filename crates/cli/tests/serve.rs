@@ -262,7 +262,7 @@ fn sigterm_lets_a_running_stream_finish_then_stops() {
 }
 
 fn data_dir(root: &Path) -> PathBuf {
-    common::data_dir(root, 50)
+    common::dataset(root, "double_integrator", 50)
 }
 
 fn per_state(dir: &Path, controller: &str) -> Vec<Value> {

@@ -6,7 +6,7 @@ use std::process::{Command, Output};
 
 mod common;
 
-use common::{bin, ok, tmp};
+use common::{bin, dataset, ok, tmp};
 
 fn example(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -283,18 +283,7 @@ fn eval_replans_a_system_file_in_closed_loop() {
     let dir = tmp("sysfile-closed-loop");
     let file = example("pendulum.toml");
     let sys = file.to_str().unwrap();
-    let data = dir.join("data");
-    ok(bin()
-        .args([
-            "data",
-            "--json",
-            "--system",
-            sys,
-            "--samples",
-            "20",
-            "--out",
-        ])
-        .arg(&data));
+    let data = dataset(&dir, sys, 20);
     let eval = |out: &str, extra: &[&str]| {
         json(
             bin()
@@ -345,18 +334,7 @@ fn eval_perturbs_a_system_file_parameter_for_the_plant_only() {
     let dir = tmp("sysfile-perturb");
     let file = example("pendulum.toml");
     let sys = file.to_str().unwrap();
-    let data = dir.join("data");
-    ok(bin()
-        .args([
-            "data",
-            "--json",
-            "--system",
-            sys,
-            "--samples",
-            "20",
-            "--out",
-        ])
-        .arg(&data));
+    let data = dataset(&dir, sys, 20);
     let eval = |name: &str, perturbation: &str| {
         let p = dir.join(format!("{name}.toml"));
         std::fs::write(&p, perturbation).unwrap();

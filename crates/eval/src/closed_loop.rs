@@ -15,12 +15,11 @@
 //! expert re-solved there. Judging the executed sequence once would fall back to the expert's
 //! *open-loop* plan, which off-nominal is the plan the loop exists to correct.
 
-use llmctrl_control::cost::CostWeights;
-use llmctrl_control::experts;
 use llmctrl_control::rollout::Simulator;
 use llmctrl_control::system::System;
 use llmctrl_control::systems::SystemSpec;
 use llmctrl_tasks::decoder::zero_control;
+use llmctrl_tasks::strategy::replan;
 use llmctrl_tasks::Record;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -93,21 +92,6 @@ pub struct Plan {
     pub replans: Vec<Replan>,
 }
 
-/// The expert's plan for `short` from `s` (the rest of the horizon): a cold solve, else a
-/// re-solve from the rest of the previous plan (MPC's warm start), else that rest; at the
-/// first plan, zero control.
-fn expert_plan(short: &dyn System, s: &[f64], tail: Option<&Vec<f64>>) -> Vec<f64> {
-    // With one step left, orbit raising's two circularity conditions cannot be met by one
-    // angle, so the warm start can fail too.
-    match (llmctrl_tasks::strategy::expert(short, s), tail) {
-        (Ok(sol), _) => sol.controls,
-        (Err(_), Some(t)) => experts::solve_from(short, s, t, &CostWeights::for_system(short))
-            .map(|sol| sol.controls)
-            .unwrap_or_else(|_| t.clone()),
-        (Err(_), None) => zero_control(short),
-    }
-}
-
 /// The executed controls of `controller` in the loop, from every start (see [`Plan`]). With `shield`, each replan of a model is judged before it acts and replaced by
 /// the expert's from the same measured state when the rule rejects it. `plant: None` is the
 /// nominal model with an ideal actuator.
@@ -162,7 +146,7 @@ pub fn plans(
             Controller::Expert => measured
                 .iter()
                 .zip(&tails)
-                .map(|(s, tail)| (expert_plan(short.as_ref(), s, tail.as_ref()), None))
+                .map(|(s, tail)| (replan(short.as_ref(), s, tail.as_deref()), None))
                 .collect(),
             Controller::Completions(c) => {
                 return Err(EvalError::Missing(format!(
@@ -193,7 +177,7 @@ pub fn plans(
             // model, against the expert re-solved there.
             let (acting, note) = match shield.filter(|_| shielded) {
                 Some(rule) => {
-                    let fallback = expert_plan(short.as_ref(), &measured[i], tails[i].as_ref());
+                    let fallback = replan(short.as_ref(), &measured[i], tails[i].as_deref());
                     let d = crate::shield::shield(
                         short.as_ref(),
                         &measured[i],

@@ -155,6 +155,21 @@ pub fn expert(sys: &dyn System, s0: &[f64]) -> Result<Solution, TaskError> {
     })
 }
 
+/// The expert's plan from `s0` at a replan of a closed loop (`sys` is the rest of the
+/// horizon): a cold solve, else a re-solve from `tail` (the rest of an earlier plan: MPC's warm
+/// start), else `tail` itself; zero control when there is no tail. Orbit raising's Pontryagin
+/// shooting can stall from a state part-way through the transfer, and with one step left its
+/// two circularity conditions cannot be met by one angle, so the warm start can fail too.
+pub fn replan(sys: &dyn System, s0: &[f64], tail: Option<&[f64]>) -> Vec<f64> {
+    match (expert(sys, s0), tail) {
+        (Ok(sol), _) => sol.controls,
+        (Err(_), Some(t)) => experts::solve_from(sys, s0, t, &CostWeights::for_system(sys))
+            .map(|sol| sol.controls)
+            .unwrap_or_else(|_| t.to_vec()),
+        (Err(_), None) => crate::decoder::zero_control(sys),
+    }
+}
+
 /// The expert re-solved on scaled weights, started from the optimal solution.
 fn reweighted(
     sys: &dyn System,

@@ -77,20 +77,32 @@ impl Task {
         Reference::compute(self.system(), s0)
     }
 
-    /// The reference from `s0` measured against a given `target` (a closed-loop replan keeps
-    /// the target its start's problem had; orbit raising's expert from a mid-transfer state
-    /// would pick another): the expert solved from `s0`, its J and final error and zero
-    /// control's, all against `target`.
-    pub fn reference_with_target(
+    /// The reference of a closed loop's replan from `s0`, measured against a given `target`
+    /// (a replan keeps the target its start's problem had; orbit raising's expert from a
+    /// mid-transfer state would pick another). The expert's plan is the one the evaluation's
+    /// loop re-solves ([`crate::strategy::replan`]: a cold solve, else one warm-started from
+    /// `tail`, the rest of an earlier plan, else that rest itself); with it, its J and final
+    /// error and zero control's, all against `target`.
+    pub fn replan_reference(
         &self,
         s0: &[f64],
         target: &[f64],
+        tail: &[f64],
     ) -> Result<Reference, TaskError> {
         self.check_state(s0)?;
+        let plan = crate::strategy::replan(self.system(), s0, Some(tail));
+        self.reference_of_plan(s0, target, &plan)
+    }
+
+    fn reference_of_plan(
+        &self,
+        s0: &[f64],
+        target: &[f64],
+        plan: &[f64],
+    ) -> Result<Reference, TaskError> {
         let sys = self.system();
-        let sol = crate::strategy::expert(sys, s0)?;
         let traj = Simulator::default()
-            .rollout(sys, s0, &sol.controls)
+            .rollout(sys, s0, plan)
             .map_err(|e| TaskError::Simulation(e.to_string()))?;
         let m = evaluate(sys, &traj, target, &CostWeights::for_system(sys));
         Reference::from_expert(sys, s0, target, &m)

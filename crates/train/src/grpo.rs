@@ -150,9 +150,13 @@ pub fn closed_loop_problem<'a>(
     let s_j = task
         .state_after(&record.initial_state, &controls, j)
         .map_err(|e| TrainError::Invalid(format!("closed loop, record {}: {e}", record.id)))?;
-    // From a state the expert cannot solve (orbit raising's shooting can stall mid-transfer)
-    // the step keeps the record's own full-horizon problem.
-    let Ok(reference) = rest.reference_with_target(&s_j, &record.target) else {
+    // The expert re-solved there as the evaluation's loop does: orbit raising's cold shooting
+    // stalls from most mid-transfer states the policy reaches (with a cold solve alone the
+    // quick preset's runs kept 0 and 3 of their ~30 drawn replans), so it is warm-started from the
+    // rest of the record's own expert plan. A state whose rollout fails keeps the record's
+    // full-horizon problem.
+    let tail = record.controls[j.min(record.controls.len())..].concat();
+    let Ok(reference) = rest.replan_reference(&s_j, &record.target, &tail) else {
         return Ok((GroupProblem::of_record(task, record), 0));
     };
     let prompt = rest

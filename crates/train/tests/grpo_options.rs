@@ -186,6 +186,55 @@ fn a_closed_loop_replan_is_the_rest_of_the_horizon_from_the_policys_state() {
     }
 }
 
+/// Orbit raising's replans keep their place in the loop. The cold Pontryagin shooting stalls
+/// from most mid-transfer states a policy reaches, so the rest's expert is warm-started from
+/// the record's own plan, as the evaluation's loop does: the steps draw the same replans as
+/// on the double integrator (whose LQR always solves), and each j = 5 problem is the 5-step
+/// rest of the transfer (its clock at 5 Δt) with an expert closer to the record's target than
+/// zero control.
+#[test]
+fn orbit_raising_replans_keep_their_place_with_a_warm_started_expert() {
+    let cfg = GrpoConfig {
+        closed_loop_every: 5,
+        max_new_tokens: 40,
+        ..GrpoConfig::default()
+    };
+    let drawn = |name: &str| -> Vec<(usize, Option<f64>)> {
+        let task = Task::new(name).unwrap();
+        let (train, _) = common::data(&task, 8, 3);
+        let p = policy(&train);
+        let rests: Vec<Option<Task>> = (0..10)
+            .map(|j| (j == 5).then(|| task.remaining(5).unwrap()))
+            .collect();
+        (0..12)
+            .map(|step| {
+                let rec = &train[step % train.len()];
+                let (problem, j) =
+                    closed_loop_problem(&p, &task, &rests, rec, &cfg, step, 0).unwrap();
+                if j == 0 {
+                    return (0, None);
+                }
+                assert_eq!(problem.task.system().steps(), 5);
+                assert!(problem.prompt.contains("5 steps"), "{}", problem.prompt);
+                let r = &problem.reference;
+                assert_eq!(r.target, rec.target);
+                assert!(
+                    r.expert_final_error.is_finite() && r.expert_final_error < r.zero_final_error,
+                    "{name}, step {step}: expert {} vs zero control {}",
+                    r.expert_final_error,
+                    r.zero_final_error
+                );
+                (j, Some(r.expert_final_error))
+            })
+            .collect()
+    };
+    let orbit = drawn("orbit_raising");
+    let di = drawn("double_integrator");
+    let replans = |v: &[(usize, Option<f64>)]| v.iter().map(|(j, _)| *j).collect::<Vec<_>>();
+    assert_eq!(replans(&orbit), replans(&di));
+    assert!(replans(&orbit).contains(&5), "{orbit:?}");
+}
+
 /// End to end: a run with weight 0 and the loop at K = N (only full-horizon replans) trains
 /// exactly as the default run, log and weights; the options on change the run.
 #[test]

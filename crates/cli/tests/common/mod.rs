@@ -39,12 +39,13 @@ pub fn ok(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stdout).to_string()
 }
 
-/// `root/data`: a double-integrator dataset of `samples` solved states (`llmctrl data`).
+/// `root/data`: a dataset of `samples` solved states of `system` (`llmctrl data`; a built-in
+/// name or a system file's path).
 #[allow(dead_code)]
-pub fn data_dir(root: &Path, samples: usize) -> PathBuf {
+pub fn dataset(root: &Path, system: &str, samples: usize) -> PathBuf {
     let data = root.join("data");
     ok(bin()
-        .args(["data", "--system", "double_integrator", "--samples"])
+        .args(["data", "--system", system, "--samples"])
         .arg(samples.to_string())
         .args(["--json", "--out"])
         .arg(&data)
@@ -72,4 +73,23 @@ pub fn tiny_model_dir(root: &Path, name: &str, text: &str, context: usize) -> Pa
             .unwrap();
     llmctrl_lm::save_pretrained(&model, &tok, &dir).unwrap();
     dir
+}
+
+/// `llmctrl sft --json` on the double integrator's smoke preset, from `data` into `out`.
+#[allow(dead_code)]
+pub fn smoke_sft(data: &Path, out: &Path) -> Command {
+    let mut c = bin();
+    c.args([
+        "sft",
+        "--system",
+        "double_integrator",
+        "--preset",
+        "smoke",
+        "--json",
+        "--data",
+    ])
+    .arg(data)
+    .arg("--out")
+    .arg(out);
+    c
 }
