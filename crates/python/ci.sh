@@ -20,8 +20,8 @@ python3 -m venv "$venv"
 # The binary the tests compare with, from the same profile. With the python crate beside it,
 # cargo resolves features as for maturin's build below (pyo3's macros turn on a feature of syn
 # that every derive macro then sees), so the two share one build; `-p llmctrl-cli` alone
-# would compile every crate that uses a derive macro twice. (The dev profile is still not the
-# test profile of `cargo test`, so this builds the dependencies once more.)
+# would compile every crate that uses a derive macro twice. The test profile of `cargo test`
+# inherits dev's settings (Cargo.toml), so after it only the python crate and pyo3 compile.
 cargo build -q -p llmctrl-cli -p llmctrl-python --profile "$profile"
 bin_dir=$([ "$profile" = dev ] && echo debug || echo "$profile")
 export LLMCTRL_BIN="$CARGO_TARGET_DIR/$bin_dir/llmctrl"
