@@ -151,10 +151,10 @@ pub fn closed_loop_problem<'a>(
         .state_after(&record.initial_state, &controls, j)
         .map_err(|e| TrainError::Invalid(format!("closed loop, record {}: {e}", record.id)))?;
     // The expert re-solved there as the evaluation's loop does: orbit raising's cold shooting
-    // stalls from most mid-transfer states the policy reaches (with a cold solve alone the
-    // quick preset's runs kept 0 and 3 of their ~30 drawn replans), so it is warm-started from the
-    // rest of the record's own expert plan. A state whose rollout fails keeps the record's
-    // full-horizon problem.
+    // stalls from most mid-transfer states the policy reaches (with a cold solve alone, the
+    // quick preset's runs kept 0 and 3 of their ~30 drawn replans), so it is warm-started
+    // from the rest of the record's own expert plan. A state whose rollout fails keeps the
+    // record's full-horizon problem.
     let tail = record.controls[j.min(record.controls.len())..].concat();
     let Ok(reference) = rest.replan_reference(&s_j, &record.target, &tail) else {
         return Ok((GroupProblem::of_record(task, record), 0));
