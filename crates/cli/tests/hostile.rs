@@ -85,19 +85,7 @@ fn sft_never_writes_over_a_finished_run_unasked() {
     let root = tmp("sft");
     let data = data_dir(&root);
     let sft = root.join("sft");
-    let smoke = |c: &mut Command| {
-        c.args([
-            "sft",
-            "--system",
-            "double_integrator",
-            "--preset",
-            "smoke",
-            "--json",
-        ]);
-    };
-    let mut c = bin();
-    smoke(&mut c);
-    let out = run(c.arg("--data").arg(&data).arg("--out").arg(&sft));
+    let out = run(&mut smoke_sft(&data, &sft));
     assert!(
         out.status.success(),
         "{}",
@@ -125,32 +113,15 @@ fn sft_never_writes_over_a_finished_run_unasked() {
     std::fs::create_dir_all(&empty).unwrap();
     std::fs::write(empty.join("train.jsonl"), "").unwrap();
     std::fs::write(empty.join("eval.jsonl"), "").unwrap();
-    let mut c = bin();
-    smoke(&mut c);
-    fails(
-        c.arg("--data").arg(&empty).arg("--out").arg(&sft),
-        2,
-        "no records",
-    );
+    fails(&mut smoke_sft(&empty, &sft), 2, "no records");
     // Good data into the finished run: refused without --force.
-    let mut c = bin();
-    smoke(&mut c);
-    fails(
-        c.arg("--data").arg(&data).arg("--out").arg(&sft),
-        2,
-        "finished SFT run",
-    );
+    fails(&mut smoke_sft(&data, &sft), 2, "finished SFT run");
     // --resume of a finished run has no checkpoint to continue... unless one is there; a
     // resume with another config names what differs.
     let cfg = root.join("other.toml");
     std::fs::write(&cfg, "steps = 5\n").unwrap();
-    let mut c = bin();
-    smoke(&mut c);
     fails(
-        c.arg("--data")
-            .arg(&data)
-            .arg("--out")
-            .arg(&sft)
+        smoke_sft(&data, &sft)
             .arg("--resume")
             .arg("--config")
             .arg(&cfg),
@@ -159,14 +130,8 @@ fn sft_never_writes_over_a_finished_run_unasked() {
     );
     assert_eq!(before, snapshot(&sft), "a refused command changed the run");
     // --resume where nothing was started is an error, not a silent fresh start.
-    let mut c = bin();
-    smoke(&mut c);
     fails(
-        c.arg("--data")
-            .arg(&data)
-            .arg("--out")
-            .arg(root.join("fresh"))
-            .arg("--resume"),
+        smoke_sft(&data, &root.join("fresh")).arg("--resume"),
         2,
         "no checkpoint",
     );

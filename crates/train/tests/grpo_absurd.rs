@@ -3,13 +3,14 @@
 //! reward is finite and bounded, the advantages are finite, and the step is taken.
 
 use llmctrl_lm::candle_core::{Device, Tensor};
-use llmctrl_lm::{Completion, FinishReason, TinySpec};
+use llmctrl_lm::{Completion, FinishReason};
 use llmctrl_tasks::strategy::{expert, sample_initial_state};
 use llmctrl_tasks::{Reference, Task};
 use llmctrl_train::grpo::completion_logprobs;
 use llmctrl_train::grpo_loss::{group_advantages, Aggregation, GrpoObjective};
 use llmctrl_train::step::{clip_and_step, optimizer};
-use llmctrl_train::Policy;
+
+mod common;
 
 #[test]
 fn a_group_with_an_absurd_completion_takes_a_finite_step() {
@@ -31,19 +32,9 @@ fn a_group_with_an_absurd_completion_takes_a_finite_step() {
             ["-1e999"; 10].join(", ")
         ),
     ];
-    let spec = TinySpec {
-        vocab_size: 300,
-        hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 1,
-        num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        max_position_embeddings: 512,
-    };
     let device = Device::Cpu;
     let corpus: Vec<String> = texts.to_vec();
-    let mut policy = Policy::tiny_with(&corpus, &spec, 0, &device).unwrap();
+    let mut policy = common::policy_of_texts(&corpus, 512);
     policy.prepare_training(None, 0).unwrap();
     let reference_model = policy.model.deep_clone().unwrap();
     let prompt = policy.prompt_ids("Control it.").unwrap();

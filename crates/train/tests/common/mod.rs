@@ -6,6 +6,7 @@ use llmctrl_lm::TinySpec;
 use llmctrl_tasks::{GenerateOptions, Record, Task};
 use llmctrl_train::Policy;
 
+#[allow(dead_code)]
 /// `samples` solved states of `task` (seed `seed`), split into training and eval records.
 pub fn data(task: &Task, samples: usize, seed: u64) -> (Vec<Record>, Vec<Record>) {
     let d = task
@@ -18,6 +19,7 @@ pub fn data(task: &Task, samples: usize, seed: u64) -> (Vec<Record>, Vec<Record>
     (d.train, d.eval)
 }
 
+#[allow(dead_code)]
 /// A one-layer built-in model with its tokenizer trained on the records' prompts and
 /// completions, with room for `context` positions (detumbling's answers are the longest).
 pub fn policy(records: &[Record], context: usize) -> Policy {
@@ -25,11 +27,17 @@ pub fn policy(records: &[Record], context: usize) -> Policy {
         .iter()
         .map(|r| format!("{}\n{}", r.prompt, r.completion))
         .collect();
+    policy_of_texts(&corpus, context)
+}
+
+/// The same model with its tokenizer trained on `corpus`.
+#[allow(dead_code)]
+pub fn policy_of_texts(corpus: &[String], context: usize) -> Policy {
     let spec = TinySpec {
         max_position_embeddings: context,
         ..SPEC
     };
-    Policy::tiny_with(&corpus, &spec, 0, &Device::Cpu).unwrap()
+    Policy::tiny_with(corpus, &spec, 0, &Device::Cpu).unwrap()
 }
 
 const SPEC: TinySpec = TinySpec {
